@@ -1,0 +1,1 @@
+"""The simulated world: pybullet scenes, quadrotor dynamics, ToF and IMU models, Gymnasium envs."""
