@@ -102,3 +102,19 @@ def quat_to_yaw(q: np.ndarray) -> np.ndarray:
     """Yaw angle [rad] (ZYX Euler convention) of (x, y, z, w) quaternions."""
     x, y, z, w = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
     return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def rotate_to_body(q: tuple[float, float, float, float] | list[float],
+                   v: tuple[float, float, float] | list[float]) -> tuple[float, float, float]:
+    """R^T v for one quaternion (x, y, z, w) and one vector, given as Python floats (tuples or lists).
+
+    The per-physics-step paths call this hundreds of times per simulated second, where numpy's
+    per-call overhead on 3-vectors costs more than the arithmetic.
+    """
+    x, y, z, s = q
+    vx, vy, vz = v
+    return (
+        (1 - 2 * (y * y + z * z)) * vx + 2 * (x * y + s * z) * vy + 2 * (x * z - s * y) * vz,
+        2 * (x * y - s * z) * vx + (1 - 2 * (x * x + z * z)) * vy + 2 * (y * z + s * x) * vz,
+        2 * (x * z + s * y) * vx + 2 * (y * z - s * x) * vy + (1 - 2 * (x * x + y * y)) * vz,
+    )

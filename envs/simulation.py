@@ -1,0 +1,250 @@
+"""One simulated flight: scene, quadrotor, IMU and ToF deck on the shared clock of DESIGN section 3.
+
+Physics runs at 600 Hz; the IMU samples (and the onboard controller runs) every 3 physics steps
+(200 Hz); a ToF frame is captured every 40 physics steps (15 Hz). The clock starts one ToF frame
+before frame 0 (t = -1/15 s) so that frame 0 already has a full IMU window (DESIGN section 5).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+import pybullet as p
+
+from envs.imu import Imu, ImuConfig
+from envs.quadrotor import Quadrotor, QuadrotorParams, QuadState
+from envs.rotations import rotate_to_body, yaw_to_quat
+from envs.scenes import Scene, build_scene
+from envs.tof import ToFArray, ToFConfig
+
+GRAVITY = np.array([0.0, 0.0, -9.81])  # m/s^2, world frame (DESIGN section 3)
+IMU_WINDOW = 8  # samples per frame in the estimator's IMU input (DESIGN section 5)
+
+# controller(t [s], gyro (3,) rad/s, acc (3,) m/s^2, truth) -> rpm command (4,).
+# The truth is passed so that a motion-capture-lab controller can use it; onboard controllers ignore it.
+Controller = Callable[[float, np.ndarray, np.ndarray, QuadState], np.ndarray]
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulator clocks and the vehicle and sensor models it runs."""
+
+    physics_hz: int = 600  # Hz, least common multiple of the IMU and ToF rates (DESIGN section 3)
+    tof_hz: int = 15  # Hz, VL53L5CX / TOFSense-M 8x8 mode
+    quad: QuadrotorParams = field(default_factory=QuadrotorParams)
+    imu: ImuConfig = field(default_factory=ImuConfig)
+    tof: ToFConfig = field(default_factory=ToFConfig)
+
+    def __post_init__(self) -> None:
+        if self.physics_hz % self.tof_hz or self.physics_hz % self.imu.rate_hz:
+            raise ValueError(f"physics_hz={self.physics_hz} must be a multiple of tof_hz={self.tof_hz} "
+                             f"and imu rate_hz={self.imu.rate_hz}")
+
+    @property
+    def steps_per_frame(self) -> int:
+        return self.physics_hz // self.tof_hz
+
+    @property
+    def steps_per_imu(self) -> int:
+        return int(round(self.physics_hz / self.imu.rate_hz))
+
+    def without_noise(self) -> "SimConfig":
+        """The same configuration with every sensor noise source off (ToF noise, IMU noise and biases)."""
+        return dataclasses.replace(self, imu=dataclasses.replace(self.imu, noise=False),
+                                   tof=dataclasses.replace(self.tof, noise=False))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Every simulator, sensor and IMU parameter as JSON-able values (the `config` attribute)."""
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class Frame:
+    """One ToF frame with its IMU window and the truth at its capture time."""
+
+    index: int
+    t: float  # s
+    range_mm: np.ndarray  # (6,8,8) uint16
+    status: np.ndarray  # (6,8,8) uint8
+    imu: np.ndarray  # (8,6) float32, columns gx gy gz ax ay az
+    truth: QuadState
+    view_t: np.ndarray | None  # (6,) s, capture time of each view when staggered
+    crashed: bool
+
+
+@dataclass
+class StreamLog:
+    """The raw 200 Hz IMU stream and the truth at the IMU times, appended as the flight runs."""
+
+    t: list[float] = field(default_factory=list)
+    gyro: list[np.ndarray] = field(default_factory=list)
+    acc: list[np.ndarray] = field(default_factory=list)
+    pos: list[np.ndarray] = field(default_factory=list)
+    quat: list[np.ndarray] = field(default_factory=list)
+    vel: list[np.ndarray] = field(default_factory=list)
+    omega: list[np.ndarray] = field(default_factory=list)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v) for k, v in dataclasses.asdict(self).items()}
+
+
+class Simulation:
+    """A pybullet world holding one scene and one quadrotor with its IMU and six-view ToF deck.
+
+    Each instance owns its own DIRECT physics client, so several simulations share a process.
+    """
+
+    def __init__(self, scene: str = "empty_room", seed: int = 0, config: SimConfig | None = None,
+                 scene_params: dict[str, Any] | None = None) -> None:
+        self.config = config or SimConfig()
+        self.client = p.connect(p.DIRECT)
+        try:
+            p.setGravity(*GRAVITY, physicsClientId=self.client)
+            p.setTimeStep(1.0 / self.config.physics_hz, physicsClientId=self.client)
+            self.scene: Scene = build_scene(scene, self.client, seed, **(scene_params or {}))
+            self.quad = Quadrotor(self.client, self.config.quad)
+        except Exception:
+            p.disconnect(physicsClientId=self.client)
+            raise
+        self.imu = Imu(self.config.imu, num_envs=1)
+        self.tof = ToFArray(self.config.tof)
+        self.rng = np.random.default_rng(seed)
+        self._state: QuadState | None = None
+        self.log = StreamLog()
+        self._step = 0
+        self._frame = 0
+        self._rpm_cmd = np.zeros(4)
+        self._imu_buf_t: list[float] = []
+        self._imu_buf: list[np.ndarray] = []
+        self.crashed = False
+        self.crash_body: int | None = None
+
+    # -- clock -----------------------------------------------------------------------------------
+    @property
+    def time(self) -> float:
+        """Simulation time [s]; frame k is captured at k / tof_hz."""
+        return self._step / self.config.physics_hz
+
+    def close(self) -> None:
+        if self.client >= 0:
+            p.disconnect(physicsClientId=self.client)
+            self.client = -1
+
+    def __enter__(self) -> "Simulation":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- flight ----------------------------------------------------------------------------------
+    def reset(self, pos: np.ndarray, yaw: float, controller: Controller, seed: int | None = None,
+              record: bool = False) -> Frame:
+        """Place the drone at rest at `pos` [m] with `yaw` [rad], fly one frame under `controller`
+        to fill the first IMU window, and return frame 0 (captured at t = 0)."""
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        pos = np.asarray(pos, dtype=np.float64)
+        if pos.shape != (3,) or not np.all(np.isfinite(pos)):
+            raise ValueError(f"reset position must be 3 finite numbers, got {pos!r}")
+        if not self.scene.is_free(pos[None], max(self.config.quad.collision_half_extents_m))[0]:
+            raise ValueError(f"reset position {pos.tolist()} is not in free space of scene {self.scene.name!r}")
+        self.quad.reset(pos, yaw_to_quat(np.float64(yaw)), motor_rpm=self.config.quad.hover_rpm)
+        self.imu.reset(self.rng)
+        self.tof.reset()
+        self.log = StreamLog()
+        self._record = record
+        self._imu_buf_t, self._imu_buf = [], []
+        self.crashed, self.crash_body = False, None
+        self._rpm_cmd = np.full(4, self.config.quad.hover_rpm)
+        # Start on the IMU grid at or before tau_{-1} = -1/15 s (step -42 for 600/200/15 Hz).
+        n_imu = self.config.steps_per_imu
+        self._step = (-self.config.steps_per_frame // n_imu) * n_imu
+        self._frame = -1
+        self._prev_vel = np.zeros(3)
+        self._state: QuadState | None = None
+        self._sample_imu(controller)
+        return self._advance(-self._step, controller)
+
+    def step_frame(self, controller: Controller) -> Frame:
+        """Advance 1/15 s (40 physics steps) and return the next ToF frame."""
+        return self._advance(self.config.steps_per_frame, controller)
+
+    def _advance(self, n_steps: int, controller: Controller) -> Frame:
+        cfg = self.config
+        n_imu, dt = cfg.steps_per_imu, 1.0 / cfg.physics_hz
+        view_steps = self._view_steps
+        view_poses: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for k in range(cfg.steps_per_frame - n_steps + 1, cfg.steps_per_frame + 1):
+            # Rotor drag uses the attitude and velocity of the last IMU sample (at most 2 steps old).
+            self.quad.apply(self._rpm_cmd, dt, self._state)
+            p.stepSimulation(physicsClientId=self.client)
+            self._step += 1
+            if self._step % n_imu == n_imu - 1:
+                # The velocity one physics step before the IMU sample: the accelerometer reads the
+                # acceleration of the last physics step.
+                self._prev_vel = self.quad.state().vel
+            elif self._step % n_imu == 0:
+                self._sample_imu(controller)
+            if view_steps is not None and k in view_steps[:-1]:
+                s = self.quad.state()
+                view_poses[k] = (s.pos, s.quat)
+        self._frame += 1
+        truth = self.quad.state()
+        if view_steps is None:
+            pos, quat, view_t = truth.pos, truth.quat, None
+        else:
+            view_poses[cfg.steps_per_frame] = (truth.pos, truth.quat)
+            pos = np.stack([view_poses[k][0] for k in view_steps])
+            quat = np.stack([view_poses[k][1] for k in view_steps])
+            view_t = self.time + (view_steps - cfg.steps_per_frame) / cfg.physics_hz
+        range_mm, status = self.tof.capture(self.client, self.scene, pos, quat, self.rng,
+                                            ignore_body=self.quad.body_id)
+        return Frame(index=self._frame, t=self.time, range_mm=range_mm, status=status,
+                     imu=self._imu_window(), truth=truth, view_t=view_t, crashed=self.crashed)
+
+    @property
+    def _view_steps(self) -> np.ndarray | None:
+        """Physics step (1..40) within the frame at which each view is captured when staggered.
+
+        The real driver polls the six sensors in turn; the last view (up) lands on the frame time and
+        the others `stagger_dt_s` apart before it, so a frame never needs a future pose."""
+        if not self.config.tof.stagger:
+            return None
+        offsets = self.tof.view_time_offsets_s - self.tof.view_time_offsets_s[-1]
+        return self.config.steps_per_frame + np.round(offsets * self.config.physics_hz).astype(int)
+
+    def _sample_imu(self, controller: Controller) -> None:
+        state = self.quad.state()
+        self._state = state
+        # At rest on reset; afterwards the acceleration of the last physics step.
+        acc_w = (state.vel - self._prev_vel) * self.config.physics_hz if self._imu_buf_t else np.zeros(3)
+        f_b = np.array(rotate_to_body(state.quat.tolist(), (acc_w - GRAVITY).tolist()))
+        gyro, acc = self.imu.measure(state.omega_body[None], f_b[None], self.rng)
+        gyro, acc = gyro[0], acc[0]
+        t = self.time
+        self._imu_buf_t.append(t)
+        self._imu_buf.append(np.concatenate([gyro, acc]))
+        if len(self._imu_buf_t) > 32:
+            del self._imu_buf_t[:-32], self._imu_buf[:-32]
+        if self._record:
+            log = self.log
+            log.t.append(t), log.gyro.append(gyro), log.acc.append(acc), log.pos.append(state.pos)
+            log.quat.append(state.quat), log.vel.append(state.vel), log.omega.append(state.omega_body)
+        if not self.crashed:
+            touched = self.quad.contacts()
+            if touched:
+                self.crashed, self.crash_body = True, touched[0]
+        self._rpm_cmd = np.asarray(controller(t, gyro, acc, state), dtype=np.float64)
+
+    def _imu_window(self) -> np.ndarray:
+        """The 8x6 IMU input of the current frame: the 200 Hz stream linearly interpolated at
+        linspace(tau_{t-1}, tau_t, 8) (DESIGN section 5)."""
+        t1 = self.time
+        t0 = t1 - 1.0 / self.config.tof_hz
+        ts = np.linspace(t0, t1, IMU_WINDOW)
+        bt = np.asarray(self._imu_buf_t)
+        buf = np.asarray(self._imu_buf)
+        return np.stack([np.interp(ts, bt, buf[:, c]) for c in range(6)], axis=1).astype(np.float32)

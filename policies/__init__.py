@@ -1,0 +1,1 @@
+"""Policies: the cascaded flight controller and mixer, trajectory generators, exploration policies, SB3 glue."""
