@@ -1,0 +1,121 @@
+"""Open-loop evaluation on the 4-7 m test segments (paper, Experiments A.1 and A.3).
+
+Each test flight is cut into segments of 4-7 m (:func:`estimator.data.segment_bounds`). An estimator
+predicts the increments of a whole segment at once (the model's whole-sequence form; strapdown from
+the segment's true initial velocity), the increments are integrated (Eq. 1) from the segment's true
+initial pose, and ATE_p, RPE_p, RPE_R and EDR are computed against the truth without alignment.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from estimator import preprocess
+from estimator.data import FlightSequence, segment_sequences
+from estimator.metrics import aggregate, integrate, trajectory_metrics
+from estimator.model import TIOFormer
+from estimator.strapdown import strapdown
+
+Degrade = Callable[[np.ndarray, np.ndarray, np.random.Generator], tuple[np.ndarray, np.ndarray]]
+ESTIMATORS = ("strapdown",)
+
+
+@torch.no_grad()
+def predict_increments(
+    model: TIOFormer, seq: FlightSequence, degrade: Degrade | None = None, rng: np.random.Generator | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Model increments (delta_p (T-1, 3) [m], delta_phi (T-1, 3) [rad]) float64 of a whole flight.
+
+    ``degrade(range_m, A, rng) -> (range_m, A)`` (e.g. ``estimator.augment.pixel_loss`` bound to a
+    ratio and mode) is applied to the (T, 6, 8, 8) arrays after the reliability mask, before imputation.
+    """
+    range_m, a = preprocess.raw_to_metric(seq.range_mm, seq.status)
+    if degrade is not None:
+        if rng is None:
+            raise ValueError("a degradation needs a numpy Generator (rng)")
+        r_np, a_np = degrade(range_m.numpy(), a.numpy(), rng)
+        range_m, a = torch.as_tensor(r_np, dtype=torch.float32), torch.as_tensor(a_np, dtype=torch.float32)
+    dtype = next(model.parameters()).dtype
+    device = next(model.parameters()).device
+    range_m, a = range_m[None].to(device, dtype), a[None].to(device, dtype)
+    x = preprocess.preprocess_sequence(range_m, a)
+    imu = torch.as_tensor(seq.imu[1:], dtype=dtype, device=device)[None]
+    was_training = model.training
+    model.eval()
+    out = model(x, imu, preprocess.view_validity(a[:, 1:]))
+    model.train(was_training)
+    return out["delta_p"][0].double().cpu().numpy(), out["delta_phi"][0].double().cpu().numpy()
+
+
+def strapdown_increments(seq: FlightSequence) -> tuple[np.ndarray, np.ndarray]:
+    """Strapdown increments of a flight from its true initial pose and velocity."""
+    out = strapdown(seq.imu[1:], seq.pos[0], seq.quat[0], seq.vel[0])
+    return out["delta_p"], out["delta_phi"]
+
+
+def evaluate(
+    estimator: TIOFormer | str,
+    test_seqs: list[FlightSequence],
+    segment: bool = True,
+    degrade: Degrade | None = None,
+    seed: int = 0,
+    name: str | None = None,
+    keep_trajectories: bool = True,
+) -> dict:
+    """Open-loop metrics of an estimator on test flights.
+
+    Args:
+        estimator: a TIOFormer, or ``"strapdown"`` for IMU dead reckoning.
+        test_seqs: test flights.
+        segment: cut the flights into 4-7 m segments (the paper's protocol); False evaluates whole flights.
+        degrade: optional ToF degradation ``(range_m, A, rng) -> (range_m, A)`` (model only); segment k
+            uses ``numpy.random.default_rng([seed, k])``.
+        seed: seed of the degradation draws.
+        name: the method's name in the table row (default: ``"TIO-Former"`` or the estimator string).
+        keep_trajectories: include the estimated and true positions of each segment.
+
+    Returns:
+        dict with ``per_sequence`` (metrics dict per segment, with ``name``, ``scene``, ``trajectory``),
+        ``aggregate`` (means over segments, failure rate), ``by_trajectory`` and ``by_scene`` (the same
+        per group), ``row`` (the table row: method, ATE_p, RPE_p, RPE_R, EDR, failure rate, count) and,
+        if kept, ``trajectories``: per segment ``name``, ``pos_est`` (T, 3), ``pos_gt`` (T, 3),
+        ``quat_gt`` (T, 4) as float64 numpy arrays.
+    """
+    if isinstance(estimator, str):
+        if estimator not in ESTIMATORS:
+            raise ValueError(f"estimator must be a TIOFormer or one of {ESTIMATORS}, got {estimator!r}")
+        if degrade is not None:
+            raise ValueError("ToF degradations do not apply to the IMU-only strapdown baseline")
+    elif not isinstance(estimator, TIOFormer):
+        raise ValueError(f"estimator must be a TIOFormer or one of {ESTIMATORS}, got {type(estimator).__name__}")
+    segs = segment_sequences(test_seqs) if segment else list(test_seqs)
+    if not segs:
+        raise ValueError(f"no evaluation segment of 4-7 m in {len(test_seqs)} test flights")
+
+    per_seq, trajs = [], []
+    for k, seg in enumerate(segs):
+        if isinstance(estimator, str):
+            dp, dphi = strapdown_increments(seg)
+        else:
+            dp, dphi = predict_increments(estimator, seg, degrade, np.random.default_rng([seed, k]))
+        rot_gt = seg.rot
+        pos_est, rot_est = integrate(dp, dphi, seg.pos[0], rot_gt[0])
+        m = trajectory_metrics(pos_est, rot_est, seg.pos, rot_gt)
+        m.update(name=seg.name, scene=seg.scene, trajectory=seg.trajectory)
+        per_seq.append(m)
+        if keep_trajectories:
+            trajs.append({"name": seg.name, "pos_est": pos_est, "pos_gt": seg.pos.copy(), "quat_gt": seg.quat.copy()})
+
+    def groups(key: str) -> dict:
+        return {g: aggregate([m for m in per_seq if m[key] == g]) for g in sorted({m[key] for m in per_seq})}
+
+    agg = aggregate(per_seq)
+    method = name or (estimator if isinstance(estimator, str) else "TIO-Former")
+    row = {"method": method} | {k: agg[k] for k in ("ate_p", "rpe_p", "rpe_r_deg", "edr_pct", "failure_rate_pct", "num_sequences")}
+    out = {"per_sequence": per_seq, "aggregate": agg, "by_trajectory": groups("trajectory"), "by_scene": groups("scene"), "row": row}
+    if keep_trajectories:
+        out["trajectories"] = trajs
+    return out

@@ -1,0 +1,136 @@
+"""Trajectory integration (paper Eq. 1) and the open-loop metrics of DESIGN section 10.
+
+- ATE_p: RMSE of the position error of the trajectory integrated from the initial pose, no alignment [m].
+- RPE_p, RPE_R: RMSE over frames of the one-frame (66.7 ms) relative translation error norm [m] and
+  relative rotation angle [deg]; with body-frame increments the translation error of
+  ``(dT_gt)^-1 dT_est`` has norm ``||delta_p_est - delta_p_gt||``.
+- EDR: ``||p_T - p_T_gt|| / L_gt * 100`` [%], L_gt the true path length; a flight fails when EDR > 20 %.
+
+Metrics are numpy float64; :func:`integrate_torch` is the differentiable form the losses use.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from estimator import so3
+
+FAILURE_EDR_PCT = 20.0  # paper, Fig. 5/6: failure rate = share of flights with EDR > 20 %
+METRIC_KEYS = ("ate_p", "rpe_p", "rpe_r_deg", "edr_pct")
+
+
+def integrate_torch(
+    delta_p: torch.Tensor, delta_phi: torch.Tensor, p0: torch.Tensor, r0: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. (1): R_t = R_{t-1} exp([dphi_t]x), p_t = p_{t-1} + R_{t-1} dp_t, from the pose (p0, R0).
+
+    Args:
+        delta_p, delta_phi: (..., T, 3) body-frame increments [m], [rad].
+        p0: (..., 3) initial position [m]; r0: (..., 3, 3) initial R_WB.
+
+    Returns:
+        pos (..., T+1, 3) and rot (..., T+1, 3, 3), the initial pose first. Differentiable.
+    """
+    d_r = so3.exp_map(delta_phi)
+    rots = [r0]
+    for t in range(delta_phi.shape[-2]):
+        rots.append(rots[-1] @ d_r[..., t, :, :])
+    rot = torch.stack(rots, dim=-3)
+    steps = (rot[..., :-1, :, :] @ delta_p.unsqueeze(-1)).squeeze(-1)
+    pos = torch.cat([p0.unsqueeze(-2), p0.unsqueeze(-2) + torch.cumsum(steps, dim=-2)], dim=-2)
+    return pos, rot
+
+
+def integrate(
+    delta_p: np.ndarray, delta_phi: np.ndarray, p0: np.ndarray, r0: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (1) in float64 numpy; shapes as :func:`integrate_torch` (r0 may also be a (..., 4) xyzw quaternion)."""
+    r0 = np.asarray(r0, dtype=np.float64)
+    r0_t = so3.quat_to_matrix(torch.from_numpy(r0)) if r0.shape[-1] == 4 else torch.from_numpy(r0)
+    pos, rot = integrate_torch(
+        torch.as_tensor(np.asarray(delta_p, dtype=np.float64)),
+        torch.as_tensor(np.asarray(delta_phi, dtype=np.float64)),
+        torch.as_tensor(np.asarray(p0, dtype=np.float64)),
+        r0_t,
+    )
+    return pos.numpy(), rot.numpy()
+
+
+def _rot_angle(r: np.ndarray) -> np.ndarray:
+    """Rotation angle [rad] of (..., 3, 3) matrices, accurate for small angles (atan2 of sin and cos parts)."""
+    w = np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1)
+    tr = r[..., 0, 0] + r[..., 1, 1] + r[..., 2, 2]
+    return np.arctan2(0.5 * np.linalg.norm(w, axis=-1), 0.5 * (tr - 1.0))
+
+
+def path_length(pos: np.ndarray) -> float:
+    """Length [m] of a (T, 3) path."""
+    return float(np.linalg.norm(np.diff(np.asarray(pos, dtype=np.float64), axis=0), axis=-1).sum())
+
+
+def ate_p(pos_est: np.ndarray, pos_gt: np.ndarray) -> float:
+    """Position ATE [m]: RMSE of ||p_est - p_gt|| over frames, no alignment."""
+    err = np.asarray(pos_est, dtype=np.float64) - np.asarray(pos_gt, dtype=np.float64)
+    return float(np.sqrt(np.mean(np.sum(err**2, axis=-1))))
+
+
+def rpe(
+    pos_est: np.ndarray, rot_est: np.ndarray, pos_gt: np.ndarray, rot_gt: np.ndarray
+) -> tuple[float, float]:
+    """One-frame RPE: (RMSE of the relative translation error norm [m], RMSE of the relative rotation angle [deg])."""
+    pos_est, rot_est = np.asarray(pos_est, np.float64), np.asarray(rot_est, np.float64)
+    pos_gt, rot_gt = np.asarray(pos_gt, np.float64), np.asarray(rot_gt, np.float64)
+    dp_est = np.einsum("tji,tj->ti", rot_est[:-1], np.diff(pos_est, axis=0))
+    dp_gt = np.einsum("tji,tj->ti", rot_gt[:-1], np.diff(pos_gt, axis=0))
+    dr_est = np.swapaxes(rot_est[:-1], -1, -2) @ rot_est[1:]
+    dr_gt = np.swapaxes(rot_gt[:-1], -1, -2) @ rot_gt[1:]
+    rpe_p = float(np.sqrt(np.mean(np.sum((dp_est - dp_gt) ** 2, axis=-1))))
+    ang = _rot_angle(np.swapaxes(dr_gt, -1, -2) @ dr_est)
+    return rpe_p, float(np.degrees(np.sqrt(np.mean(ang**2))))
+
+
+def edr_pct(pos_est: np.ndarray, pos_gt: np.ndarray) -> float:
+    """Endpoint drift rate [%]: ||p_T - p_T_gt|| / true path length * 100 (inf for a zero-length path)."""
+    length = path_length(pos_gt)
+    drift = float(np.linalg.norm(np.asarray(pos_est)[-1] - np.asarray(pos_gt)[-1]))
+    return 100.0 * drift / length if length > 0 else float("inf")
+
+
+def trajectory_metrics(
+    pos_est: np.ndarray, rot_est: np.ndarray, pos_gt: np.ndarray, rot_gt: np.ndarray
+) -> dict:
+    """All metrics of one trajectory ((T, 3) positions, (T, 3, 3) rotations) as a dict.
+
+    Keys: ate_p [m], rpe_p [m], rpe_r_deg [deg], edr_pct [%], failed (EDR > 20 %), path_length_m,
+    num_frames.
+    """
+    if np.shape(pos_est) != np.shape(pos_gt) or np.shape(rot_est) != np.shape(rot_gt) or len(pos_gt) < 2:
+        raise ValueError(
+            f"estimated and true trajectories must match with >= 2 frames, got {np.shape(pos_est)}/{np.shape(pos_gt)}"
+        )
+    rpe_p, rpe_r = rpe(pos_est, rot_est, pos_gt, rot_gt)
+    edr = edr_pct(pos_est, pos_gt)
+    return {
+        "ate_p": ate_p(pos_est, pos_gt),
+        "rpe_p": rpe_p,
+        "rpe_r_deg": rpe_r,
+        "edr_pct": edr,
+        "failed": bool(edr > FAILURE_EDR_PCT),
+        "path_length_m": path_length(pos_gt),
+        "num_frames": int(len(pos_gt)),
+    }
+
+
+def aggregate(per_sequence: list[dict]) -> dict:
+    """Mean (and std) of each metric over sequences, the failure rate [%] and the sequence count."""
+    if not per_sequence:
+        raise ValueError("aggregate needs at least one sequence's metrics")
+    out: dict = {"num_sequences": len(per_sequence)}
+    for key in METRIC_KEYS:
+        vals = np.array([m[key] for m in per_sequence], dtype=np.float64)
+        out[key] = float(vals.mean())
+        out[key + "_std"] = float(vals.std())
+    out["failure_rate_pct"] = 100.0 * float(np.mean([m["failed"] for m in per_sequence]))
+    out["path_length_m"] = float(np.sum([m["path_length_m"] for m in per_sequence]))
+    return out

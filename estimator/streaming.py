@@ -1,0 +1,199 @@
+"""StreamingOdometry: the online TIO-Former estimator of DESIGN section 7, batched over environments.
+
+    odo = StreamingOdometry(model, num_envs=B)
+    odo.reset(pos, quat, env_ids=None)     # known pose at the first frame
+    est = odo.step(range_mm, status, imu)  # (B,6,8,8), (B,6,8,8), (B,8,6); numpy or torch
+    est.pos, est.quat, est.delta_p, est.delta_phi   # float64 numpy, (B,3), (B,4) xyzw, body increments
+
+Each step runs the causal preprocessing (estimator.preprocess), one batched model step for all envs and the
+pose integration of Eq. 1 in float64: R_t = R_{t-1} Exp(dphi_t), p_t = p_{t-1} + R_{t-1} dp_t.
+The first step after a reset of an env only fills its previous frame and returns the reset pose (zero deltas).
+The state has a fixed size whatever the flight's length: preprocessing grids, the model's bounded memory,
+the last IMU sample and the pose.
+
+Invalid readings (no NaN or inf ever enters the state):
+- a non-finite range reads as no target (status 255, range 0), so it is imputed like any invalid zone;
+- a non-finite IMU value is replaced by the last finite value of the same channel (zero-order hold, within
+  the window and across frames); before any finite value the channel holds the at-rest reading
+  (0 rad/s, 0, 0, +9.81 m/s^2 on z, DESIGN section 5);
+- should the model ever return a non-finite increment for an env, that env's deltas are taken as zero and
+  its memory is left unchanged for that step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from . import preprocess
+from .memory import MemoryState
+from .model import GRAVITY_M_S2, TIOFormer
+
+IMU_AT_REST = np.array([0.0, 0.0, 0.0, 0.0, 0.0, GRAVITY_M_S2])  # (gx, gy, gz) rad/s, (ax, ay, az) m/s^2
+
+
+@dataclass
+class Estimate:
+    """Pose estimate per env: pos (B, 3) m world, quat (B, 4) xyzw R_WB, body-frame increments of this step
+    delta_p (B, 3) m and delta_phi (B, 3) rad; view_attn (B, heads, V) IMU-guided view weights or None."""
+
+    pos: np.ndarray
+    quat: np.ndarray
+    delta_p: np.ndarray
+    delta_phi: np.ndarray
+    view_attn: np.ndarray | None = None
+
+
+def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) from xyzw quaternions (..., 4), float64."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    r = np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ], axis=-1)
+    return r.reshape(q.shape[:-1] + (3, 3))
+
+
+def quat_multiply_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b of xyzw quaternions (..., 4) (rotation b applied first, in a's frame)."""
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack([
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ], axis=-1)
+
+
+def rotvec_to_quat_np(phi: np.ndarray) -> np.ndarray:
+    """xyzw quaternions of Exp([phi]_x) for rotation vectors phi (..., 3) [rad], float64."""
+    theta = np.linalg.norm(phi, axis=-1, keepdims=True)
+    small = theta < 1e-6
+    # sin(theta/2)/theta, with its Taylor series near 0.
+    k = np.where(small, 0.5 - theta**2 / 48.0, np.sin(0.5 * theta) / np.where(small, 1.0, theta))
+    return np.concatenate([k * phi, np.cos(0.5 * theta)], axis=-1)
+
+
+def integrate_np(pos: np.ndarray, quat: np.ndarray, dp: np.ndarray, dphi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 1 in float64: p_t = p_{t-1} + R_{t-1} dp, q_t = q_{t-1} * Exp(dphi) (normalised, w >= 0)."""
+    pos = pos + np.einsum("...ij,...j->...i", quat_to_matrix_np(quat), dp)
+    q = quat_multiply_np(quat, rotvec_to_quat_np(dphi))
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return pos, np.where(q[..., 3:] < 0, -q, q)
+
+
+def _as_tensor(name: str, a, shape: tuple[int, ...]) -> torch.Tensor:
+    if isinstance(a, torch.Tensor):
+        t = a.detach().cpu()
+    else:
+        arr = np.asarray(a)
+        if arr.dtype == object:
+            raise ValueError(f"{name} must be a numeric array, got dtype object")
+        t = torch.from_numpy(np.ascontiguousarray(arr))
+    if tuple(t.shape) != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {tuple(t.shape)}")
+    if t.dtype == torch.bool or t.is_complex():
+        raise ValueError(f"{name} must be real numeric, got {t.dtype}")
+    return t
+
+
+class StreamingOdometry:
+    """Online odometry for `num_envs` streams with one batched model step per frame (see module docstring)."""
+
+    def __init__(self, model: TIOFormer, num_envs: int):
+        if not isinstance(model, TIOFormer):
+            raise ValueError(f"model must be a TIOFormer, got {type(model).__name__}")
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.model = model.eval()
+        self.num_envs = b = int(num_envs)
+        self._pos = np.zeros((b, 3))
+        self._quat = np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (b, 1))
+        p = next(model.parameters())
+        self._dtype, self._device = p.dtype, p.device
+        self._pre = preprocess.init_state(b, dtype=self._dtype, device=self._device)
+        self._mem: MemoryState = model.init_state(b)
+        self._last_imu = torch.tensor(IMU_AT_REST, dtype=self._dtype, device=self._device).repeat(b, 1)
+
+    def _ids(self, env_ids) -> np.ndarray:
+        if env_ids is None:
+            return np.arange(self.num_envs)
+        ids = np.asarray(env_ids.cpu() if isinstance(env_ids, torch.Tensor) else env_ids).reshape(-1)
+        if ids.dtype == bool:
+            if ids.shape != (self.num_envs,):
+                raise ValueError(f"boolean env_ids must have shape ({self.num_envs},), got {ids.shape}")
+            ids = np.flatnonzero(ids)
+        ids = ids.astype(np.int64)
+        if ids.size and (ids.min() < 0 or ids.max() >= self.num_envs):
+            raise ValueError(f"env_ids {ids.tolist()} out of range [0, {self.num_envs})")
+        return ids
+
+    def reset(self, pos, quat, env_ids=None) -> None:
+        """Set the pose of env_ids (all when None) and empty their memory; pos (n, 3) m, quat (n, 4) xyzw."""
+        ids = self._ids(env_ids)
+        n = ids.size
+        pos = np.asarray(pos.cpu() if isinstance(pos, torch.Tensor) else pos, dtype=np.float64).reshape(-1, 3)
+        quat = np.asarray(quat.cpu() if isinstance(quat, torch.Tensor) else quat, dtype=np.float64).reshape(-1, 4)
+        if pos.shape != (n, 3) or quat.shape != (n, 4):
+            raise ValueError(f"reset needs pos ({n}, 3) and quat ({n}, 4) for {n} envs, got {pos.shape}, {quat.shape}")
+        norm = np.linalg.norm(quat, axis=-1, keepdims=True)
+        if not (np.isfinite(pos).all() and np.isfinite(quat).all() and (norm > 1e-9).all()):
+            raise ValueError("reset pose must be finite with non-zero quaternions")
+        q = quat / norm
+        self._pos[ids] = pos
+        self._quat[ids] = np.where(q[:, 3:] < 0, -q, q)
+        if n:
+            idx = torch.as_tensor(ids, device=self._device)
+            has_prev = self._pre.has_prev.clone()
+            has_prev[idx] = False
+            self._pre = preprocess.ImputeState(self._pre.prev_filled, self._pre.prev_A, has_prev)
+            self._mem = self._mem.reset(idx)
+            self._last_imu[idx] = torch.tensor(IMU_AT_REST, dtype=self._dtype, device=self._device)
+
+    def _clean_imu(self, imu: torch.Tensor) -> torch.Tensor:
+        """Zero-order hold of each channel over non-finite samples (see module docstring)."""
+        last = self._last_imu
+        rows = []
+        for k in range(imu.shape[1]):
+            last = torch.where(torch.isfinite(imu[:, k]), imu[:, k], last)
+            rows.append(last)
+        self._last_imu = last
+        return torch.stack(rows, dim=1)
+
+    @torch.no_grad()
+    def step(self, range_mm, status, imu) -> Estimate:
+        """Advance every env by one ToF frame; range_mm [mm], status codes (B, 6, 8, 8), imu (B, 8, 6)."""
+        b = self.num_envs
+        r = _as_tensor("range_mm", range_mm, (b, 6, 8, 8))
+        s = _as_tensor("status", status, (b, 6, 8, 8))
+        imu_t = _as_tensor("imu", imu, (b, 8, 6)).to(self._device, self._dtype)
+        if s.is_floating_point():
+            s = torch.where(torch.isfinite(s), s, torch.full_like(s, preprocess.STATUS_NO_TARGET))
+        range_m, a = preprocess.raw_to_metric(r, s.to(torch.int64))
+        range_m, a = range_m.to(self._device, self._dtype), a.to(self._device, self._dtype)
+        imu_t = self._clean_imu(imu_t)
+
+        active = self._pre.has_prev.clone()  # envs with a previous frame produce an increment
+        x, self._pre = preprocess.preprocess_step(range_m, a, self._pre)
+        view_valid = preprocess.view_validity(a)
+        dp_t, dphi_t, alpha, mem = self.model._step(x, imu_t, self._mem, view_valid)
+        ok = active & torch.isfinite(dp_t).all(-1) & torch.isfinite(dphi_t).all(-1)
+        self._mem = mem.where(ok, self._mem)
+        okc = ok.unsqueeze(-1)
+        dp = torch.where(okc, dp_t, torch.zeros_like(dp_t)).to(torch.float64).cpu().numpy()
+        dphi = torch.where(okc, dphi_t, torch.zeros_like(dphi_t)).to(torch.float64).cpu().numpy()
+        self._pos, self._quat = integrate_np(self._pos, self._quat, dp, dphi)
+        attn = None if alpha is None else alpha.to(torch.float64).cpu().numpy()
+        return Estimate(self._pos.copy(), self._quat.copy(), dp, dphi, attn)
+
+    def state_nbytes(self) -> int:
+        """Bytes held by the streaming state (constant over a flight)."""
+        pre = self._pre
+        tensors = (pre.prev_filled, pre.prev_A, pre.has_prev, self._last_imu)
+        return (self._mem.nbytes() + sum(t.numel() * t.element_size() for t in tensors)
+                + self._pos.nbytes + self._quat.nbytes)

@@ -1,0 +1,166 @@
+"""StreamingOdometry: Eq. 1 integration, reset semantics, invalid readings, per-env reset, inputs."""
+
+import numpy as np
+import pytest
+import torch
+
+from estimator import Estimate, StreamingOdometry, TIOFormer, TIOFormerConfig
+
+torch.set_num_threads(1)
+
+SMALL = dict(d_model=32, cnn_channels=(8, 8, 16), imu_channels=(8, 16, 16), view_ff=32, temporal_ff=48,
+             summary_hidden=32, head_hidden=32, temporal_layers=2)
+
+
+def small_model(**kw) -> TIOFormer:
+    torch.manual_seed(0)
+    return TIOFormer(TIOFormerConfig(**{**SMALL, **kw})).eval()
+
+
+def constant_model(dp, dphi) -> TIOFormer:
+    """A real model whose pose head is set to output fixed increments (zero last-layer weights)."""
+    m = small_model()
+    with torch.no_grad():
+        m.head[-1].weight.zero_()
+        m.head[-1].bias.copy_(torch.tensor([*dp, *dphi]) / m.out_scale)
+    return m
+
+
+def frames(b: int, t: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    r = rng.integers(300, 3500, size=(t, b, 6, 8, 8)).astype(np.uint16)
+    s = np.where(rng.random((t, b, 6, 8, 8)) < 0.2, 255, 0).astype(np.uint8)
+    r[s == 255] = 0
+    imu = rng.normal(0, 0.3, size=(t, b, 8, 6)).astype(np.float32)
+    imu[..., 5] += 9.81
+    return r, s, imu
+
+
+def test_first_step_after_reset_returns_the_reset_pose():
+    odo = StreamingOdometry(small_model(), num_envs=2)
+    pos = np.array([[1.0, 2.0, 0.5], [-1.0, 0.0, 1.0]])
+    quat = np.array([[0.0, 0.0, np.sin(0.3), np.cos(0.3)], [0.0, 0.0, 0.0, 1.0]])
+    odo.reset(pos, quat)
+    r, s, imu = frames(2, 2)
+    est = odo.step(r[0], s[0], imu[0])
+    assert isinstance(est, Estimate) and est.pos.dtype == np.float64
+    np.testing.assert_array_equal(est.pos, pos)
+    np.testing.assert_allclose(est.quat, quat, atol=1e-15)
+    assert not est.delta_p.any() and not est.delta_phi.any()
+    est = odo.step(r[1], s[1], imu[1])
+    assert np.abs(est.pos - pos).max() > 0
+
+
+def test_integration_of_known_increments_follows_eq1():
+    dp, w = 0.01, 0.02  # m and rad per frame: forward motion while yawing, a circle of radius ~dp / w
+    odo = StreamingOdometry(constant_model((dp, 0.0, 0.0), (0.0, 0.0, w)), num_envs=1)
+    yaw0 = 0.4
+    odo.reset(np.array([[0.5, 0.0, 1.0]]), np.array([[0.0, 0.0, np.sin(yaw0 / 2), np.cos(yaw0 / 2)]]))
+    r, s, imu = frames(1, 101)
+    for k in range(101):
+        est = odo.step(r[k], s[k], imu[k])
+    n = 100
+    np.testing.assert_allclose(est.delta_p[0], [dp, 0, 0], atol=1e-8)
+    np.testing.assert_allclose(est.delta_phi[0], [0, 0, w], atol=1e-8)
+    dp, w = est.delta_p[0, 0], est.delta_phi[0, 2]  # the float32 increments actually integrated
+    yaws = yaw0 + w * np.arange(n)  # p_t = p_{t-1} + R_{t-1} dp uses the orientation before the step
+    want = np.array([0.5, 0.0, 1.0]) + dp * np.stack([np.cos(yaws).sum(), np.sin(yaws).sum(), 0.0])
+    np.testing.assert_allclose(est.pos[0], want, atol=1e-9)
+    yaw = 2 * np.arctan2(est.quat[0, 2], est.quat[0, 3])
+    assert yaw == pytest.approx(yaw0 + w * n, abs=1e-9)
+
+
+def test_streaming_estimates_equal_the_whole_sequence_forward():
+    from estimator import preprocess
+    from estimator.streaming import integrate_np
+
+    m = small_model(memory="kv4_fifo2", chunk_size=2, fusion="mean_pool")
+    r, s, imu = frames(2, 60)
+    odo = StreamingOdometry(m, num_envs=2)
+    odo.reset(np.zeros((2, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (2, 1)))
+    est = [odo.step(r[k], s[k], imu[k]) for k in range(60)]
+    range_m, a = preprocess.raw_to_metric(r.swapaxes(0, 1), s.swapaxes(0, 1))
+    with torch.no_grad():
+        out = m(preprocess.preprocess_sequence(range_m, a), torch.from_numpy(imu.swapaxes(0, 1)[:, 1:]),
+                preprocess.view_validity(a[:, 1:]))
+    dp, dphi = out["delta_p"].double().numpy(), out["delta_phi"].double().numpy()
+    np.testing.assert_allclose(np.stack([e.delta_p for e in est[1:]], 1), dp, atol=1e-5)
+    pos, quat = np.zeros((2, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (2, 1))
+    for k in range(59):
+        pos, quat = integrate_np(pos, quat, dp[:, k], dphi[:, k])
+    np.testing.assert_allclose(est[-1].pos, pos, atol=1e-5)
+
+
+def test_nan_and_inf_readings_never_enter_the_state():
+    odo = StreamingOdometry(small_model(), num_envs=2)
+    odo.reset(np.zeros((2, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (2, 1)))
+    r, s, imu = frames(2, 30)
+    r = r.astype(np.float32)
+    r[5:10, 0, 2] = np.nan
+    r[12, 1, :, 3:5] = np.inf
+    imu[0] = np.nan  # before any finite sample: held at rest
+    imu[7, 1, 2:6, 1] = np.nan
+    imu[8, 0, :, 4] = -np.inf
+    for k in range(30):
+        est = odo.step(r[k], s[k], imu[k])
+        assert np.isfinite(est.pos).all() and np.isfinite(est.quat).all()
+    tensors = list(odo._mem.tensors.values()) + [odo._pre.prev_filled, odo._pre.prev_A, odo._last_imu]
+    assert all(bool(torch.isfinite(t.float()).all()) for t in tensors)
+
+
+def test_nan_imu_sample_is_replaced_by_a_zero_order_hold():
+    r, s, imu = frames(1, 6)
+    bad = imu.copy()
+    bad[3, 0, 2:5, 0] = np.nan
+    held = imu.copy()
+    held[3, 0, 2:5, 0] = imu[3, 0, 1, 0]
+    outs = []
+    for stream in (bad, held):
+        odo = StreamingOdometry(small_model(), num_envs=1)
+        odo.reset(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]))
+        outs.append([odo.step(r[k], s[k], stream[k]).pos for k in range(6)])
+    np.testing.assert_array_equal(np.array(outs[0]), np.array(outs[1]))
+
+
+def test_per_env_reset_restarts_only_that_env():
+    m = small_model()
+    r, s, imu = frames(2, 20)
+    odo = StreamingOdometry(m, num_envs=2)
+    odo.reset(np.zeros((2, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (2, 1)))
+    solo = StreamingOdometry(m, num_envs=1)
+    solo.reset(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]))
+    for k in range(20):
+        if k == 10:
+            odo.reset(np.array([[3.0, 3.0, 3.0]]), np.array([[0.0, 0.0, 0.0, 1.0]]), env_ids=[1])
+        est = odo.step(r[k], s[k], imu[k])
+        ref = solo.step(r[k, :1], s[k, :1], imu[k, :1])
+        np.testing.assert_allclose(est.pos[0], ref.pos[0], atol=1e-6)
+        if k == 10:
+            np.testing.assert_array_equal(est.pos[1], [3.0, 3.0, 3.0])
+
+
+def test_numpy_and_torch_inputs_give_the_same_estimate_and_state_is_fixed_size():
+    m = small_model()
+    r, s, imu = frames(1, 40)
+    a, b = StreamingOdometry(m, 1), StreamingOdometry(m, 1)
+    for o in (a, b):
+        o.reset(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]))
+    n0 = a.state_nbytes()
+    for k in range(40):
+        ea = a.step(r[k], s[k], imu[k])
+        eb = b.step(torch.from_numpy(r[k].astype(np.int32)), torch.from_numpy(s[k]), torch.from_numpy(imu[k]))
+    np.testing.assert_array_equal(ea.pos, eb.pos)
+    assert a.state_nbytes() == n0
+
+
+def test_wrong_shapes_raise():
+    odo = StreamingOdometry(small_model(), num_envs=2)
+    r, s, imu = frames(2, 1)
+    with pytest.raises(ValueError, match="range_mm"):
+        odo.step(r[0, :1], s[0], imu[0])
+    with pytest.raises(ValueError, match="imu"):
+        odo.step(r[0], s[0], imu[0, :, :4])
+    with pytest.raises(ValueError, match="reset needs"):
+        odo.reset(np.zeros((1, 3)), np.zeros((1, 4)) + [0, 0, 0, 1])
+    with pytest.raises(ValueError, match="out of range"):
+        odo.reset(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]), env_ids=[2])
