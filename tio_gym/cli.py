@@ -1,0 +1,68 @@
+"""The `tio-gym` command line (DESIGN section 9). Errors are one line on stderr and a non-zero exit."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from tio_gym import __version__
+
+Handler = Callable[[argparse.Namespace], dict[str, Any]]
+_COMMANDS: dict[str, tuple[Handler, Callable[[argparse.ArgumentParser], None], str]] = {}
+
+
+def command(name: str, help_text: str, add_args: Callable[[argparse.ArgumentParser], None]):
+    """Register a sub-command: its handler returns the figures it printed, for --json."""
+    def wrap(fn: Handler) -> Handler:
+        _COMMANDS[name] = (fn, add_args, help_text)
+        return fn
+    return wrap
+
+
+def _common(p: argparse.ArgumentParser, out_default: str) -> None:
+    p.add_argument("--out", default=out_default, help=f"output folder (default {out_default})")
+    p.add_argument("--json", action="store_true", help="also write the figures as OUT/<command>.json")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    # Import the command modules so that they register themselves.
+    from tio_gym import commands  # noqa: F401
+
+    parser = argparse.ArgumentParser(prog="tio-gym", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"tio-gym {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, (_, add_args, help_text) in _COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        add_args(p)
+        _common(p, f"runs/{name}")
+    return parser
+
+
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the console script; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    handler = _COMMANDS[args.command][0]
+    try:
+        figures = handler(args)
+        if args.json and figures is not None:
+            out = Path(args.out)
+            out.mkdir(parents=True, exist_ok=True)
+            (out / f"{args.command.replace('-', '_')}.json").write_text(json.dumps(figures, indent=1, default=float))
+    except KeyboardInterrupt:
+        print("tio-gym: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, OSError, RuntimeError, KeyError) as e:
+        msg = str(e) if not isinstance(e, KeyError) else f"unknown key {e}"
+        print(f"tio-gym {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

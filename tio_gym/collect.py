@@ -1,0 +1,231 @@
+"""The data-collection harness: fly trajectories on ground truth (as a motion-capture lab would)
+and record each flight into the HDF5 format of DESIGN section 6, in parallel and resumably."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import multiprocessing as mp
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Iterator
+
+import numpy as np
+from tqdm import tqdm
+
+from envs.scenes import SCENE_NAMES
+from envs.simulation import SimConfig, Simulation
+from policies.controller import CascadedController, ControllerConfig, Setpoint
+from policies.trajectories import TRAJECTORY_KINDS, make_trajectory
+from tio_gym import __version__
+from tio_gym.dataset import (
+    DatasetError, FlightRecord, manifest_entry, read_attrs, write_manifest, write_sequence,
+)
+
+MAX_ATTEMPTS = 4  # new trajectory draws per flight before a crash is reported as a failure
+
+
+@dataclass(frozen=True)
+class FlightJob:
+    """One flight to record: where, what path, which seed, how long."""
+
+    scene: str
+    trajectory: str
+    seed: int
+    duration_s: float  # s of recorded flight (random flights); canonical paths may end earlier
+    scene_params: dict[str, Any] = field(default_factory=dict)
+    trajectory_params: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.scene not in SCENE_NAMES:
+            raise ValueError(f"unknown scene {self.scene!r}; expected one of {', '.join(SCENE_NAMES)}")
+        if self.trajectory not in TRAJECTORY_KINDS:
+            raise ValueError(f"unknown trajectory {self.trajectory!r}; expected one of "
+                             f"{', '.join(TRAJECTORY_KINDS)}")
+        if not (self.duration_s > 0 and math.isfinite(self.duration_s)):
+            raise ValueError(f"duration_s must be positive, got {self.duration_s}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
+
+    @property
+    def file(self) -> str:
+        return f"{self.scene}_{self.trajectory}_{self.seed:06d}.h5"
+
+
+class FlightCrashed(RuntimeError):
+    """Every attempt of a flight touched the scene."""
+
+
+def fly(job: FlightJob, config: SimConfig) -> FlightRecord:
+    """Fly one job on ground truth and return its record (raises FlightCrashed if all attempts crash)."""
+    last_error = ""
+    for attempt in range(MAX_ATTEMPTS):
+        with Simulation(job.scene, job.seed, config, job.scene_params) as sim:
+            rng = np.random.default_rng([job.seed, attempt])
+            params = {"duration_s": job.duration_s, **job.trajectory_params}
+            traj = make_trajectory(job.trajectory, sim.scene, rng, **params)
+            rec = _record(sim, traj, job, config, attempt, min(job.duration_s, traj.duration_s))
+            if rec is not None:
+                return rec
+            last_error = f"crashed into body {sim.crash_body} (attempt {attempt})"
+    raise FlightCrashed(f"{job.file}: every one of {MAX_ATTEMPTS} trajectories crashed; last: {last_error}")
+
+
+def _record(sim: Simulation, traj: Any, job: FlightJob, config: SimConfig, attempt: int,
+            duration_s: float) -> FlightRecord | None:
+    ctrl = CascadedController(config.quad, ControllerConfig())
+    dt = 1.0 / config.imu.rate_hz
+
+    def controller(t: float, gyro: np.ndarray, acc: np.ndarray, truth: Any) -> np.ndarray:
+        sp = traj.sample(max(t, 0.0))
+        target = Setpoint(pos=sp.pos, vel=sp.vel, acc=sp.acc, yaw=float(sp.yaw), yaw_rate=float(sp.yaw_rate))
+        # Motion-capture lab: position, velocity and attitude from the truth, body rates from the gyro.
+        return ctrl.compute(truth.pos, truth.vel, truth.quat, gyro, target, dt)
+
+    start = traj.sample(0.0)
+    n_frames = int(round(duration_s * config.tof_hz)) + 1
+    frames = [sim.reset(start.pos, float(start.yaw), controller, seed=int(rng_seed(job, attempt)), record=True)]
+    for _ in range(n_frames - 1):
+        frames.append(sim.step_frame(controller))
+        if sim.crashed:
+            return None
+    stream = sim.log.arrays()
+    attrs = {
+        "scene": job.scene, "scene_params": sim.scene.params, "trajectory": job.trajectory,
+        "trajectory_params": _jsonable(job.trajectory_params), "seed": job.seed, "attempt": attempt,
+        "config": config.to_dict(), "status_convention": "paper", "view_order": "front,right,back,down,left,up",
+        "tof_hz": config.tof_hz, "imu_hz": config.imu.rate_hz, "producer": f"tio-gym {__version__}",
+    }
+    rec = FlightRecord(
+        frame_t=np.array([f.t for f in frames]),
+        range_mm=np.stack([f.range_mm for f in frames]),
+        status=np.stack([f.status for f in frames]),
+        frame_imu=np.stack([f.imu for f in frames]),
+        frame_pos=np.stack([f.truth.pos for f in frames]),
+        frame_quat=np.stack([f.truth.quat for f in frames]),
+        frame_vel=np.stack([f.truth.vel for f in frames]),
+        imu_t=stream["t"], imu_gyro=stream["gyro"].astype(np.float32), imu_acc=stream["acc"].astype(np.float32),
+        gt_pos=stream["pos"], gt_quat=stream["quat"], gt_vel=stream["vel"], gt_omega=stream["omega"],
+        attrs=attrs,
+    )
+    rec.attrs["duration_s"] = rec.duration_s
+    rec.attrs["length_m"] = rec.length_m
+    return rec
+
+
+def rng_seed(job: FlightJob, attempt: int) -> int:
+    """The simulation's noise seed for one attempt of a job (independent of the trajectory draw)."""
+    return int(np.random.SeedSequence([job.seed, attempt, 7]).generate_state(1)[0])
+
+
+def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+
+
+def plan_jobs(scene: str, trajectory: str, sequences: int, seed: int, duration_s: float,
+              scene_params: dict[str, Any] | None = None) -> list[FlightJob]:
+    """`sequences` flights with seeds seed, seed+1, ..."""
+    if sequences < 1:
+        raise ValueError(f"--sequences must be >= 1, got {sequences}")
+    return [FlightJob(scene, trajectory, seed + i, duration_s, dict(scene_params or {})) for i in range(sequences)]
+
+
+# The paper-sized preset: >= 10,000 s over the four named scenes plus procedural rooms, 20 % canonical
+# paths and 80 % random flights (the paper's benchmark: 9,492 s, 2,195 m, 20 % canonical).
+PAPER_SCENES = ("corridor", "office", "pantry", "meeting_room", "random")
+PAPER_RANDOM_PER_SCENE = 20  # flights; 70:15:15 -> 14 / 3 / 3
+PAPER_RANDOM_S = 82.0  # s per random flight
+PAPER_CANONICAL_PER_KIND = 2  # flights per scene and canonical kind
+PAPER_CANONICAL_S = 51.5  # s per canonical flight
+
+
+def paper_jobs(seed: int = 0) -> list[FlightJob]:
+    """The jobs of `collect --preset paper` (5 x 20 x 82 s random + 5 x 4 x 2 x 51.5 s canonical = 10,260 s)."""
+    jobs = []
+    for si, scene in enumerate(PAPER_SCENES):
+        base = seed + 1000 * si
+        jobs += [FlightJob(scene, "random", base + i, PAPER_RANDOM_S) for i in range(PAPER_RANDOM_PER_SCENE)]
+        for ki, kind in enumerate(("circle", "figure_eight", "square", "line")):
+            jobs += [FlightJob(scene, kind, base + 100 + 10 * ki + i, PAPER_CANONICAL_S)
+                     for i in range(PAPER_CANONICAL_PER_KIND)]
+    return jobs
+
+
+def _is_done(path: Path, job: FlightJob) -> dict[str, Any] | None:
+    """The manifest entry of an already complete file for this job, or None."""
+    if not path.is_file():
+        return None
+    try:
+        attrs = read_attrs(path)
+    except DatasetError:
+        return None
+    if (attrs["scene"], attrs["trajectory"], int(attrs["seed"])) != (job.scene, job.trajectory, job.seed):
+        return None
+    if "duration_s" not in attrs or "length_m" not in attrs:
+        return None
+    return manifest_entry(path.name, attrs, attrs["duration_s"], attrs["length_m"])
+
+
+def _worker(args: tuple[FlightJob, SimConfig, str]) -> dict[str, Any]:
+    job, config, out = args
+    try:
+        rec = fly(job, config)
+    except FlightCrashed as e:
+        return {"file": job.file, "error": str(e)}
+    write_sequence(Path(out) / job.file, rec)
+    return manifest_entry(job.file, rec)
+
+
+def collect(jobs: Iterable[FlightJob], out_dir: str | os.PathLike, config: SimConfig | None = None,
+            workers: int = 1, progress: bool = True, split_seed: int = 0) -> dict[str, Any]:
+    """Record every job not already complete in `out_dir`, then write manifest.json.
+
+    Returns a summary: files written, skipped (already complete), failed, flight seconds and metres.
+    """
+    config = config or SimConfig()
+    jobs = list(jobs)
+    if workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {workers}")
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise OSError(f"output folder {out} is not writable ({e.strerror})") from None
+    for stale in out.glob("*.h5.tmp"):
+        stale.unlink()
+    entries, todo = [], []
+    for job in jobs:
+        done = _is_done(out / job.file, job)
+        (entries.append(done) if done else todo.append(job))
+    skipped = len(entries)
+    failures: list[str] = []
+    bar = tqdm(total=len(jobs), initial=skipped, unit="flight", desc="collect", disable=not progress)
+    results: Iterator[dict[str, Any]]
+    pool = None
+    if workers > 1 and len(todo) > 1:
+        pool = mp.get_context("spawn").Pool(min(workers, len(todo)))
+        results = pool.imap_unordered(_worker, [(j, config, str(out)) for j in todo])
+    else:
+        results = (_worker((j, config, str(out))) for j in todo)
+    try:
+        for res in results:
+            if "error" in res:
+                failures.append(res["error"])
+            else:
+                entries.append(res)
+                write_manifest(out, entries, split_seed)
+            bar.update(1)
+            bar.set_postfix(flight_s=f"{sum(e['duration_s'] for e in entries):.0f}")
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+    write_manifest(out, entries, split_seed)
+    return {"files": len(entries), "written": len(entries) - skipped, "skipped": skipped,
+            "failed": failures, "flight_s": sum(e["duration_s"] for e in entries),
+            "length_m": sum(e["length_m"] for e in entries), "out": str(out)}

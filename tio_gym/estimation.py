@@ -1,0 +1,176 @@
+"""Harness for the estimator: load dataset splits, train the named variants, evaluate them against
+the baselines, and write the paper's main table with trajectory plots."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from estimator.data import FlightSequence
+from estimator.model import TIOFormerConfig
+from tio_gym.dataset import DatasetError, read_attrs, read_manifest, split_files
+
+CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "estimator" / "checkpoints"
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A named estimator to train: its model configuration and whether training augments the ToF."""
+
+    name: str
+    label: str  # its name in tables
+    model: TIOFormerConfig
+    augment: bool = True
+
+
+# The paper's method, its baselines (Table I) and the ablations the stress sweeps need.
+VARIANTS: dict[str, Variant] = {v.name: v for v in (
+    Variant("tio_former", "TIO-Former", TIOFormerConfig()),
+    Variant("naive", "Naive ToF+IMU", TIOFormerConfig(fusion="concat", memory="none")),
+    Variant("imu_only", "IMU-only (learned)", TIOFormerConfig(inputs="imu_only")),
+    Variant("tof_only", "ToF-only", TIOFormerConfig(inputs="tof_only")),
+    Variant("concat", "TIO-Former, concat fusion", TIOFormerConfig(fusion="concat")),
+    Variant("no_aug", "TIO-Former, no augmentation", TIOFormerConfig(), augment=False),
+)}
+
+
+def _read_frames(path: Path) -> FlightSequence:
+    """The 15 Hz part of one sequence file, as the estimator consumes it."""
+    attrs = read_attrs(path)
+    try:
+        with h5py.File(path, "r") as f:
+            g = f["frames"]
+            seq = FlightSequence(
+                range_mm=g["range_mm"][()], status=g["status"][()], imu=g["imu"][()], pos=g["pos"][()],
+                quat=g["quat"][()], vel=g["vel"][()], name=path.stem, scene=str(attrs["scene"]),
+                trajectory=str(attrs["trajectory"]))
+    except (OSError, KeyError) as e:
+        raise DatasetError(f"{path}: cannot read the frames ({e})") from None
+    return seq
+
+
+def load_split(folder: str | os.PathLike, split: str) -> list[FlightSequence]:
+    """Every flight of one split of a dataset folder."""
+    return [_read_frames(p) for p in split_files(folder, split)]
+
+
+def train_variant(variant: str, data: str | os.PathLike, out_dir: str | os.PathLike, epochs: int,
+                  seed: int = 0, resume: bool = False, ship: bool = False, progress: bool = True,
+                  max_steps_per_epoch: int | None = None, threads: int = 2) -> dict[str, Any]:
+    """Train one named variant on a dataset's train split (validating on val); optionally copy the best
+    checkpoint into estimator/checkpoints/<variant>.pt with the training summary beside it."""
+    from estimator.train import TrainConfig, train
+
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; expected one of {', '.join(VARIANTS)}")
+    v = VARIANTS[variant]
+    train_seqs, val_seqs = load_split(data, "train"), load_split(data, "val")
+    cfg = TrainConfig(epochs=epochs, seed=seed, augment=v.augment, num_threads=threads,
+                      max_steps_per_epoch=max_steps_per_epoch)
+    out = Path(out_dir) / variant
+    summary = train(v.model, train_seqs, val_seqs, out, cfg, progress=progress, resume=resume)
+    summary = {"variant": variant, "data": str(data), "train_flights": len(train_seqs),
+               "val_flights": len(val_seqs), **summary}
+    if ship:
+        CHECKPOINT_DIR.mkdir(parents=True, exist_ok=True)
+        tmp = CHECKPOINT_DIR / f".{variant}.pt.tmp"
+        shutil.copyfile(summary["best_path"], tmp)
+        os.replace(tmp, CHECKPOINT_DIR / f"{variant}.pt")
+        (CHECKPOINT_DIR / f"{variant}.train.json").write_text(json.dumps(_plain(summary), indent=1))
+    return summary
+
+
+def _plain(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    if dataclasses.is_dataclass(obj):
+        return _plain(dataclasses.asdict(obj))
+    return obj
+
+
+TABLE_COLUMNS = (("ate_p", "ATE_p (m)", 3), ("rpe_p", "RPE_p (m)", 4), ("rpe_r_deg", "RPE_R (deg)", 3),
+                 ("edr_pct", "EDR (%)", 2), ("failure_rate_pct", "fail (%)", 1))
+
+
+def markdown_table(rows: list[dict[str, Any]]) -> str:
+    """The paper's main-table layout from evaluate() rows."""
+    head = "| Method | " + " | ".join(c[1] for c in TABLE_COLUMNS) + " | segments |"
+    sep = "| --- |" + " --- |" * (len(TABLE_COLUMNS) + 1)
+    lines = [head, sep]
+    for r in rows:
+        cells = [f"{r[k]:.{d}f}" for k, _, d in TABLE_COLUMNS]
+        lines.append(f"| {r['method']} | " + " | ".join(cells) + f" | {r['num_sequences']} |")
+    return "\n".join(lines)
+
+
+def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: list[str] | None = None,
+                 checkpoint_dir: str | os.PathLike = CHECKPOINT_DIR, plots: int = 6) -> dict[str, Any]:
+    """Evaluate IMU dead reckoning and every available checkpoint on the test split's 4-7 m segments;
+    write table.md, results.json and trajectory plots into out_dir."""
+    from estimator.checkpoint import load_checkpoint
+    from estimator.evaluate import evaluate
+
+    test = load_split(data, "test")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    names = variants or [n for n in VARIANTS if (Path(checkpoint_dir) / f"{n}.pt").is_file()]
+    results = {"strapdown": evaluate("strapdown", test, name="IMU dead reckoning")}
+    for n in names:
+        if n not in VARIANTS:
+            raise ValueError(f"unknown variant {n!r}; expected one of {', '.join(VARIANTS)}")
+        path = Path(checkpoint_dir) / f"{n}.pt"
+        if not path.is_file():
+            raise FileNotFoundError(f"no checkpoint {path}; train it with `tio-gym train-estimator --variant {n}`")
+        model, _ = load_checkpoint(path)
+        results[n] = evaluate(model, test, name=VARIANTS[n].label)
+    rows = [r["row"] for r in results.values()]
+    table = markdown_table(rows)
+    by_scene = {k: {s: g["ate_p"] for s, g in r["by_scene"].items()} for k, r in results.items()}
+    by_traj = {k: {s: g["ate_p"] for s, g in r["by_trajectory"].items()} for k, r in results.items()}
+    report = {"data": str(data), "test_flights": len(test), "rows": rows, "ate_by_scene": by_scene,
+              "ate_by_trajectory": by_traj}
+    (out / "table.md").write_text(table + "\n")
+    (out / "results.json").write_text(json.dumps(_plain(report), indent=1))
+    report["plots"] = [str(p) for p in _plot_trajectories(results, out, plots)]
+    return report
+
+
+def _plot_trajectories(results: dict[str, Any], out: Path, count: int) -> list[Path]:
+    """Top-view plots of the first `count` segments: truth and every method, from the initial pose, unaligned."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    first = next(iter(results.values()))["trajectories"]
+    picks = np.linspace(0, len(first) - 1, min(count, len(first))).round().astype(int)
+    paths = []
+    for k in sorted(set(picks.tolist())):
+        fig, ax = plt.subplots(figsize=(5, 5))
+        gt = first[k]["pos_gt"]
+        ax.plot(gt[:, 0], gt[:, 1], "k-", lw=2, label="truth")
+        for res in results.values():
+            est = res["trajectories"][k]["pos_est"]
+            ax.plot(est[:, 0], est[:, 1], lw=1, label=res["row"]["method"])
+        ax.plot(*gt[0, :2], "ko")
+        ax.set(title=first[k]["name"], xlabel="x (m)", ylabel="y (m)", aspect="equal")
+        ax.legend(fontsize=7)
+        path = out / f"traj_{k:03d}.png"
+        fig.savefig(path, dpi=90, bbox_inches="tight")
+        plt.close(fig)
+        paths.append(path)
+    return paths
