@@ -58,9 +58,165 @@ def paper_collection_wall_time(workers: int = 2) -> Figure:
                   wall < 600, f"{summary['flight_s']:.0f} s of flight, {summary['files']} files")
 
 
-BENCHES: dict[str, Callable[[], Figure]] = {
+def _bench_model():
+    """The shipped estimator if present, else the default configuration untrained (same cost)."""
+    from estimator import TIOFormer, TIOFormerConfig, load_pretrained
+
+    try:
+        return load_pretrained(), "shipped"
+    except FileNotFoundError:
+        return TIOFormer(TIOFormerConfig()).eval(), "untrained default config"
+
+
+def _raw_stream(steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A smooth synthetic ToF/IMU stream (ranges 0.3-3.5 m with 10 % dropouts) for timing."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(steps)[:, None, None, None]
+    base = rng.uniform(500, 3000, size=(1, 6, 8, 8))
+    rng_mm = np.clip(base + 300 * np.sin(0.05 * t + base / 500), 300, 3500).astype(np.uint16)
+    status = np.where(rng.random(rng_mm.shape) < 0.1, 255, 0).astype(np.uint8)
+    rng_mm[status == 255] = 0
+    imu = np.zeros((steps, 8, 6), np.float32)
+    imu[..., 5] = 9.81
+    imu += 0.05 * rng.standard_normal(imu.shape).astype(np.float32)
+    return rng_mm, status, imu
+
+
+def _stats(ms: np.ndarray) -> str:
+    return f"mean {ms.mean():.3f} / P95 {np.percentile(ms, 95):.3f} / max {ms.max():.3f} ms"
+
+
+def estimator_step_latency(steps: int = 5000) -> list[Figure]:
+    """Streaming step latency on one thread: PyTorch StreamingOdometry.step (preprocessing, model,
+    integration) and the ONNX Runtime model step, over `steps` steps after 50 warm-up steps."""
+    import torch
+
+    from estimator import StreamingOdometry
+    from estimator.export import export_onnx, onnx_parity, synthetic_inputs
+
+    torch.set_num_threads(1)
+    model, which = _bench_model()
+    rng_mm, status, imu = _raw_stream(steps + 50)
+    odo = StreamingOdometry(model, 1)
+    odo.reset(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]))
+    times = []
+    for k in range(steps + 50):
+        t0 = time.perf_counter()
+        odo.step(rng_mm[k:k + 1], status[k:k + 1], imu[k:k + 1])
+        times.append(time.perf_counter() - t0)
+    ms = 1e3 * np.array(times[50:])
+    figs = [Figure(f"PyTorch streaming step P95 (1 thread, {which})", float(np.percentile(ms, 95)), "ms",
+                   "<= 3 ms", float(np.percentile(ms, 95)) <= 3.0, f"{steps} steps: {_stats(ms)}")]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = export_onnx(model, f"{tmp}/step.onnx")
+        res = onnx_parity(model, path, inputs=synthetic_inputs(steps, np.random.default_rng(0)))
+    figs.append(Figure("ONNX Runtime step P95 (1 thread)", res["ort_step_ms_p95"], "ms", "<= 0.5 ms",
+                       res["ort_step_ms_p95"] <= 0.5,
+                       f"{steps} steps: mean {res['ort_step_ms_mean']:.3f} ms; model step only (no preprocessing)"))
+    return figs
+
+
+def estimator_memory_bound(long_steps: int = 10_000) -> list[Figure]:
+    """Latency and state size at step 100 and step `long_steps` for kv8_fifo4, beside a causal
+    attention of the same width whose KV cache keeps every past token (unbounded)."""
+    import torch
+
+    from estimator import StreamingOdometry
+
+    torch.set_num_threads(1)
+    model, _ = _bench_model()
+    rng_mm, status, imu = _raw_stream(long_steps + 1)
+    odo = StreamingOdometry(model, 1)
+    odo.reset(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]))
+    lat, size = {}, {}
+    window = 100
+    for k in range(long_steps + 1):
+        t0 = time.perf_counter()
+        odo.step(rng_mm[k:k + 1], status[k:k + 1], imu[k:k + 1])
+        dt = time.perf_counter() - t0
+        for mark in (100, long_steps):
+            if mark - window < k <= mark:
+                lat.setdefault(mark, []).append(dt)
+            if k == mark:
+                size[mark] = odo.state_nbytes()
+    d = model.config.d_model
+    layers = model.config.temporal_layers
+    attn = torch.nn.MultiheadAttention(d, model.config.temporal_heads, batch_first=True).eval()
+    keys: list[torch.Tensor] = []
+    ulat, usize = {}, {}
+    with torch.no_grad():
+        for k in range(long_steps + 1):
+            x = torch.randn(1, 1, d)
+            t0 = time.perf_counter()
+            keys.append(x)
+            ctx = torch.cat(keys, dim=1)
+            for _ in range(layers):
+                attn(x, ctx, ctx, need_weights=False)
+            dt = time.perf_counter() - t0
+            for mark in (100, long_steps):
+                if mark - window < k <= mark:
+                    ulat.setdefault(mark, []).append(dt)
+                if k == mark:
+                    usize[mark] = 2 * layers * ctx.numel() * ctx.element_size()
+            if len(keys) > 64:  # keep the cat cost honest: one growing tensor, not a list of pieces
+                keys = [torch.cat(keys, dim=1)]
+    m = {k: 1e3 * float(np.mean(v)) for k, v in lat.items()}
+    um = {k: 1e3 * float(np.mean(v)) for k, v in ulat.items()}
+    ratio = m[long_steps] / m[100]
+    return [
+        Figure(f"kv8_fifo4 state size, step 100 vs {long_steps:,}", size[long_steps] / 1024, "KiB",
+               "equal at both", size[100] == size[long_steps],
+               f"{size[100] / 1024:.1f} KiB at step 100, {size[long_steps] / 1024:.1f} KiB at step {long_steps:,}"),
+        Figure(f"kv8_fifo4 step latency ratio, step {long_steps:,} / step 100", ratio, "x", "~1x (bounded)",
+               0.8 <= ratio <= 1.25, f"{m[100]:.3f} ms vs {m[long_steps]:.3f} ms (mean of {window} steps)"),
+        Figure(f"unbounded KV cache, KV bytes at step {long_steps:,}", usize[long_steps] / 1024, "KiB",
+               "grows (reference)", usize[long_steps] > usize[100],
+               f"{usize[100] / 1024:.0f} KiB at step 100; attention-only latency {um[100]:.3f} -> "
+               f"{um[long_steps]:.3f} ms ({layers} layers, d={d})"),
+    ]
+
+
+def training_throughput(steps: int = 6, threads: int = 2) -> Figure:
+    """Frames per second of full training steps (preprocessing, forward, paper loss, backward, AdamW) of
+    the default TIO-Former on batches of 16 windows of 64 frames, `threads` torch threads."""
+    import torch
+
+    from estimator import TIOFormer, TIOFormerConfig
+    from estimator.losses import tio_loss
+    from estimator.preprocess import preprocess_sequence, raw_to_metric
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    model = TIOFormer(TIOFormerConfig())
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    b, L = 16, 64
+    rng_mm, status, imu = _raw_stream(b * (L + 1))
+    r, a = raw_to_metric(torch.as_tensor(rng_mm.astype(np.int32)), torch.as_tensor(status))
+    r, a = r.reshape(b, L + 1, 6, 8, 8), a.reshape(b, L + 1, 6, 8, 8)
+    imu_t = torch.as_tensor(imu).reshape(b, L + 1, 8, 6)[:, 1:]
+    true_dp, true_dphi = 0.01 * torch.randn(b, L, 3), 0.01 * torch.randn(b, L, 3)
+    rot0 = torch.eye(3).expand(b, 3, 3)
+    times = []
+    for _ in range(steps + 1):
+        t0 = time.perf_counter()
+        x = preprocess_sequence(r, a)
+        out = model(x, imu_t)
+        loss = tio_loss(out["delta_p"], out["delta_phi"], true_dp, true_dphi, rot0)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        times.append(time.perf_counter() - t0)
+    fps = b * L / float(np.mean(times[1:]))
+    return Figure(f"training throughput (default model, {threads} threads)", fps, "frames/s", "reported", True,
+                  f"{steps} steps of {b} x {L} frames, {np.mean(times[1:]):.2f} s per step")
+
+
+BENCHES: dict[str, Callable[[], Figure | list[Figure]]] = {
     "sim": sim_realtime_factor,
     "collect": paper_collection_wall_time,
+    "latency": estimator_step_latency,
+    "memory": estimator_memory_bound,
+    "train": training_throughput,
 }
 
 
@@ -70,7 +226,11 @@ def run(names: list[str] | None = None) -> list[Figure]:
     unknown = [n for n in names if n not in BENCHES]
     if unknown:
         raise ValueError(f"unknown benchmark(s) {unknown}; expected some of {list(BENCHES)}")
-    return [BENCHES[n]() for n in names]
+    figures: list[Figure] = []
+    for n in names:
+        res = BENCHES[n]()
+        figures += res if isinstance(res, list) else [res]
+    return figures
 
 
 def table(figures: list[Figure]) -> str:

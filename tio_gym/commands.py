@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 from typing import Any
 
 from tio_gym.cli import command
@@ -81,3 +82,76 @@ def bench_cmd(args: argparse.Namespace) -> dict[str, Any]:
     figures = bench.run(args.only)
     print(bench.table(figures))
     return {"figures": bench.as_json(figures)}
+
+
+def _train_est_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="dataset folder (with manifest.json and train/val splits)")
+    p.add_argument("--variant", default="tio_former",
+                   help="tio_former (default), naive, imu_only, tof_only, concat or no_aug")
+    p.add_argument("--epochs", type=_positive_int, default=30, help="training epochs (default 30)")
+    p.add_argument("--max-steps-per-epoch", type=_positive_int, default=None, help="cap optimiser steps per epoch")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=_positive_int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/<variant>/last.pt")
+    p.add_argument("--ship", action="store_true",
+                   help="copy the best checkpoint to estimator/checkpoints/<variant>.pt")
+
+
+@command("train-estimator", "train TIO-Former or a baseline variant on a dataset", _train_est_args)
+def train_estimator_cmd(args: argparse.Namespace) -> dict[str, Any]:
+    from tio_gym.estimation import train_variant
+
+    out = args.out if args.out != "runs/train-estimator" else "runs/train"
+    s = train_variant(args.variant, args.data, out, args.epochs, seed=args.seed, resume=args.resume,
+                      ship=args.ship, max_steps_per_epoch=args.max_steps_per_epoch, threads=args.threads)
+    best = s.get("best_val", {})
+    print(f"{args.variant}: best epoch {s.get('best_epoch')} val loss {best.get('loss', float('nan')):.4f} "
+          f"val ATE {best.get('ate_p', float('nan')):.3f} m; {s.get('train_frames_per_s', 0):.0f} frames/s; "
+          f"best checkpoint {s['best_path']}")
+    return s
+
+
+def _eval_est_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="dataset folder with a test split")
+    p.add_argument("--variants", nargs="+", default=None,
+                   help="checkpoints to evaluate (default: every one in estimator/checkpoints)")
+    p.add_argument("--checkpoints", default=None, help="folder of <variant>.pt files (default: the shipped ones)")
+
+
+@command("eval-estimator", "open-loop metrics on a dataset's test split, against the baselines", _eval_est_args)
+def eval_estimator_cmd(args: argparse.Namespace) -> dict[str, Any]:
+    from tio_gym.estimation import CHECKPOINT_DIR, evaluate_all
+
+    report = evaluate_all(args.data, args.out, args.variants, args.checkpoints or CHECKPOINT_DIR)
+    print((Path(args.out) / "table.md").read_text(), end="")
+    print(f"test flights: {report['test_flights']}; table, results.json and plots in {args.out}")
+    return report
+
+
+def _export_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--variant", default="tio_former", help="shipped checkpoint to export (default tio_former)")
+    p.add_argument("--data", required=True, help="dataset whose random test flights (~20 m each, the "
+                   "paper's delta_max protocol) supply the parity check")
+    p.add_argument("--flights", type=_positive_int, default=5, help="test flights to compare over (default 5)")
+
+
+@command("export-onnx", "export the streaming estimator step to ONNX and check parity", _export_args)
+def export_onnx_cmd(args: argparse.Namespace) -> dict[str, Any]:
+    from tio_gym.estimation import export_and_check
+
+    res = export_and_check(args.variant, args.out, args.data, args.flights)
+    print(f"ONNX graph {res['path']}: max position discrepancy {res['max_pos_discrepancy_m'] * 1e3:.4f} mm "
+          f"over {res['flights']} flights of up to {res['flight_m_max']:.1f} m ({res['steps']} steps); ORT step {res['ort_step_ms_mean']:.3f} ms mean, "
+          f"{res['ort_step_ms_p95']:.3f} ms P95")
+    return res
+
+
+@command("demo", "the main job on the shipped defaults: a flight in the office with the estimators alongside, "
+         "a report with metrics and plots", lambda p: None)
+def demo_cmd(args: argparse.Namespace) -> dict[str, Any]:
+    from tio_gym.demo import run_demo
+
+    figures = run_demo(args.out)
+    print(figures["table"])
+    print(f"report: {figures['report']}")
+    return figures

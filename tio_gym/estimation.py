@@ -174,3 +174,38 @@ def _plot_trajectories(results: dict[str, Any], out: Path, count: int) -> list[P
         plt.close(fig)
         paths.append(path)
     return paths
+
+
+def export_and_check(variant: str, out_dir: str | os.PathLike, data: str | os.PathLike,
+                     flights: int = 5) -> dict[str, Any]:
+    """Export a shipped checkpoint's streaming step to ONNX and compare ONNX Runtime with PyTorch over
+    the dataset's random test flights: the maximum integrated position discrepancy (the paper's delta_max)."""
+    import torch
+
+    from estimator.checkpoint import load_checkpoint
+    from estimator.export import export_onnx, onnx_parity
+    from estimator.preprocess import preprocess_raw_sequence
+
+    path = CHECKPOINT_DIR / f"{variant}.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint {path}; train it with `tio-gym train-estimator --variant {variant} --ship`")
+    model, _ = load_checkpoint(path)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    onnx_path = export_onnx(model, out / f"{variant}_step.onnx")
+    test = [s for s in load_split(data, "test") if s.trajectory == "random"][:flights]
+    if not test:
+        raise DatasetError(f"{data}: no random flight in the test split to check parity on")
+    worst, steps, lengths, ms_mean, ms_p95 = 0.0, 0, [], [], []
+    for seq in test:
+        with torch.no_grad():
+            x, _ = preprocess_raw_sequence(torch.as_tensor(seq.range_mm.astype(np.int32)), torch.as_tensor(seq.status))
+        res = onnx_parity(model, onnx_path, inputs=(x.reshape(-1, 6, 3, 8, 8).numpy(), seq.imu[1:]))
+        worst = max(worst, res["max_pos_discrepancy_m"])
+        steps += res["steps"]
+        lengths.append(seq.path_length_m)
+        ms_mean.append(res["ort_step_ms_mean"])
+        ms_p95.append(res["ort_step_ms_p95"])
+    return {"path": str(onnx_path), "max_pos_discrepancy_m": worst, "flights": len(test), "steps": steps,
+            "flight_m_max": max(lengths), "ort_step_ms_mean": float(np.mean(ms_mean)),
+            "ort_step_ms_p95": float(np.max(ms_p95))}

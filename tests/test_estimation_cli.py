@@ -1,0 +1,90 @@
+"""The estimator harness end to end on a small collected dataset: train, ship, evaluate, export, errors."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from envs.simulation import SimConfig
+from tio_gym.cli import main
+from tio_gym.collect import plan_jobs, collect
+from tio_gym.estimation import VARIANTS, load_split, markdown_table, train_variant
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory) -> Path:
+    """Seven 30 s random flights (train/val/test = 5/1/1) and one circle (test) in the empty room."""
+    out = tmp_path_factory.mktemp("est_ds")
+    jobs = plan_jobs("empty_room", "random", 7, seed=11, duration_s=30.0)
+    jobs += plan_jobs("empty_room", "circle", 1, seed=50, duration_s=30.0)
+    summary = collect(jobs, out, SimConfig(), progress=False)
+    assert summary["written"] == 8
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(small_dataset, tmp_path_factory) -> Path:
+    """A checkpoint folder holding a TIO-Former trained for two optimiser steps (plumbing, not accuracy)."""
+    runs = tmp_path_factory.mktemp("runs")
+    s = train_variant("naive", small_dataset, runs, epochs=1, max_steps_per_epoch=2, progress=False, threads=1)
+    ckpt = runs / "ckpts"
+    ckpt.mkdir()
+    (ckpt / "naive.pt").write_bytes(Path(s["best_path"]).read_bytes())
+    return ckpt
+
+
+def test_splits_load_as_flight_sequences(small_dataset):
+    train, val, test = (load_split(small_dataset, s) for s in ("train", "val", "test"))
+    assert (len(train), len(val), len(test)) == (5, 1, 2)
+    assert {s.trajectory for s in test} == {"random", "circle"}
+    assert train[0].range_mm.shape[1:] == (6, 8, 8) and train[0].imu.shape[1:] == (8, 6)
+
+
+def test_eval_writes_the_main_table_with_dead_reckoning_and_each_checkpoint(small_dataset, trained, tmp_path):
+    out = tmp_path / "eval"
+    assert main(["eval-estimator", "--data", str(small_dataset), "--checkpoints", str(trained),
+                 "--out", str(out), "--json"]) == 0
+    report = json.loads((out / "results.json").read_text())
+    methods = [r["method"] for r in report["rows"]]
+    assert methods == ["IMU dead reckoning", VARIANTS["naive"].label]
+    for r in report["rows"]:
+        assert r["num_sequences"] >= 1 and np.isfinite(r["ate_p"]) and r["ate_p"] > 0
+    table = (out / "table.md").read_text()
+    assert table.startswith("| Method | ATE_p (m)") and "IMU dead reckoning" in table
+    assert list(out.glob("traj_*.png"))
+
+
+def test_export_onnx_reports_parity_over_test_flights(small_dataset, trained, tmp_path, monkeypatch):
+    import tio_gym.estimation as est
+
+    monkeypatch.setattr(est, "CHECKPOINT_DIR", trained)
+    res = est.export_and_check("naive", tmp_path, small_dataset, flights=1)
+    assert Path(res["path"]).is_file() and res["flights"] == 1
+    assert res["max_pos_discrepancy_m"] < 1e-3
+
+
+def test_markdown_table_formats_rows():
+    row = {"method": "X", "ate_p": 0.1234, "rpe_p": 0.00391, "rpe_r_deg": 0.5, "edr_pct": 7.181,
+           "failure_rate_pct": 0.0, "num_sequences": 3}
+    assert markdown_table([row]).splitlines()[-1] == "| X | 0.123 | 0.0039 | 0.500 | 7.18 | 0.0 | 3 |"
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["train-estimator", "--data", "{data}", "--variant", "bogus"], "unknown variant 'bogus'"),
+    (["eval-estimator", "--data", "{empty}"], "no manifest.json"),
+    (["eval-estimator", "--data", "{data}", "--variants", "tof_only", "--checkpoints", "{empty}"], "no checkpoint"),
+])
+def test_estimator_commands_reject_bad_input(argv, message, small_dataset, tmp_path, capsys):
+    argv = [a.format(data=small_dataset, empty=tmp_path) for a in argv]
+    assert main(argv + ["--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_a_dataset_without_a_test_split_is_refused(small_dataset, tmp_path, capsys):
+    manifest = json.loads((small_dataset / "manifest.json").read_text())
+    manifest["files"] = [e for e in manifest["files"] if e["split"] != "test"]
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    assert main(["eval-estimator", "--data", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert "no 'test' split" in capsys.readouterr().err
