@@ -28,6 +28,15 @@ IMU_WINDOW = 8  # samples per frame in the estimator's IMU input (DESIGN section
 Controller = Callable[[float, np.ndarray, np.ndarray, QuadState], np.ndarray]
 
 
+class SealedTruth:
+    """Stands in for the truth passed to an onboard controller (`reset(controller_sees_truth=False)`):
+    reading any attribute raises, so a controller that peeks at the truth fails loudly."""
+
+    def __getattr__(self, name: str) -> Any:
+        raise RuntimeError(f"the onboard controller read truth.{name}; it may use only the IMU and its "
+                           "state source (Simulation.reset(controller_sees_truth=False))")
+
+
 @dataclass(frozen=True)
 class SimConfig:
     """Simulator clocks and the vehicle and sensor models it runs."""
@@ -121,6 +130,7 @@ class Simulation:
         self._imu_buf: list[np.ndarray] = []
         self.crashed = False
         self.crash_body: int | None = None
+        self._controller_truth: SealedTruth | None = None
 
     # -- clock -----------------------------------------------------------------------------------
     @property
@@ -141,9 +151,10 @@ class Simulation:
 
     # -- flight ----------------------------------------------------------------------------------
     def reset(self, pos: np.ndarray, yaw: float, controller: Controller, seed: int | None = None,
-              record: bool = False) -> Frame:
+              record: bool = False, controller_sees_truth: bool = True) -> Frame:
         """Place the drone at rest at `pos` [m] with `yaw` [rad], fly one frame under `controller`
-        to fill the first IMU window, and return frame 0 (captured at t = 0)."""
+        to fill the first IMU window, and return frame 0 (captured at t = 0). With
+        `controller_sees_truth=False` the controller gets a SealedTruth instead of the true state."""
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         pos = np.asarray(pos, dtype=np.float64)
@@ -156,6 +167,7 @@ class Simulation:
         self.tof.reset()
         self.log = StreamLog()
         self._record = record
+        self._controller_truth = None if controller_sees_truth else SealedTruth()
         self._imu_buf_t, self._imu_buf = [], []
         self.crashed, self.crash_body = False, None
         self._rpm_cmd = np.full(4, self.config.quad.hover_rpm)
@@ -237,7 +249,8 @@ class Simulation:
             touched = self.quad.contacts()
             if touched:
                 self.crashed, self.crash_body = True, touched[0]
-        self._rpm_cmd = np.asarray(controller(t, gyro, acc, state), dtype=np.float64)
+        truth = state if self._controller_truth is None else self._controller_truth
+        self._rpm_cmd = np.asarray(controller(t, gyro, acc, truth), dtype=np.float64)
 
     def _imu_window(self) -> np.ndarray:
         """The 8x6 IMU input of the current frame: the 200 Hz stream linearly interpolated at

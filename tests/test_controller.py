@@ -9,7 +9,7 @@ import pytest
 from envs.imu import Imu, ImuConfig
 from envs.quadrotor import GRAVITY_MPS2, Quadrotor, QuadrotorParams
 from envs.rotations import quat_to_yaw, yaw_to_quat
-from policies.controller import CascadedController, ControllerConfig, Setpoint
+from envs.controller import CascadedController, ControllerConfig, Setpoint
 
 PHYSICS_HZ, CONTROL_EVERY = 600, 3
 DT = 1.0 / PHYSICS_HZ

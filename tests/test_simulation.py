@@ -5,7 +5,7 @@ import pytest
 
 from envs.rotations import quat_to_matrix, quat_to_rotvec, quat_multiply, quat_conjugate
 from envs.simulation import GRAVITY, SimConfig, Simulation
-from policies.controller import CascadedController, ControllerConfig, Setpoint
+from envs.controller import CascadedController, ControllerConfig, Setpoint
 
 
 def _hover_controller(sim, target, yaw_rate=0.0, vel=np.zeros(3)):

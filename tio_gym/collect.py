@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from envs.scenes import SCENE_NAMES
 from envs.simulation import SimConfig, Simulation
-from policies.controller import CascadedController, ControllerConfig, Setpoint
+from envs.controller import CascadedController, ControllerConfig, Setpoint
 from policies.trajectories import TRAJECTORY_KINDS, make_trajectory
 from tio_gym import __version__
 from tio_gym.dataset import (

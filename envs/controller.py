@@ -1,4 +1,6 @@
-"""Cascaded quadrotor controller: position P -> velocity PID -> thrust vector -> attitude P -> body-rate PID -> mixer.
+"""The onboard cascaded controller: position P -> velocity PID -> thrust vector -> attitude P -> body-rate PID -> mixer.
+
+It is the drone's firmware, so it lives in envs/ beside the inner loop that runs it (envs may not import policies).
 
 Loop structure and tuning (Crazyflie with the ToF deck, ``envs.quadrotor.QuadrotorParams``; 200 Hz, zero-order
 hold over three 600 Hz physics steps):

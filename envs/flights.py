@@ -1,0 +1,225 @@
+"""A batch of simulated flights stepped together: the shared core of the single and the vector envs.
+
+Each of the B slots holds a Simulation (its own pybullet client), an onboard loop, a degradation
+applier and a task; one state source serves all slots, so the estimator runs one batched step per
+frame. A single env is a batch of one, so a vector env of N gives each slot exactly what N single
+envs give (up to the batched model's float rounding).
+
+Per `advance`: every slot flagged for reset starts a new flight (frame 0), every other active slot
+applies its action and flies one ToF frame (40 physics steps); the frames are degraded; the state
+source takes them all in one update; then each slot's observation, reward and termination are formed
+(rewards and termination from the truth).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from envs.degradation import Degradation, DegradationApplier, parse_degradation
+from envs.onboard import ACTION_DIM, ActionConfig, OnboardLoop, check_action
+from envs.rotations import quat_to_yaw
+from envs.scenes import SCENE_NAMES
+from envs.simulation import Frame, SimConfig, Simulation
+from envs.state_source import FrameBatch, make_state_source, STATE_SOURCES
+from envs.tasks import make_task
+from envs.tof import STATUS_NEW, STATUS_VALID
+
+STATE_DIM = 13  # est pos (3), est vel (3), est quat (4), target relative to the estimated pose (3)
+TOF_DIM = 6 * 8 * 8
+
+
+@dataclass(frozen=True)
+class FlightConfig:
+    """Episode settings shared by the tasks (units per field)."""
+
+    start_margin_m: float = 0.5  # m, clearance of the start point from every surface
+    diverge_m: float = 1.0  # m, true estimate error |p_est - p_true| that ends an episode
+    failure_penalty: float = 10.0  # reward subtracted on a crash, leaving the room or a diverged estimate
+    max_obs_speed_mps: float = 5.0  # m/s, estimated velocities are clipped to this in the observation
+    velocity_tau_s: float = 0.0  # s, low-pass on the estimator's frame-difference velocity (0 = none)
+    action: ActionConfig = field(default_factory=ActionConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("start_margin_m", "diverge_m", "max_obs_speed_mps"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
+                raise ValueError(f"FlightConfig.{name}={v!r}: expected a finite value > 0")
+        for name in ("failure_penalty", "velocity_tau_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"FlightConfig.{name}={v!r}: expected a finite value >= 0")
+
+
+@dataclass
+class StepBatch:
+    """What one advance returns, per slot."""
+
+    obs: np.ndarray  # (B, obs_dim) float32
+    reward: np.ndarray  # (B,) float64
+    terminated: np.ndarray  # (B,) bool
+    truncated: np.ndarray  # (B,) bool
+    infos: list[dict[str, Any]]
+
+
+class FlightBatch:
+    """B flights of one task in one scene (module docstring). Arguments as the envs' (envs.tio_env)."""
+
+    def __init__(self, num_envs: int, task: str, scene: str = "empty_room", state_source: str = "estimator",
+                 degradation: str | Degradation | None = "", action_mode: str = "velocity", tof_obs: bool = False,
+                 max_episode_steps: int = 300, model: Any = None, scene_seed: int = 0,
+                 scene_params: dict | None = None, task_params: dict | None = None,
+                 flight_config: FlightConfig | None = None, sim_config: SimConfig | None = None) -> None:
+        if scene not in SCENE_NAMES:
+            raise ValueError(f"unknown scene {scene!r}; expected one of {', '.join(SCENE_NAMES)}")
+        if state_source not in STATE_SOURCES:
+            raise ValueError(f"unknown state_source {state_source!r}; expected one of {', '.join(STATE_SOURCES)}")
+        if not isinstance(tof_obs, bool):
+            raise ValueError(f"tof_obs={tof_obs!r}: expected True or False")
+        if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, (int, np.integer)) \
+                or max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps={max_episode_steps!r}: expected an integer >= 1")
+        if model is not None and state_source != "estimator":
+            raise ValueError(f"model= is used only by state_source='estimator', not {state_source!r}")
+        self.num_envs = num_envs
+        self.state_source_name = state_source
+        self.degradation = parse_degradation(degradation)
+        self.config = flight_config if flight_config is not None else FlightConfig()
+        self.tof_obs = tof_obs
+        self.max_episode_steps = int(max_episode_steps)
+        base = sim_config if sim_config is not None else SimConfig()
+        self.sim_config = dataclasses.replace(base, imu=self.degradation.imu_config(base.imu))
+        self.tasks = [make_task(task, task_params) for _ in range(num_envs)]
+        self.sims: list[Simulation] = []
+        try:
+            for _ in range(num_envs):
+                sim = Simulation(scene, scene_seed, self.sim_config, scene_params)
+                self.sims.append(sim)
+                self.degradation.apply_to_scene(sim.scene)
+            self.loops = [OnboardLoop(self.sim_config.quad, action_mode, self.config.action,
+                                      imu_rate_hz=self.sim_config.imu.rate_hz) for _ in range(num_envs)]
+            tof = self.sim_config.tof
+            self.appliers = [DegradationApplier(self.degradation, tof.min_mm, tof.max_mm) for _ in range(num_envs)]
+            self.source = make_state_source(state_source, num_envs, model=model,
+                                            velocity_tau_s=self.config.velocity_tau_s)
+        except Exception:
+            self.close()
+            raise
+        self.scene = self.sims[0].scene
+        self.steps = np.zeros(num_envs, dtype=np.int64)
+        self.frames: list[Frame | None] = [None] * num_envs
+        self.true_path: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
+        self.est_path: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
+        self.observation_space = self._observation_space()
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
+
+    # -- spaces ----------------------------------------------------------------------------------
+    def _observation_space(self) -> spaces.Box:
+        s, c = self.scene, self.config
+        reach = float(np.linalg.norm(s.size)) + c.diverge_m
+        lo = np.concatenate([s.bounds_lo - c.diverge_m, np.full(3, -c.max_obs_speed_mps), -np.ones(4), np.full(3, -reach)])
+        hi = np.concatenate([s.bounds_hi + c.diverge_m, np.full(3, c.max_obs_speed_mps), np.ones(4), np.full(3, reach)])
+        if self.tof_obs:
+            lo = np.concatenate([lo, np.zeros(TOF_DIM)])
+            hi = np.concatenate([hi, np.ones(TOF_DIM)])
+        self._lo, self._hi = lo.astype(np.float32), hi.astype(np.float32)
+        return spaces.Box(self._lo, self._hi, dtype=np.float32)
+
+    # -- flights ---------------------------------------------------------------------------------
+    def _start(self, i: int, rng: np.random.Generator) -> Frame:
+        """Start slot i's next flight from rng (its start pose, task and noise seeds)."""
+        sim_seed, degradation_seed = (int(x) for x in rng.integers(0, 2**63 - 1, size=2))
+        sim = self.sims[i]
+        start = sim.scene.sample_free(rng, self.config.start_margin_m)[0]
+        yaw = float(rng.uniform(-math.pi, math.pi))
+        self.loops[i].reset(start, yaw, t=-1.0 / self.sim_config.tof_hz)
+        frame = sim.reset(start, yaw, self.loops[i], seed=sim_seed, controller_sees_truth=False)
+        self.appliers[i].reset(np.random.default_rng(degradation_seed))
+        self.tasks[i].reset(rng, sim.scene, frame.truth.pos, frame.truth.pos)
+        self.steps[i] = 0
+        self.true_path[i], self.est_path[i] = [], []
+        return frame
+
+    def advance(self, actions: np.ndarray | None, reset: np.ndarray, rngs: list[np.random.Generator],
+                active: np.ndarray | None = None) -> StepBatch:
+        """Reset the slots flagged in reset (B,) from rngs[i], step the other active slots with actions (B, 4)
+        (rows of reset or inactive slots are ignored); inactive slots (active False) stay untouched."""
+        n = self.num_envs
+        reset = np.asarray(reset, dtype=bool).reshape(n)
+        act = np.ones(n, dtype=bool) if active is None else np.asarray(active, dtype=bool).reshape(n)
+        checked = [None] * n
+        for i in np.flatnonzero(act & ~reset):  # all actions checked before any slot moves
+            checked[i] = check_action(actions[i])
+        for i in range(n):
+            if not act[i]:
+                continue
+            if reset[i]:
+                frame = self._start(i, rngs[i])
+            else:
+                self.loops[i].set_action(checked[i])
+                frame = self.sims[i].step_frame(self.loops[i])
+                self.steps[i] += 1
+            r, s = self.appliers[i].apply(frame.range_mm, frame.status)
+            frame.range_mm, frame.status = r, s
+            self.frames[i] = frame
+        frames = self.frames
+        batch = FrameBatch(range_mm=np.stack([f.range_mm for f in frames]), status=np.stack([f.status for f in frames]),
+                           imu=np.stack([f.imu for f in frames]), truth_pos=np.stack([f.truth.pos for f in frames]),
+                           truth_quat=np.stack([f.truth.quat for f in frames]),
+                           truth_vel=np.stack([f.truth.vel for f in frames]))
+        fresh = reset & act
+        if fresh.any():
+            ids = np.flatnonzero(fresh)
+            self.source.reset(batch.truth_pos[ids], batch.truth_quat[ids], batch.truth_vel[ids], env_ids=ids)
+        est = self.source.update(batch, fresh, None if active is None else act)
+
+        obs = np.zeros((n, self.observation_space.shape[0]), dtype=np.float32)
+        reward = np.zeros(n)
+        terminated = np.zeros(n, dtype=bool)
+        truncated = np.zeros(n, dtype=bool)
+        infos: list[dict[str, Any]] = [{} for _ in range(n)]
+        for i in np.flatnonzero(act):
+            f = frames[i]
+            self.loops[i].set_state(est.pos[i], est.vel[i], est.quat[i], f.t)
+            self.true_path[i].append(f.truth.pos.copy())
+            self.est_path[i].append(est.pos[i].copy())
+            err = float(np.linalg.norm(est.pos[i] - f.truth.pos))
+            info: dict[str, Any] = {"gt_pos": f.truth.pos.copy(), "gt_quat": f.truth.quat.copy(),
+                                    "gt_vel": f.truth.vel.copy(), "est_pos": est.pos[i].copy(),
+                                    "est_quat": est.quat[i].copy(), "est_vel": est.vel[i].copy(),
+                                    "est_error_m": err, "crashed": bool(self.sims[i].crashed)}
+            if not fresh[i]:
+                r, done, task_info = self.tasks[i].step(f.truth.pos, est.pos[i])
+                s = self.scene
+                out = bool(np.any(f.truth.pos < s.bounds_lo) or np.any(f.truth.pos > s.bounds_hi))
+                diverged = err > self.config.diverge_m
+                failed = info["crashed"] or out or diverged
+                info.update(task_info, out_of_bounds=out, diverged=diverged)
+                reward[i] = r - (self.config.failure_penalty if failed else 0.0)
+                terminated[i] = failed or done
+                truncated[i] = not terminated[i] and self.steps[i] >= self.max_episode_steps
+            obs[i] = self._observe(i, f, est.pos[i], est.vel[i], est.quat[i])
+            infos[i] = info
+        return StepBatch(obs, reward, terminated, truncated, infos)
+
+    def _observe(self, i: int, frame: Frame, pos: np.ndarray, vel: np.ndarray, quat: np.ndarray) -> np.ndarray:
+        yaw = float(quat_to_yaw(quat))
+        c, s = math.cos(yaw), math.sin(yaw)
+        d = self.tasks[i].target(pos) - pos
+        rel = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])  # R_z(yaw)^T d: the heading frame
+        q = quat * (1.0 if quat[3] >= 0.0 else -1.0)
+        parts = [pos, vel, q, rel]
+        if self.tof_obs:
+            valid = (frame.status == STATUS_VALID) | (frame.status == STATUS_NEW)
+            parts.append(np.where(valid, frame.range_mm / float(self.sim_config.tof.max_mm), 0.0).reshape(-1))
+        obs = np.concatenate(parts).astype(np.float32)
+        return np.clip(obs, self._lo, self._hi)
+
+    def close(self) -> None:
+        for sim in getattr(self, "sims", []):
+            sim.close()

@@ -1,0 +1,202 @@
+"""Batched envs: N simulations stepped together with ONE estimator step for all N per frame.
+
+- `TioVectorEnv` (and `HoverVectorEnv`, `WaypointsVectorEnv`, `ExploreVectorEnv`, the ids'
+  `gymnasium.make_vec` entry points): a Gymnasium VectorEnv with next-step autoreset (Gymnasium's
+  default): the step after an env's episode ends resets that env, returns its first observation with
+  reward 0 and ignores its action; the other envs step in the same batched estimator call.
+  `reset(seed=s)` seeds env i with s + i, so env i flies exactly what
+  `gymnasium.make(id).reset(seed=s + i)` flies with the same actions.
+- `TioSB3VecEnv`: the stable-baselines3 VecEnv (same-step autoreset with
+  `info["terminal_observation"]`). A reset after a done takes one more batched estimator step in which
+  only the reset envs advance.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from envs.flights import FlightBatch
+from envs.render import ChaseCamera
+from envs.tio_env import ENV_KWARGS, ExploreEnv, HoverEnv, TioEnv, WaypointsEnv
+
+_ENV_CLASSES: dict[str, type[TioEnv]] = {"hover": HoverEnv, "waypoints": WaypointsEnv, "explore": ExploreEnv}
+
+
+def _flights(task: str, num_envs: int, kwargs: dict[str, Any]) -> FlightBatch:
+    if task not in _ENV_CLASSES:
+        raise ValueError(f"unknown task {task!r}; expected one of {', '.join(_ENV_CLASSES)}")
+    if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+        raise ValueError(f"num_envs={num_envs!r}: expected an integer >= 1")
+    unknown = sorted(set(kwargs) - set(ENV_KWARGS) - {"render_mode"})
+    if unknown:
+        raise ValueError(f"unknown keyword argument(s) {unknown}; allowed: {', '.join(ENV_KWARGS)}")
+    kw = dict(kwargs)
+    kw.pop("render_mode", None)
+    if kw.get("max_episode_steps") is None:
+        kw["max_episode_steps"] = _ENV_CLASSES[task].default_max_episode_steps
+    return FlightBatch(int(num_envs), task, **kw)
+
+
+def _check_render_mode(render_mode: str | None) -> None:
+    if render_mode not in (None, "rgb_array"):
+        raise ValueError(f"render_mode={render_mode!r}: expected None or 'rgb_array'")
+
+
+def _render_all(flights: FlightBatch, camera: ChaseCamera) -> tuple[np.ndarray, ...]:
+    images = []
+    for i, sim in enumerate(flights.sims):
+        f = flights.frames[i]
+        if f is None:
+            raise RuntimeError("render called before reset()")
+        images.append(camera.render(sim.client, sim.scene, f.truth.pos, f.truth.quat,
+                                    np.array(flights.true_path[i]), np.array(flights.est_path[i])))
+    return tuple(images)
+
+
+class TioVectorEnv(VectorEnv):
+    """N flights of one task in one batch (module docstring); kwargs as the single env's (envs.tio_env)."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 15, "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, task: str, num_envs: int = 1, render_mode: str | None = None, **kwargs: Any) -> None:
+        _check_render_mode(render_mode)
+        self.flights = _flights(task, num_envs, kwargs)
+        self.task = task
+        self.num_envs = self.flights.num_envs
+        self.render_mode = render_mode
+        self.single_observation_space = self.flights.observation_space
+        self.single_action_space = self.flights.action_space
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._rngs = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
+        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+        self._camera = ChaseCamera() if render_mode == "rgb_array" else None
+        self._started = False
+
+    def reset(self, *, seed: int | Sequence[int] | None = None, options: dict | None = None
+              ) -> tuple[np.ndarray, dict[str, Any]]:
+        """Reset every env; seed int s gives env i the seed s + i, a sequence one seed per env."""
+        if seed is not None:
+            seeds = [seed + i for i in range(self.num_envs)] if isinstance(seed, (int, np.integer)) else list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"reset got {len(seeds)} seeds for {self.num_envs} envs")
+            self._rngs = [seeding.np_random(int(s))[0] for s in seeds]
+        out = self.flights.advance(None, np.ones(self.num_envs, dtype=bool), self._rngs)
+        self._autoreset[:] = False
+        self._started = True
+        return out.obs, self._infos(out.infos)
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        if not self._started:
+            raise RuntimeError("TioVectorEnv.step called before reset()")
+        actions = np.asarray(actions)
+        if actions.shape != self.action_space.shape:
+            raise ValueError(f"actions must have shape {self.action_space.shape}, got {actions.shape}")
+        out = self.flights.advance(actions, self._autoreset.copy(), self._rngs)
+        self._autoreset = out.terminated | out.truncated
+        return out.obs, out.reward, out.terminated, out.truncated, self._infos(out.infos)
+
+    def _infos(self, infos: list[dict[str, Any]]) -> dict[str, Any]:
+        vector: dict[str, Any] = {}
+        for i, info in enumerate(infos):
+            vector = self._add_info(vector, info, i)
+        return vector
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        return None if self._camera is None else _render_all(self.flights, self._camera)
+
+    def close_extras(self, **kwargs: Any) -> None:
+        self.flights.close()
+
+
+class HoverVectorEnv(TioVectorEnv):
+    """`tio_gym/Hover-v0` batched (envs.tio_env.HoverEnv)."""
+
+    def __init__(self, num_envs: int = 1, **kwargs: Any) -> None:
+        super().__init__("hover", num_envs, **kwargs)
+
+
+class WaypointsVectorEnv(TioVectorEnv):
+    """`tio_gym/Waypoints-v0` batched (envs.tio_env.WaypointsEnv)."""
+
+    def __init__(self, num_envs: int = 1, **kwargs: Any) -> None:
+        super().__init__("waypoints", num_envs, **kwargs)
+
+
+class ExploreVectorEnv(TioVectorEnv):
+    """`tio_gym/Explore-v0` batched (envs.tio_env.ExploreEnv)."""
+
+    def __init__(self, num_envs: int = 1, **kwargs: Any) -> None:
+        super().__init__("explore", num_envs, **kwargs)
+
+
+class TioSB3VecEnv(VecEnv):
+    """stable-baselines3 VecEnv of N flights of `task` ('hover', 'waypoints', 'explore'), one batched estimator
+    step per frame; kwargs as the single env's. Seeds: `seed(s)` before `reset()` gives env i the seed s + i."""
+
+    def __init__(self, task: str, num_envs: int = 1, render_mode: str | None = None, **kwargs: Any) -> None:
+        _check_render_mode(render_mode)
+        self.flights = _flights(task, num_envs, kwargs)
+        self.task = task
+        self._render_mode = render_mode
+        self._camera = ChaseCamera() if render_mode == "rgb_array" else None
+        self._rngs = [seeding.np_random(None)[0] for _ in range(self.flights.num_envs)]
+        self._actions: np.ndarray | None = None
+        super().__init__(self.flights.num_envs, self.flights.observation_space, self.flights.action_space)
+
+    def reset(self) -> np.ndarray:
+        for i, s in enumerate(self._seeds):
+            if s is not None:
+                self._rngs[i] = seeding.np_random(int(s))[0]
+        self._reset_seeds()
+        out = self.flights.advance(None, np.ones(self.num_envs, dtype=bool), self._rngs)
+        self.reset_infos = out.infos
+        return out.obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions)
+
+    def step_wait(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict[str, Any]]]:
+        if self._actions is None:
+            raise RuntimeError("TioSB3VecEnv.step_wait called without step_async")
+        actions = self._actions.reshape(self.num_envs, -1)
+        self._actions = None
+        out = self.flights.advance(actions, np.zeros(self.num_envs, dtype=bool), self._rngs)
+        dones = out.terminated | out.truncated
+        obs, infos = out.obs, out.infos
+        if dones.any():
+            for i in np.flatnonzero(dones):
+                infos[i]["terminal_observation"] = obs[i].copy()
+                infos[i]["TimeLimit.truncated"] = bool(out.truncated[i] and not out.terminated[i])
+            again = self.flights.advance(None, dones, self._rngs, active=dones)
+            obs = np.where(dones[:, None], again.obs, obs)
+            for i in np.flatnonzero(dones):
+                self.reset_infos[i] = again.infos[i]
+        return obs, out.reward.astype(np.float32), dones, infos
+
+    def close(self) -> None:
+        self.flights.close()
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        if self._camera is None:
+            return [None] * self.num_envs
+        return list(_render_all(self.flights, self._camera))
+
+    def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+        value = self._render_mode if attr_name == "render_mode" else getattr(self.flights, attr_name)
+        return [value for _ in self._get_indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+        raise AttributeError(f"TioSB3VecEnv: attributes of the batched flights cannot be set ({attr_name!r})")
+
+    def env_method(self, method_name: str, *method_args: Any, indices: Any = None, **method_kwargs: Any) -> list[Any]:
+        raise AttributeError(f"TioSB3VecEnv has no per-env methods ({method_name!r}); the envs share one batch")
+
+    def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]

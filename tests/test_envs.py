@@ -1,0 +1,216 @@
+"""The Gymnasium envs: API checks, determinism, the truth firewall, termination and bad input."""
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import tio_gym  # noqa: F401  (registers the ids)
+from envs.flights import FlightConfig
+from envs.registration import ENV_IDS, make
+from envs.render import EST_RGB, TRUE_RGB
+from envs.simulation import SealedTruth, Simulation
+from envs.tasks import ExploreTask, WaypointsTask
+from envs.tio_env import ExploreEnv, HoverEnv, WaypointsEnv
+from estimator import TIOFormer, TIOFormerConfig
+
+torch.set_num_threads(1)
+SMALL = dict(d_model=32, cnn_channels=(8, 8, 16), imu_channels=(8, 16, 16), view_ff=32, temporal_ff=48,
+             summary_hidden=32, head_hidden=32, temporal_layers=2)
+ENV_CLASSES = (HoverEnv, WaypointsEnv, ExploreEnv)
+SOURCES = ("estimator", "ground_truth", "imu_only")
+
+
+def tiny_model() -> TIOFormer:
+    torch.manual_seed(0)
+    return TIOFormer(TIOFormerConfig(**SMALL)).eval()
+
+
+def make_env(cls=HoverEnv, state_source="estimator", **kw):
+    if state_source == "estimator":
+        kw.setdefault("model", tiny_model())
+    # A generous divergence bound: the untrained model's estimate drifts fast.
+    kw.setdefault("flight_config", FlightConfig(diverge_m=50.0))
+    return cls(state_source=state_source, **kw)
+
+
+@pytest.mark.parametrize("cls", ENV_CLASSES)
+@pytest.mark.parametrize("source", SOURCES)
+def test_gymnasium_and_sb3_env_checkers_pass(cls, source):
+    env = make_env(cls, source, max_episode_steps=8, tof_obs=source == "estimator")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # any checker warning fails the test
+        gym_check_env(env, skip_render_check=True)
+        sb3_check_env(env, warn=True)
+    env.close()
+
+
+def test_registered_ids_make_the_envs_with_position_actions_and_tof_grids():
+    assert set(ENV_IDS) <= set(gym.registry)
+    env = gym.make("tio_gym/Waypoints-v0", state_source="ground_truth", action_mode="position", tof_obs=True)
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (13 + 384,) and obs.dtype == np.float32 and env.observation_space.contains(obs)
+    assert {"gt_pos", "gt_quat", "est_pos", "est_quat", "crashed"} <= set(info)
+    obs, *_ = env.step(np.array([0.5, 0.0, 0.0, 0.0], dtype=np.float32))
+    assert np.all((obs[13:] >= 0) & (obs[13:] <= 1)) and obs[13:].max() > 0
+    env.close()
+
+
+def _episode(env, seed, steps=25):
+    obs, info = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    out = [obs]
+    for _ in range(steps):
+        obs, r, term, trunc, info = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        out += [obs, np.array([r, term, trunc]), info["gt_pos"], info["est_pos"]]
+        if term or trunc:
+            break
+    return out
+
+
+def test_same_seed_gives_the_same_episode_bit_for_bit():
+    deg = "view_loss=1:burst,pixel_loss=0.2:patch,range_noise=0.01,imu_noise=2"
+    a = _episode(make_env(WaypointsEnv, degradation=deg, tof_obs=True), 11)
+    b = _episode(make_env(WaypointsEnv, degradation=deg, tof_obs=True), 11)
+    c = _episode(make_env(WaypointsEnv, degradation=deg, tof_obs=True), 12)
+    assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b))
+    assert not np.array_equal(a[0], c[0])
+
+
+class _Spy:
+    """Forwards to the onboard loop and records the type of the truth the simulator hands it."""
+
+    def __init__(self, loop):
+        self.loop, self.seen = loop, set()
+
+    def __getattr__(self, name):
+        return getattr(self.loop, name)
+
+    def __call__(self, t, gyro, acc, truth):
+        self.seen.add(type(truth))
+        return self.loop(t, gyro, acc, truth)
+
+
+@pytest.mark.parametrize("source", ["estimator", "imu_only"])
+def test_inner_loop_never_reads_the_truth(source):
+    env = make_env(HoverEnv, source)
+    spy = _Spy(env.flights.loops[0])
+    env.flights.loops[0] = spy
+    env.reset(seed=0)
+    for _ in range(10):
+        env.step(np.array([0.5, -0.5, 0.2, 0.3], dtype=np.float32))
+    # The loop got only sealed truths, and a sealed truth raises on any read: the flight above never read it.
+    assert spy.seen == {SealedTruth}
+    with pytest.raises(RuntimeError, match="read truth.pos"):
+        SealedTruth().pos
+    env.close()
+
+
+def test_a_controller_reading_sealed_truth_fails():
+    with Simulation("empty_room", 0) as sim:
+        with pytest.raises(RuntimeError, match="onboard controller read truth"):
+            sim.reset(np.array([0.0, 0.0, 1.0]), 0.0, lambda t, g, a, truth: truth.pos, controller_sees_truth=False)
+
+
+def test_flying_into_the_floor_crashes_and_terminates_with_the_penalty():
+    env = make_env(HoverEnv, "ground_truth")
+    env.reset(seed=2)
+    for k in range(120):
+        obs, r, term, trunc, info = env.step(np.array([0.0, 0.0, -1.0, 0.0], dtype=np.float32))
+        if term:
+            break
+    assert term and not trunc and info["crashed"] and r < -9.0
+    with pytest.raises(RuntimeError, match="after the episode ended"):
+        env.step(np.zeros(4, dtype=np.float32))
+    env.close()
+
+
+def test_diverged_estimate_terminates_and_time_limit_truncates():
+    env = make_env(HoverEnv, "imu_only", flight_config=FlightConfig(diverge_m=0.01), degradation="imu_noise=50")
+    env.reset(seed=0)
+    for _ in range(100):
+        *_, term, trunc, info = env.step(np.zeros(4, dtype=np.float32))
+        if term:
+            break
+    assert term and info["diverged"] and info["est_error_m"] > 0.01
+    env = make_env(HoverEnv, "ground_truth", max_episode_steps=3)
+    env.reset(seed=0)
+    flags = [env.step(np.zeros(4, dtype=np.float32))[2:4] for _ in range(3)]
+    assert flags == [(False, False), (False, False), (False, True)]
+
+
+def test_waypoints_are_free_space_chains_reached_on_true_error():
+    env = make_env(WaypointsEnv, "ground_truth")
+    env.reset(seed=4)
+    task: WaypointsTask = env.flights.tasks[0]
+    scene = env.flights.scene
+    chain = np.vstack([env.flights.frames[0].truth.pos, task.waypoints])
+    legs = np.linalg.norm(np.diff(chain, axis=0), axis=1)
+    assert np.all((legs >= 1.0) & (legs <= 2.5))
+    assert all(scene.segment_free(a, b, 0.4) for a, b in zip(chain[:-1], chain[1:]))
+    far = task.waypoints[0] + np.array([0.3, 0.0, 0.0])
+    r0, done, info = task.step(far, far)
+    assert info["waypoint_index"] == 0 and r0 < 10
+    r1, done, info = task.step(task.waypoints[0] + 0.1, far)  # 0.17 m away: reached
+    assert info["waypoint_index"] == 1 and r1 > 10 and not done
+
+
+def test_explore_rewards_new_voxels_once():
+    env = make_env(ExploreEnv, "ground_truth")
+    env.reset(seed=0)
+    task: ExploreTask = env.flights.tasks[0]
+    start_cov = task.visited.sum()
+    p = task.centres[task.free & ~task.visited][0]
+    assert task.step(p, p)[0] == 1.0 and task.step(p, p)[0] == 0.0
+    assert task.visited.sum() == start_cov + 1 and 0 < task.step(p, p)[2]["coverage"] < 1
+
+
+def test_rgb_array_render_draws_true_and_estimated_paths():
+    env = make_env(HoverEnv, "imu_only", render_mode="rgb_array")
+    env.reset(seed=1)
+    for _ in range(15):
+        env.step(np.array([1.0, 0.0, 0.0, 0.0], dtype=np.float32))
+    img = env.render()
+    assert img.shape == (240, 320, 3) and img.dtype == np.uint8
+    assert np.all(img == TRUE_RGB, axis=-1).sum() > 20 and np.all(img == EST_RGB, axis=-1).sum() > 20
+    env.close()
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(scene="moon"), "unknown scene 'moon'"),
+    (dict(state_source="oracle"), "unknown state_source 'oracle'.*estimator, ground_truth, imu_only"),
+    (dict(action_mode="thrust"), "unknown action_mode 'thrust'.*velocity, position"),
+    (dict(degradation="view_loss=9:random"), "view_loss K=9"),
+    (dict(render_mode="human"), "render_mode='human'"),
+    (dict(max_episode_steps=0), "max_episode_steps=0"),
+    (dict(wind=3), r"unknown keyword argument\(s\) \['wind'\]"),
+    (dict(model=object()), "model= is used only by state_source='estimator'"),
+])
+def test_bad_kwargs_raise_value_errors(kwargs, match):
+    kwargs = {"state_source": "ground_truth", **kwargs}
+    with pytest.raises(ValueError, match=match):
+        HoverEnv(**kwargs)
+
+
+def test_bad_ids_raise():
+    with pytest.raises(ValueError, match="unknown env id 'tio_gym/Race-v0'.*Hover-v0"):
+        make("tio_gym/Race-v0")
+    with pytest.raises(gym.error.Error):
+        gym.make("tio_gym/Race-v0")
+
+
+@pytest.mark.parametrize("action, match", [
+    ([np.nan, 0, 0, 0], "non-finite"),
+    ([0, 0, 1.5, 0], "out of range"),
+    ([0, 0, 0], r"shape \(4,\)"),
+])
+def test_bad_actions_raise_value_errors(action, match):
+    env = make_env(HoverEnv, "ground_truth")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=match):
+        env.step(np.array(action, dtype=np.float32))
+    env.close()

@@ -1,0 +1,132 @@
+"""The batched envs give each env exactly what a single env gives, with one estimator step per frame."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from stable_baselines3.common.vec_env import VecMonitor
+
+import tio_gym  # noqa: F401
+from envs.flights import FlightBatch, FlightConfig
+from envs.tio_env import HoverEnv, WaypointsEnv
+from envs.vector import HoverVectorEnv, TioSB3VecEnv, TioVectorEnv
+from estimator import TIOFormer, TIOFormerConfig
+
+torch.set_num_threads(1)
+SMALL = dict(d_model=32, cnn_channels=(8, 8, 16), imu_channels=(8, 16, 16), view_ff=32, temporal_ff=48,
+             summary_hidden=32, head_hidden=32, temporal_layers=2)
+KW = dict(flight_config=FlightConfig(diverge_m=50.0), degradation="view_loss=1:random,range_noise=0.005")
+TOL = 1e-5
+
+
+def tiny_model() -> TIOFormer:
+    torch.manual_seed(0)
+    return TIOFormer(TIOFormerConfig(**SMALL)).eval()
+
+
+def _actions(steps, n, seed=0):
+    return np.random.default_rng(seed).uniform(-1, 1, (steps, n, 4)).astype(np.float32)
+
+
+def test_vector_env_matches_n_single_envs_across_an_autoreset():
+    n, steps, seed = 3, 9, 21
+    model = tiny_model()
+    vec = TioVectorEnv("waypoints", n, model=model, max_episode_steps=4, **KW)
+    singles = [WaypointsEnv(model=model, max_episode_steps=4, **KW) for _ in range(n)]
+    calls = []
+    step = vec.flights.source.odometry.step
+    vec.flights.source.odometry.step = lambda *a: calls.append(1) or step(*a)
+    obs, _ = vec.reset(seed=seed)
+    ref = [e.reset(seed=seed + i)[0] for i, e in enumerate(singles)]
+    np.testing.assert_allclose(obs, np.stack(ref), atol=TOL)
+    done, resets = [False] * n, 0
+    for a in _actions(steps, n):
+        obs, rew, term, trunc, _ = vec.step(a)
+        for i, e in enumerate(singles):
+            if done[i]:  # next-step autoreset: the vector env resets this env now
+                o, r, te, tr = e.reset()[0], 0.0, False, False
+                resets += 1
+            else:
+                o, r, te, tr, _ = e.step(a[i])
+            done[i] = te or tr
+            np.testing.assert_allclose(obs[i], o, atol=TOL)
+            assert abs(rew[i] - r) < TOL and (term[i], trunc[i]) == (te, tr)
+    assert len(calls) == 1 + steps  # one batched estimator step per reset and per vector step
+    assert resets >= n  # max_episode_steps=4 < 9 steps: every env went through an autoreset
+    vec.close()
+
+
+def test_make_vec_uses_the_batched_env():
+    vec = gym.make_vec("tio_gym/Hover-v0", num_envs=2, state_source="ground_truth")
+    assert isinstance(vec, HoverVectorEnv)
+    obs, info = vec.reset(seed=0)
+    assert obs.shape == (2, 13) and vec.observation_space.contains(obs) and info["gt_pos"].shape == (2, 3)
+    obs, rew, term, trunc, info = vec.step(np.zeros((2, 4), dtype=np.float32))
+    assert rew.shape == (2,) and info["crashed"].dtype == bool
+    vec.close()
+
+
+def test_a_reset_of_some_slots_leaves_the_other_slots_estimates_untouched():
+    # The SB3 adapter's same-step reset advances only the done slots (the others keep their state).
+    model = tiny_model()
+    rngs = lambda: [np.random.default_rng(s) for s in (1, 2)]  # noqa: E731
+    a, b = FlightBatch(2, "hover", model=model, **KW), FlightBatch(2, "hover", model=model, **KW)
+    ra, rb = rngs(), rngs()
+    acts = _actions(8, 2, seed=3)
+    a.advance(None, np.ones(2, bool), ra)
+    b.advance(None, np.ones(2, bool), rb)
+    for k, act in enumerate(acts):
+        if k == 4:
+            a.advance(None, np.array([True, False]), ra, active=np.array([True, False]))
+        oa = a.advance(act, np.zeros(2, bool), ra).obs
+        ob = b.advance(act, np.zeros(2, bool), rb).obs
+        np.testing.assert_allclose(oa[1], ob[1], atol=TOL)  # slot 1 never notices slot 0's reset
+    single = HoverEnv(model=model, **KW)
+    single.np_random = np.random.default_rng(1)
+    obs = single.reset()[0]
+    for act in acts[:4]:
+        obs = single.step(act[0])[0]
+    obs = single.reset()[0]
+    for act in acts[4:]:
+        obs = single.step(act[0])[0]
+    np.testing.assert_allclose(oa[0], obs, atol=TOL)  # slot 0 flew what a single env flies after its reset
+
+
+def test_sb3_vec_env_autoresets_in_the_same_step_like_single_envs():
+    n, seed = 2, 5
+    model = tiny_model()
+    venv = TioSB3VecEnv("hover", n, model=model, max_episode_steps=3, **KW)
+    singles = [HoverEnv(model=model, max_episode_steps=3, **KW) for _ in range(n)]
+    venv.seed(seed)
+    obs = venv.reset()
+    np.testing.assert_allclose(obs, np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(singles)]), atol=TOL)
+    for a in _actions(7, n):
+        obs, rew, dones, infos = venv.step(a)
+        for i, e in enumerate(singles):
+            o, r, te, tr, _ = e.step(a[i])
+            assert dones[i] == (te or tr) and abs(rew[i] - r) < TOL
+            if dones[i]:
+                np.testing.assert_allclose(infos[i]["terminal_observation"], o, atol=TOL)
+                assert infos[i]["TimeLimit.truncated"] == (tr and not te)
+                o = e.reset()[0]
+            np.testing.assert_allclose(obs[i], o, atol=TOL)
+    monitored = VecMonitor(venv)
+    monitored.reset()
+    assert monitored.step(np.zeros((n, 4), dtype=np.float32))[0].shape == (n, 13)
+    venv.close()
+
+
+def test_vector_env_bad_input_raises():
+    with pytest.raises(ValueError, match="unknown task 'race'"):
+        TioVectorEnv("race", 2, state_source="ground_truth")
+    with pytest.raises(ValueError, match="num_envs=0"):
+        TioVectorEnv("hover", 0, state_source="ground_truth")
+    with pytest.raises(ValueError, match=r"unknown keyword argument\(s\) \['wind'\]"):
+        TioSB3VecEnv("hover", 2, state_source="ground_truth", wind=1)
+    vec = TioVectorEnv("hover", 2, state_source="ground_truth")
+    vec.reset(seed=0)
+    with pytest.raises(ValueError, match="non-finite"):
+        vec.step(np.array([[0, 0, 0, 0], [np.nan, 0, 0, 0]], dtype=np.float32))
+    with pytest.raises(ValueError, match=r"actions must have shape \(2, 4\)"):
+        vec.step(np.zeros((3, 4), dtype=np.float32))
+    vec.close()
