@@ -202,6 +202,9 @@ class Quadrotor:
         p.resetBaseVelocity(self.body_id, vel.tolist(), (r @ omega_body).tolist(), physicsClientId=self.client_id)
         rpm = np.broadcast_to(np.clip(np.asarray(motor_rpm, dtype=np.float64), 0.0, self._max_rpm), (4,))
         self._rpm = rpm.tolist()
+        # pybullet refreshes contacts only in stepSimulation; without this, the first contact check after
+        # a reset would still see the contacts of the pose before it (a crash carried into the next flight).
+        p.performCollisionDetection(physicsClientId=self.client_id)
 
     def apply(self, rpm_cmd: np.ndarray, dt: float, state: QuadState | None = None) -> None:
         """Advance the motors by dt [s] towards rpm_cmd (4,) [rpm] and apply this step's wrench.

@@ -155,3 +155,95 @@ def demo_cmd(args: argparse.Namespace) -> dict[str, Any]:
     print(figures["table"])
     print(f"report: {figures['report']}")
     return figures
+
+
+def _task_params(text: str | None) -> dict[str, Any] | None:
+    """--task-params as a JSON object (the task's config fields, envs.tasks)."""
+    if text is None:
+        return None
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--task-params {text!r} is not JSON ({e.msg}); expected an object like "
+                         f"'{{\"count\": 2}}'") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"--task-params {text!r}: expected a JSON object of the task's config fields")
+    return value
+
+
+def _fly_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--env", required=True, help="tio_gym/Hover-v0, tio_gym/Waypoints-v0 or tio_gym/Explore-v0")
+    p.add_argument("--policy", required=True, help="waypoint, explore or the path of a stable-baselines3 .zip")
+    p.add_argument("--state-source", default="estimator", help="estimator (default), ground_truth or imu_only")
+    p.add_argument("--episodes", type=_positive_int, default=10, help="episodes to fly (default 10)")
+    p.add_argument("--scene", default="empty_room", help="scene name (default empty_room)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode k uses seed + k")
+    p.add_argument("--degradation", default="", help="DESIGN section 8 string, e.g. view_loss=2:random")
+    p.add_argument("--max-steps", type=_positive_int, default=None, help="frames per episode (default: the env's)")
+    p.add_argument("--task-params", default=None, help="the task's config fields as JSON, e.g. '{\"count\": 2}'")
+    p.add_argument("--estimator-checkpoint", default=None,
+                   help="TIO-Former checkpoint for --state-source estimator (default: the shipped one)")
+    p.add_argument("--plots", type=int, default=4, help="episodes to plot (default 4)")
+
+
+@command("fly", "closed-loop episodes of a policy in an env: success, crashes, true error, ATE, coverage",
+         _fly_args)
+def fly_cmd(args: argparse.Namespace) -> dict[str, Any]:
+    from tio_gym.fly import fly
+
+    report = fly(args.env, args.policy, args.state_source, args.episodes, args.scene, args.seed, args.degradation,
+                 args.out, max_episode_steps=args.max_steps, task_params=_task_params(args.task_params),
+                 estimator_checkpoint=args.estimator_checkpoint, plots=args.plots)
+    print(report.pop("table"))
+    print(f"results.json, table.md and {len(report['plots'])} plots in {args.out}")
+    return report
+
+
+def _train_policy_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--env", required=True, help="tio_gym/Hover-v0, tio_gym/Waypoints-v0 or tio_gym/Explore-v0")
+    p.add_argument("--algo", default="ppo", help="ppo (default) or sac")
+    p.add_argument("--steps", type=_positive_int, default=200_000, help="env steps in total (default 200000)")
+    p.add_argument("--n-envs", type=_positive_int, default=8, help="simulations in the batch (default 8)")
+    p.add_argument("--state-source", default="estimator", help="estimator (default), ground_truth or imu_only")
+    p.add_argument("--scene", default="empty_room", help="scene name (default empty_room)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--degradation", default="", help="DESIGN section 8 string")
+    p.add_argument("--tof-obs", action="store_true", help="observe the six ToF grids too")
+    p.add_argument("--action-mode", default="velocity", help="velocity (default) or position")
+    p.add_argument("--max-steps", type=_positive_int, default=None, help="frames per episode (default: the env's)")
+    p.add_argument("--task-params", default=None, help="the task's config fields as JSON")
+    p.add_argument("--checkpoint-every", type=_positive_int, default=None,
+                   help="env steps between checkpoints (default 20000)")
+    p.add_argument("--estimator-checkpoint", default=None,
+                   help="TIO-Former checkpoint for --state-source estimator (default: the shipped one)")
+
+
+@command("train-policy", "train a policy with stable-baselines3 (PPO or SAC) on batched envs", _train_policy_args)
+def train_policy_cmd(args: argparse.Namespace) -> dict[str, Any]:
+    from policies.rl import train_policy
+
+    env_kwargs: dict[str, Any] = {"state_source": args.state_source, "scene": args.scene,
+                                  "degradation": args.degradation, "tof_obs": args.tof_obs,
+                                  "action_mode": args.action_mode, "max_episode_steps": args.max_steps}
+    task_params = _task_params(args.task_params)
+    if task_params is not None:
+        env_kwargs["task_params"] = task_params
+    if args.estimator_checkpoint is not None:
+        if args.state_source != "estimator":
+            raise ValueError(f"--estimator-checkpoint is used only with --state-source estimator, "
+                             f"not {args.state_source!r}")
+        from estimator import load_checkpoint
+
+        env_kwargs["model"] = load_checkpoint(args.estimator_checkpoint)[0]
+    import shlex
+
+    command_line = ("tio-gym train-policy " + " ".join(
+        f"--{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in vars(args).items()
+        if k not in ("command", "json", "tof_obs") and v not in (None, "")) + (" --tof-obs" if args.tof_obs else ""))
+    s = train_policy(args.env, args.algo, args.steps, args.n_envs, args.seed, args.out, env_kwargs,
+                     checkpoint_every=args.checkpoint_every, progress=True,
+                     metadata={"command": command_line, "estimator_checkpoint": args.estimator_checkpoint})
+    print(f"{args.algo} on {args.env} ({args.state_source}, {args.scene}): {s['num_timesteps']} steps in "
+          f"{s['wall_s']:.1f} s ({s['steps_per_s']:.0f} env steps/s); policy {s['policy']}, "
+          f"{len(s['checkpoints'])} checkpoints, TensorBoard logs in {s['tensorboard']}")
+    return s

@@ -1,0 +1,270 @@
+"""Policies on the envs' observations, the SB3 glue, and the `fly` / `train-policy` commands."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import tio_gym  # noqa: F401  (registers the ids)
+from envs.flights import FlightConfig
+from envs.onboard import ActionConfig
+from envs.tasks import REACH_RADIUS_M
+from envs.tio_env import ExploreEnv, HoverEnv, WaypointsEnv
+from envs.tof import VIEW_NAMES
+from estimator import TIOFormer, TIOFormerConfig
+from policies.explore import ExplorerConfig, ReactiveExplorer
+from policies.rl import TrainPolicyConfig, load_policy, train_policy
+from policies.waypoint import WaypointFollower, WaypointFollowerConfig
+from tio_gym.cli import main
+from tio_gym.fly import fly
+
+torch.set_num_threads(1)
+SHORT_COURSE = dict(count=2, min_leg_m=0.5, max_leg_m=0.8)  # two waypoints 0.5-0.8 m apart
+
+
+def _obs(rel=(0.0, 0.0, 0.0), z=1.0, **depth_m) -> np.ndarray:
+    """A level, still observation at height z [m] with every view reading a flat depth_m[view] (default 3 m)."""
+    o = np.zeros(13 + 384, dtype=np.float32)
+    o[2], o[9] = z, 1.0
+    o[10:13] = rel
+    grids = o[13:].reshape(6, 8, 8)
+    for v, name in enumerate(VIEW_NAMES):
+        grids[v] = depth_m.get(name, 3.0) / 4.0
+    return o
+
+
+# -- waypoint follower ----------------------------------------------------------------------------
+
+def test_waypoint_follower_commands_a_capped_velocity_along_the_target_offset():
+    c = WaypointFollowerConfig()
+    pol = WaypointFollower(c)
+    far, near = np.zeros(13, np.float32), np.zeros(13, np.float32)
+    far[10:13] = (3.0, 4.0, -2.0)  # 5 m away horizontally: speed capped, direction kept
+    near[10:13] = (0.1, 0.0, 0.05)
+    a, state = pol.predict(np.stack([far, near]))
+    assert state is None and a.shape == (2, 4) and a.dtype == np.float32
+    np.testing.assert_allclose(a[0], [0.6 * c.max_speed_xy_mps, 0.8 * c.max_speed_xy_mps,
+                                      -c.max_speed_z_mps / 0.5, 0.0], atol=1e-6)
+    np.testing.assert_allclose(a[1], [c.gain_per_s * 0.1, 0.0, c.gain_per_s * 0.05 / 0.5, 0.0], atol=1e-6)
+    single, _ = pol.predict(near)
+    np.testing.assert_array_equal(single, a[1])
+
+
+def test_waypoint_follower_in_position_mode_steps_at_most_max_step_towards_the_target():
+    pol = WaypointFollower(WaypointFollowerConfig(max_step_m=0.5), action_mode="position",
+                           action_config=ActionConfig(pos_step_m=1.0))
+    o = np.zeros(13, np.float32)
+    o[10:13] = (0.0, -2.0, 0.0)
+    a, _ = pol.predict(o)
+    np.testing.assert_allclose(a, [0.0, -0.5, 0.0, 0.0], atol=1e-6)
+
+
+def test_waypoint_follower_rejects_bad_observations_and_configs():
+    with pytest.raises(ValueError, match="shape"):
+        WaypointFollower().predict(np.zeros(5))
+    with pytest.raises(ValueError, match="non-finite"):
+        WaypointFollower().predict(np.full(13, np.nan))
+    with pytest.raises(ValueError, match="gain_per_s"):
+        WaypointFollowerConfig(gain_per_s=-1.0)
+    with pytest.raises(ValueError, match="action_mode"):
+        WaypointFollower(action_mode="thrust")
+
+
+@pytest.mark.parametrize("mode", ["velocity", "position"])
+def test_waypoint_follower_on_ground_truth_reaches_every_waypoint_of_a_short_course(mode):
+    env = WaypointsEnv(state_source="ground_truth", action_mode=mode, task_params=SHORT_COURSE,
+                       max_episode_steps=150)
+    pol = WaypointFollower.from_env(env)
+    obs, info = env.reset(seed=3)
+    for _ in range(150):
+        obs, _, terminated, truncated, info = env.step(pol.predict(obs)[0])
+        if terminated or truncated:
+            break
+    env.close()
+    assert not info["crashed"] and info["waypoint_index"] == 2 and info["is_success"]
+    assert info["target_error_m"] < REACH_RADIUS_M  # the true distance to the last waypoint when it was reached
+
+
+# -- explorer -------------------------------------------------------------------------------------
+
+def test_explorer_cruises_straight_in_the_open_and_stops_and_turns_at_a_wall_ahead():
+    c = ExplorerConfig()
+    pol = ReactiveExplorer(c)
+    a, _ = pol.predict(np.stack([_obs(), _obs(front=0.5, right=1.0)]))
+    np.testing.assert_allclose(a[0], [c.cruise_speed_mps, 0.0, 0.0, 0.0], atol=1e-6)
+    assert a[1, 0] <= 0.0  # no forward motion into the wall
+    assert a[1, 3] == pytest.approx(c.yaw_rate_rad_s)  # turns in place, to the left: the left is more open
+    slowing, _ = ReactiveExplorer(c).predict(_obs(front=1.0))  # within slow_range_m: slower, steering
+    ramp = (1.0 - c.stop_range_m) / (c.slow_range_m - c.stop_range_m)
+    assert slowing[0] == pytest.approx(c.cruise_speed_mps * ramp) and abs(slowing[3]) > 0.0
+
+
+def test_explorer_holds_its_turn_until_the_front_clears_past_clear_range():
+    c = ExplorerConfig()
+    pol = ReactiveExplorer(c)
+    first, _ = pol.predict(_obs(front=0.5, left=1.0))  # blocked: turns right (the right is more open)
+    assert first[3] == pytest.approx(-c.yaw_rate_rad_s)
+    mid, _ = pol.predict(_obs(front=1.0, left=3.0, right=1.0))  # between stop and clear: same turn
+    assert mid[3] == pytest.approx(-c.yaw_rate_rad_s)
+    done, _ = pol.predict(_obs(front=3.0))
+    assert done[3] == pytest.approx(0.0)
+    pol.predict(_obs(front=0.5, left=1.0))
+    again, _ = pol.predict(_obs(front=1.0, left=3.0, right=1.0), episode_start=np.array([True]))
+    assert again[3] > 0.0  # a new episode forgets the right turn in place (a steering tie goes left)
+
+
+def test_explorer_pushes_off_side_walls_and_keeps_floor_and_ceiling_clearance():
+    c = ExplorerConfig()
+    a, _ = ReactiveExplorer(c).predict(np.stack([_obs(left=0.3), _obs(down=0.3), _obs(up=0.2, z=2.0)]))
+    assert a[0, 1] == pytest.approx(-c.side_gain_per_s * (c.side_range_m - 0.3))  # pushed right (-y)
+    assert a[1, 2] > 0.0 and a[2, 2] < 0.0
+    blind, _ = ReactiveExplorer(c).predict(_obs(front=0.0))  # no return reads as max range, not as a wall
+    assert blind[0] == pytest.approx(c.cruise_speed_mps)
+
+
+def test_explorer_needs_the_tof_grids():
+    env = ExploreEnv(state_source="ground_truth")
+    with pytest.raises(ValueError, match="tof_obs=True"):
+        ReactiveExplorer.from_env(env)
+    env.close()
+    with pytest.raises(ValueError, match="shape"):
+        ReactiveExplorer().predict(np.zeros(13))
+
+
+def test_explorer_flies_a_corridor_without_crashing():
+    env = ExploreEnv(scene="corridor", state_source="ground_truth", tof_obs=True, max_episode_steps=300)
+    pol = ReactiveExplorer.from_env(env)
+    obs, info = env.reset(seed=0)
+    start = info["gt_pos"]
+    for _ in range(300):
+        obs, _, terminated, truncated, info = env.step(pol.predict(obs)[0])
+        if terminated or truncated:
+            break
+    env.close()
+    assert truncated and not info["crashed"] and not info["out_of_bounds"]
+    assert np.linalg.norm(info["gt_pos"] - start) > 1.0 and info["coverage"] > 0.02
+
+
+# -- fly ------------------------------------------------------------------------------------------
+
+EPISODE_KEYS = {"seed", "steps", "success", "crashed", "out_of_bounds", "diverged", "final_error_m", "ate_m",
+                "final_est_error_m", "path_length_m", "return"}
+SUMMARY_KEYS = {"episodes", "success_rate", "crash_rate", "final_error_m_mean", "ate_m_mean", "episodes_per_s",
+                "env_steps_per_s", "realtime_factor"}
+
+
+def test_fly_cli_writes_results_table_and_plots(tmp_path):
+    out = tmp_path / "fly"
+    rc = main(["fly", "--env", "tio_gym/Waypoints-v0", "--policy", "waypoint", "--state-source", "ground_truth",
+               "--episodes", "2", "--seed", "3", "--max-steps", "150", "--task-params", json.dumps(SHORT_COURSE),
+               "--plots", "1", "--out", str(out), "--json"])
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())
+    assert len(res["episodes"]) == 2 and EPISODE_KEYS | {"waypoints_reached"} <= set(res["episodes"][0])
+    assert SUMMARY_KEYS | {"waypoints_reached_mean"} <= set(res["summary"])
+    assert res["summary"]["success_rate"] == 1.0 and res["summary"]["ate_m_mean"] == 0.0  # ground truth
+    assert (out / "table.md").read_text().count("| yes |") == 2
+    assert [Path(p).name for p in res["plots"]] == ["paths_000.png"] and (out / "paths_000.png").stat().st_size > 0
+    assert (out / "fly.json").is_file()
+
+
+def test_fly_explore_on_the_estimator_reports_coverage_and_a_nonzero_ate(tmp_path):
+    torch.manual_seed(0)
+    small = TIOFormer(TIOFormerConfig(d_model=32, cnn_channels=(8, 8, 16), imu_channels=(8, 16, 16), view_ff=32,
+                                      temporal_ff=48, summary_hidden=32, head_hidden=32, temporal_layers=2)).eval()
+    res = fly("tio_gym/Explore-v0", "explore", "estimator", 1, out_dir=tmp_path, max_episode_steps=10, model=small,
+              plots=0, progress=False)
+    ep = res["episodes"][0]
+    assert 0.0 < ep["coverage"] <= 1.0 and "coverage_mean" in res["summary"]
+    assert ep["ate_m"] > 0.0 and ep["final_error_m"] is None  # an untrained model drifts; explore has no target
+
+
+def test_fly_starts_an_episode_after_a_crash_uncrashed(tmp_path):
+    # IMU dead reckoning drifts into the wall in episode 0 (seed 0, empty room); episode 1 must start clean.
+    res = fly("tio_gym/Waypoints-v0", "waypoint", "imu_only", 2, out_dir=tmp_path, max_episode_steps=40, plots=0,
+              progress=False)
+    first, second = res["episodes"]
+    assert first["crashed"] and second["steps"] > 1
+
+
+# -- SB3 glue -------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def trained_zip(tmp_path_factory) -> Path:
+    """A PPO policy trained for 64 steps (plumbing, not skill) through the CLI."""
+    out = tmp_path_factory.mktemp("ppo")
+    rc = main(["train-policy", "--env", "tio_gym/Waypoints-v0", "--algo", "ppo", "--steps", "64", "--n-envs", "2",
+               "--state-source", "ground_truth", "--max-steps", "40", "--checkpoint-every", "32", "--out", str(out)])
+    assert rc == 0
+    return out
+
+
+def test_train_policy_cli_writes_policy_checkpoints_and_tensorboard_logs(trained_zip):
+    assert (trained_zip / "policy.zip").is_file() and not list(trained_zip.glob(".*tmp*"))
+    assert sorted(p.name for p in (trained_zip / "checkpoints").glob("*.zip")) == ["ppo_32_steps.zip",
+                                                                                  "ppo_64_steps.zip"]
+    assert list((trained_zip / "tb").rglob("events.out.tfevents.*"))
+    meta = json.loads((trained_zip / "policy.json").read_text())
+    assert meta["num_timesteps"] == 64 and meta["env_kwargs"]["state_source"] == "ground_truth"
+    assert meta["command"].startswith("tio-gym train-policy --env tio_gym/Waypoints-v0")
+
+
+def test_load_policy_reads_the_zip_back_and_flies_it(trained_zip, tmp_path):
+    env = WaypointsEnv(state_source="ground_truth", scene="office")  # other scene bounds, same shape: accepted
+    model = load_policy(trained_zip / "policy.zip", env)
+    obs, _ = env.reset(seed=0)
+    action, _ = model.predict(obs, deterministic=True)
+    env.close()
+    assert action.shape == (4,) and np.all(np.abs(action) <= 1.0)
+    res = fly("tio_gym/Hover-v0", str(trained_zip / "policy.zip"), "ground_truth", 1, out_dir=tmp_path,
+              max_episode_steps=5, plots=0, progress=False)
+    assert res["episodes"][0]["steps"] == 5
+
+
+def test_load_policy_rejects_an_env_with_another_observation_space(trained_zip):
+    env = WaypointsEnv(state_source="ground_truth", tof_obs=True)
+    with pytest.raises(ValueError, match=r"observation space.*\(13,\).*\(397,\)"):
+        load_policy(trained_zip / "policy.zip", env)
+    env.close()
+    office = HoverEnv(state_source="ground_truth", scene="office")
+    with pytest.raises(ValueError, match="observation space"):
+        load_policy(trained_zip / "policy.zip", office, strict_bounds=True)
+    office.close()
+    with pytest.raises(FileNotFoundError):
+        load_policy(trained_zip / "missing.zip")
+    with pytest.raises(ValueError, match="not a stable-baselines3 policy"):
+        load_policy(trained_zip / "policy.json")
+
+
+def test_train_policy_runs_sac_on_the_batched_env(tmp_path):
+    s = train_policy("tio_gym/Hover-v0", "sac", steps=32, n_envs=2, seed=1, out_dir=tmp_path,
+                     env_kwargs={"state_source": "ground_truth", "max_episode_steps": 20,
+                                 "flight_config": FlightConfig()}, tensorboard=False)
+    assert s["num_timesteps"] == 32 and Path(s["policy"]).is_file()
+    assert s["env_kwargs"]["flight_config"] == "<FlightConfig>"
+    assert load_policy(s["policy"]).__class__.__name__ == "SAC"
+
+
+def test_train_policy_config_is_validated():
+    with pytest.raises(ValueError, match="algo"):
+        TrainPolicyConfig(algo="dqn")
+    with pytest.raises(ValueError, match="n_envs"):
+        TrainPolicyConfig(n_envs=0)
+
+
+# -- bad input on the command line ----------------------------------------------------------------
+
+@pytest.mark.parametrize("argv, named", [
+    (["fly", "--env", "tio_gym/Hover-v0", "--policy", "bogus"], "bogus"),
+    (["fly", "--env", "Nope-v0", "--policy", "waypoint"], "tio_gym/Hover-v0"),
+    (["fly", "--env", "tio_gym/Hover-v0", "--policy", "missing.zip"], "missing.zip"),
+    (["fly", "--env", "tio_gym/Hover-v0", "--policy", "waypoint", "--task-params", "{count"], "--task-params"),
+    (["train-policy", "--env", "tio_gym/Hover-v0", "--algo", "dqn"], "dqn"),
+    (["train-policy", "--env", "Nope-v0", "--state-source", "ground_truth"], "Nope-v0"),
+])
+def test_bad_cli_values_give_one_line_errors_and_exit_2(argv, named, tmp_path, capsys):
+    assert main(argv + ["--out", str(tmp_path)]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if not line.startswith("pybullet build time")]
+    assert len(err) == 1 and named in err[0] and err[0].startswith(f"tio-gym {argv[0]}: error:")

@@ -1,0 +1,264 @@
+"""`tio-gym fly`: closed-loop episodes of a policy in a tio-gym env, scored from the truth.
+
+Policies: `waypoint` (policies.waypoint.WaypointFollower), `explore` (policies.explore.ReactiveExplorer,
+the env gets `tof_obs=True`) or the path of a stable-baselines3 `.zip` (policies.rl.load_policy; the env
+observes the ToF grids when the policy was trained on them). Episode k is `reset(seed=seed + k)`, as
+env k of a vector env reset with `seed`.
+
+Success per task: Waypoints, every waypoint reached (true error under 0.25 m, envs.tasks.REACH_RADIUS_M);
+Hover, true final error under 0.25 m and no failure (crash, out of the room, diverged estimate);
+Explore, no crash and never out of the room. Every episode also reports the true final error to the
+current target, the ATE of the estimate against the truth over the episode (RMSE, no alignment,
+estimator.metrics.ate_p) and, for Explore, the coverage. Writes OUT/results.json, OUT/table.md and
+top-view plots of the true and estimated paths for the first few episodes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from envs.registration import ENV_IDS
+from envs.state_source import FRAME_DT_S
+from envs.tasks import REACH_RADIUS_M
+from estimator.metrics import ate_p, path_length
+from policies.rl import load_policy, task_of
+
+BUILTIN_POLICIES = ("waypoint", "explore")
+TOF_OBS_DIM = 13 + 6 * 8 * 8  # observation size with the ToF grids (envs.flights)
+
+
+def _resolve_policy(policy: str) -> tuple[str, Any]:
+    """('waypoint' | 'explore' | 'sb3', loaded SB3 model or None); ValueError for anything else."""
+    if policy in BUILTIN_POLICIES:
+        return policy, None
+    if str(policy).endswith(".zip"):
+        return "sb3", load_policy(policy)
+    raise ValueError(f"unknown policy {policy!r}; expected {' or '.join(BUILTIN_POLICIES)} or the path of a "
+                     f"stable-baselines3 .zip")
+
+
+def make_env(env_id: str, **kwargs: Any) -> Any:
+    """The env of a tio-gym id built from its entry point, unwrapped: `max_episode_steps` goes to the env
+    (gymnasium.make would take it for a TimeLimit wrapper instead)."""
+    import importlib
+
+    if env_id not in ENV_IDS:
+        raise ValueError(f"unknown env id {env_id!r}; expected one of {', '.join(ENV_IDS)}")
+    module, cls = ENV_IDS[env_id][0].split(":")
+    return getattr(importlib.import_module(module), cls)(**kwargs)
+
+
+def _estimator_model(state_source: str, checkpoint: str | os.PathLike | None, model: Any) -> Any:
+    if checkpoint is None:
+        return model
+    if state_source != "estimator":
+        raise ValueError(f"an estimator checkpoint is used only with state_source 'estimator', not {state_source!r}")
+    from estimator import load_checkpoint
+
+    return load_checkpoint(checkpoint)[0]
+
+
+def _episode(env: Any, actor: Any, seed: int, task: str) -> dict[str, Any]:
+    """Fly one episode; its figures and paths."""
+    obs, info = env.reset(seed=seed)
+    if hasattr(actor, "reset"):
+        actor.reset()
+    flights = env.unwrapped.flights
+    t = flights.tasks[0]
+    marks = t.waypoints.copy() if task == "waypoints" else (t.goal[None].copy() if task == "hover" else None)
+    gt, est, total, steps = [info["gt_pos"]], [info["est_pos"]], 0.0, 0
+    terminated = truncated = False
+    while not (terminated or truncated):
+        action, _ = actor.predict(obs, deterministic=True)
+        obs, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32).reshape(4))
+        gt.append(info["gt_pos"])
+        est.append(info["est_pos"])
+        total += float(reward)
+        steps += 1
+    gt, est = np.array(gt), np.array(est)
+    crashed, out, diverged = bool(info["crashed"]), bool(info["out_of_bounds"]), bool(info["diverged"])
+    failed = crashed or out or diverged
+    final_error = None if task == "explore" else float(info["target_error_m"])
+    if task == "waypoints":
+        success = bool(info["is_success"])
+    elif task == "hover":
+        success = not failed and final_error < REACH_RADIUS_M
+    else:
+        success = not (crashed or out)
+    rec: dict[str, Any] = {
+        "seed": seed, "steps": steps, "duration_s": steps * FRAME_DT_S, "success": success, "crashed": crashed,
+        "out_of_bounds": out, "diverged": diverged, "truncated": bool(truncated and not terminated),
+        "final_error_m": final_error, "ate_m": ate_p(est, gt), "final_est_error_m": float(info["est_error_m"]),
+        "path_length_m": path_length(gt), "return": total}
+    if task == "waypoints":
+        rec["waypoints_reached"] = int(info["waypoint_index"])
+        rec["waypoints"] = int(len(marks))
+    if task == "explore":
+        rec["coverage"] = float(info["coverage"])
+    return {"record": rec, "gt": gt, "est": est, "marks": marks}
+
+
+def _mean(values: list[float]) -> float | None:
+    return float(np.mean(values)) if values else None
+
+
+def _summary(records: list[dict[str, Any]], task: str, wall_s: float) -> dict[str, Any]:
+    n = len(records)
+    steps = sum(r["steps"] for r in records)
+    errors = [r["final_error_m"] for r in records if r["final_error_m"] is not None]
+    s: dict[str, Any] = {
+        "episodes": n, "success_rate": sum(r["success"] for r in records) / n,
+        "crash_rate": sum(r["crashed"] for r in records) / n,
+        "out_of_bounds_rate": sum(r["out_of_bounds"] for r in records) / n,
+        "diverged_rate": sum(r["diverged"] for r in records) / n,
+        "final_error_m_mean": _mean(errors), "final_error_m_median": float(np.median(errors)) if errors else None,
+        "ate_m_mean": _mean([r["ate_m"] for r in records]), "ate_m_max": max(r["ate_m"] for r in records),
+        "env_steps": steps, "wall_s": wall_s, "episodes_per_s": n / wall_s, "env_steps_per_s": steps / wall_s,
+        "realtime_factor": steps * FRAME_DT_S / wall_s}
+    if task == "waypoints":
+        s["waypoints_reached_mean"] = _mean([r["waypoints_reached"] for r in records])
+    if task == "explore":
+        s["coverage_mean"] = _mean([r["coverage"] for r in records])
+    return s
+
+
+def _fmt(v: Any, digits: int = 3) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+def markdown_table(report: dict[str, Any]) -> str:
+    """Per-episode rows and the aggregate of a fly report."""
+    task = report["task"]
+    extra = {"waypoints": ("waypoints_reached", "waypoints"), "explore": ("coverage", "coverage"),
+             "hover": None}[task]
+    head = ["episode", "seed", "steps", "success", "crash", "final err (m)", "ATE (m)"]
+    if extra:
+        head.append(extra[1])
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for k, r in enumerate(report["episodes"]):
+        cells = [str(k), str(r["seed"]), str(r["steps"]), _fmt(r["success"]), _fmt(r["crashed"]),
+                 _fmt(r["final_error_m"]), _fmt(r["ate_m"])]
+        if task == "waypoints":
+            cells.append(f"{r['waypoints_reached']}/{r['waypoints']}")
+        elif task == "explore":
+            cells.append(_fmt(r["coverage"]))
+        lines.append("| " + " | ".join(cells) + " |")
+    s = report["summary"]
+    lines.append("")
+    lines.append(f"{report['policy']} on {report['env_id']} ({report['scene']}, state source {report['state_source']}"
+                 f"{', degradation ' + report['degradation'] if report['degradation'] else ''}): "
+                 f"success {100 * s['success_rate']:.0f} %, crash {100 * s['crash_rate']:.0f} %, "
+                 f"final error {_fmt(s['final_error_m_mean'])} m mean, ATE {_fmt(s['ate_m_mean'])} m mean"
+                 + (f", coverage {_fmt(s['coverage_mean'])} mean" if task == "explore" else "")
+                 + f" over {s['episodes']} episodes; {s['env_steps_per_s']:.0f} env steps/s "
+                   f"({s['realtime_factor']:.1f}x real time).")
+    return "\n".join(lines)
+
+
+def _plot(ep: dict[str, Any], scene: Any, title: str, path: Path) -> Path:
+    """Top view of one episode: obstacles, the true (green) and estimated (red) paths, the targets."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
+
+    fig, ax = plt.subplots(figsize=(5, 5))
+    lo, hi = scene.bounds_lo, scene.bounds_hi
+    ax.add_patch(Rectangle(lo[:2], *(hi - lo)[:2], fill=False, ec="k", lw=1.5))
+    for b in scene.boxes:  # furniture and inner walls; floor and ceiling (centres outside the room's z) skipped
+        if lo[2] <= b.center[2] <= hi[2]:
+            ax.add_patch(Rectangle(b.center[:2] - b.half_extents[:2], *(2 * b.half_extents[:2]), color="0.8", lw=0))
+    gt, est = ep["gt"], ep["est"]
+    ax.plot(gt[:, 0], gt[:, 1], "g-", lw=2, label="true")
+    ax.plot(est[:, 0], est[:, 1], "r--", lw=1, label="estimated")
+    ax.plot(*gt[0, :2], "ko", label="start")
+    if ep["record"]["crashed"]:
+        ax.plot(*gt[-1, :2], "kx", ms=10, mew=2, label="crash")
+    if ep["marks"] is not None:
+        m = ep["marks"]
+        ax.plot(m[:, 0], m[:, 1], "b^", label="target" if len(m) == 1 else "waypoints")
+        for i, w in enumerate(m):
+            if len(m) > 1:
+                ax.annotate(str(i + 1), w[:2], textcoords="offset points", xytext=(4, 4), fontsize=8)
+    ax.set(title=title, xlabel="x (m)", ylabel="y (m)", aspect="equal", xlim=(lo[0] - 0.2, hi[0] + 0.2),
+           ylim=(lo[1] - 0.2, hi[1] + 0.2))
+    ax.legend(fontsize=7, loc="best")
+    fig.savefig(path, dpi=90, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int = 10, scene: str = "empty_room",
+        seed: int = 0, degradation: str = "", out_dir: str | os.PathLike = "runs/fly", *,
+        max_episode_steps: int | None = None, task_params: dict | None = None,
+        estimator_checkpoint: str | os.PathLike | None = None, model: Any = None, plots: int = 4,
+        progress: bool = True) -> dict[str, Any]:
+    """Fly `episodes` episodes of `policy` in `env_id` and write the report (module docstring); returns it.
+
+    model: a TIOFormer for the estimator state source (default: the shipped checkpoint, or the one at
+    estimator_checkpoint); task_params: the task's config fields (envs.tasks).
+    """
+    from policies.explore import ReactiveExplorer
+    from policies.rl import check_spaces
+    from policies.waypoint import WaypointFollower
+
+    if env_id not in ENV_IDS:
+        raise ValueError(f"unknown env id {env_id!r}; expected one of {', '.join(ENV_IDS)}")
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes={episodes!r}: expected an integer >= 1")
+    task = task_of(env_id)
+    kind, sb3 = _resolve_policy(policy)
+    tof_obs = kind == "explore" or (kind == "sb3" and sb3.observation_space.shape == (TOF_OBS_DIM,))
+    env = make_env(env_id, scene=scene, state_source=state_source, degradation=degradation, tof_obs=tof_obs,
+               max_episode_steps=max_episode_steps, task_params=task_params,
+               model=_estimator_model(state_source, estimator_checkpoint, model))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        if kind == "waypoint":
+            actor = WaypointFollower.from_env(env)
+        elif kind == "explore":
+            actor = ReactiveExplorer.from_env(env)
+        else:
+            check_spaces(sb3, env, name=f"policy {policy}")
+            actor = sb3
+        from tqdm import tqdm
+
+        flown, t0 = [], time.perf_counter()
+        for k in tqdm(range(episodes), desc="fly", unit="episode", file=sys.stderr, disable=not progress):
+            flown.append(_episode(env, actor, seed + k, task))
+        wall = time.perf_counter() - t0
+        scene_obj = env.unwrapped.flights.scene
+    finally:
+        env.close()
+    records = [e["record"] for e in flown]
+    report: dict[str, Any] = {
+        "env_id": env_id, "task": task, "policy": policy, "state_source": state_source, "scene": scene,
+        "degradation": degradation, "seed": seed, "max_episode_steps": max_episode_steps,
+        "task_params": task_params or {}, "summary": _summary(records, task, wall), "episodes": records}
+    names = []
+    for k, ep in enumerate(flown[:max(plots, 0)]):
+        title = f"{task} ep {k} (seed {seed + k}), {state_source}: {'success' if ep['record']['success'] else 'fail'}"
+        names.append(str(_plot(ep, scene_obj, title, out / f"paths_{k:03d}.png")))
+    report["plots"] = names
+    table = markdown_table(report)
+    (out / "table.md").write_text(table + "\n")
+    tmp = out / ".results.json.tmp"
+    tmp.write_text(json.dumps(report, indent=1))
+    os.replace(tmp, out / "results.json")
+    report["table"] = table
+    return report
