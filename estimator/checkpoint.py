@@ -107,12 +107,23 @@ def load_checkpoint(path, map_location="cpu") -> tuple[TIOFormer, dict]:
     return model.eval(), payload.get("extra", {})
 
 
-def load_pretrained(name: str = "tio_former") -> TIOFormer:
-    """The checkpoint shipped in the repo, estimator/checkpoints/<name>.pt, in eval mode on the CPU."""
+def load_pretrained(name: str = "tio_former", expected_config: TIOFormerConfig | None = None) -> TIOFormer:
+    """The checkpoint shipped in the repo, estimator/checkpoints/<name>.pt, in eval mode on the CPU.
+
+    Its architecture is checked against `expected_config` (default: the default TIOFormerConfig for
+    the shipped ``tio_former``, no check for other names); a mismatch raises ValueError.
+    """
     path = CHECKPOINT_DIR / f"{name}.pt"
     if not path.is_file():
         raise FileNotFoundError(
             f"no pretrained estimator {name!r}: {path} is missing; train one with `tio-gym train-estimator` "
             f"(or estimator.train) and save it there"
         )
-    return load_checkpoint(path)[0]
+    model = load_checkpoint(path)[0]
+    if expected_config is None and name == "tio_former":
+        expected_config = TIOFormerConfig()
+    if expected_config is not None and model.config != expected_config:
+        diff = {k: v for k, v in model.config.to_dict().items() if expected_config.to_dict().get(k) != v}
+        raise ValueError(f"pretrained estimator {name!r} ({path}) has config {diff}, expected "
+                         f"{ {k: expected_config.to_dict()[k] for k in diff} }")
+    return model

@@ -188,10 +188,16 @@ class MemoryAttention(nn.Module):
         self.slot_bias = nn.Parameter(torch.zeros(heads, spec.tokens))
         self.phi_m = None
         if spec.fifo_capacity > 0 and spec.project:
-            # Eq. 6 projection MLP on the pooled [k; v] of an evicted chunk.
+            # Eq. 6 projection MLP on the pooled [k; v] of an evicted chunk, in residual form
+            # phi_m(u) = u + MLP(u) with the MLP's output layer zero-initialised: a summary starts as the
+            # plain chunk mean and learns its correction. With the default init the random summaries
+            # dominated the softmax and training stalled (no translation learnt in 100 steps, measured).
             self.phi_m = nn.Sequential(
-                nn.Linear(2 * d_model, summary_hidden), nn.GELU(), nn.Linear(summary_hidden, 2 * d_model)
+                nn.LayerNorm(2 * d_model), nn.Linear(2 * d_model, summary_hidden), nn.GELU(),
+                nn.Linear(summary_hidden, 2 * d_model),
             )
+            nn.init.zeros_(self.phi_m[-1].weight)
+            nn.init.zeros_(self.phi_m[-1].bias)
 
     def _split(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         q, k, v = self.qkv(x).chunk(3, dim=-1)
@@ -202,7 +208,8 @@ class MemoryAttention(nn.Module):
         """Eq. 6 on pooled keys/values (..., d_model) -> summary (k_bar, v_bar) (..., d_model)."""
         if self.phi_m is None:
             return k_mean, v_mean
-        return self.phi_m(torch.cat([k_mean, v_mean], dim=-1)).chunk(2, dim=-1)
+        u = torch.cat([k_mean, v_mean], dim=-1)
+        return (u + self.phi_m(u)).chunk(2, dim=-1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Whole-sequence form: x (B, T, d) -> (B, T, d), each step seeing exactly its streaming context."""

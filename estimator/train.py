@@ -55,6 +55,11 @@ class TrainConfig:
         val_stride: start spacing of the fixed validation windows [frames] (None = window).
         val_batch_size: validation windows per forward pass.
         select_by: validation figure that picks best.pt: ``loss`` or ``ate_p``.
+        scale_warmup_frac: fraction of all steps over which the L_scale weight ramps from 0 to the paper's
+            0.005. A deviation from the paper's fixed weights: from a near-zero prediction, L_scale pushes
+            every step's |delta_p| outward in whatever direction it points, and with it in full from step 0
+            no translation was learnt in 200 steps (per-frame correlation with the truth ~0), against 0.2-0.35
+            without it (measured on the paper-sized simulated set, 2 CPU threads).
         imu_normalization: ``data`` sets the model's IMU mean/scale from the training windows,
             ``model`` keeps the model config's fixed values.
         seed: seeds the model initialisation and the window sampling.
@@ -81,6 +86,7 @@ class TrainConfig:
     val_batch_size: int = 32
     select_by: str = "loss"
     imu_normalization: str = "data"
+    scale_warmup_frac: float = 0.5
     seed: int = 0
     num_threads: int = 2
     log_every: int = 10
@@ -101,7 +107,7 @@ class TrainConfig:
             at_least(name, 0.0)
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"TrainConfig.lr={self.lr!r}; expected a finite value > 0")
-        for name in ("warmup_frac", "min_lr_frac"):
+        for name in ("warmup_frac", "min_lr_frac", "scale_warmup_frac"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"TrainConfig.{name}={getattr(self, name)!r}; expected in [0, 1]")
         if self.schedule not in SCHEDULES:
@@ -154,12 +160,22 @@ def _forward(model: TIOFormer, batch: dict, device: torch.device) -> dict:
     return model(x, batch["imu"].to(device), preprocess.view_validity(a[:, 1:]))
 
 
-def _batch_loss(model: TIOFormer, batch: dict, config: TrainConfig, device: torch.device) -> tuple[dict, dict]:
+def scale_ramp(step: int, total_steps: int, config: TrainConfig) -> float:
+    """Factor (0..1) on the L_scale weight at optimiser step ``step``: 0 at the start, rising linearly to 1
+    at ``scale_warmup_frac`` of training (1 throughout when scale_warmup_frac is 0)."""
+    ramp = config.scale_warmup_frac * total_steps
+    return 1.0 if ramp <= 0 else min(1.0, step / ramp)
+
+
+def _batch_loss(model: TIOFormer, batch: dict, config: TrainConfig, device: torch.device,
+                scale_factor: float = 1.0) -> tuple[dict, dict]:
     out = _forward(model, batch, device)
     terms = tio_loss(
         out["delta_p"], out["delta_phi"], batch["delta_p"].to(device), batch["delta_phi"].to(device),
         batch["rot"][:, 0].to(device), config.loss,
     )
+    if scale_factor != 1.0:
+        terms["loss"] = terms["loss"] - (1.0 - scale_factor) * config.loss.w_scale * terms["scale"]
     return terms, out
 
 
@@ -287,7 +303,8 @@ def train(
                 lr = lr_at(state["global_step"], total_steps, config)
                 for g in optimizer.param_groups:
                     g["lr"] = lr
-                terms, _ = _batch_loss(model, batch, config, device)
+                terms, _ = _batch_loss(model, batch, config, device,
+                                       scale_ramp(state["global_step"], total_steps, config))
                 if not torch.isfinite(terms["loss"]):
                     raise FloatingPointError(f"training loss became {float(terms['loss'])} at step {state['global_step']}")
                 optimizer.zero_grad(set_to_none=True)

@@ -186,3 +186,13 @@ def test_evaluate_segments_and_strapdown_baseline(flights):
     res_m = evaluate(TIOFormer(TINY), [long], name="tiny")
     assert res_m["row"]["num_sequences"] == len(bounds)
     assert res_m["trajectories"][0]["pos_est"].shape == res_m["trajectories"][0]["pos_gt"].shape
+
+
+def test_scale_term_weight_ramps_in_over_the_configured_fraction():
+    from estimator.train import TrainConfig, scale_ramp
+
+    cfg = TrainConfig(scale_warmup_frac=0.5)
+    assert [scale_ramp(s, 100, cfg) for s in (0, 25, 50, 99)] == [0.0, 0.5, 1.0, 1.0]
+    assert scale_ramp(0, 100, TrainConfig(scale_warmup_frac=0.0)) == 1.0
+    with pytest.raises(ValueError, match="scale_warmup_frac"):
+        TrainConfig(scale_warmup_frac=1.5)

@@ -73,7 +73,7 @@ def train_variant(variant: str, data: str | os.PathLike, out_dir: str | os.PathL
         raise ValueError(f"unknown variant {variant!r}; expected one of {', '.join(VARIANTS)}")
     v = VARIANTS[variant]
     train_seqs, val_seqs = load_split(data, "train"), load_split(data, "val")
-    cfg = TrainConfig(epochs=epochs, seed=seed, augment=v.augment, num_threads=threads,
+    cfg = TrainConfig(epochs=epochs, seed=seed, augment=v.augment, num_threads=threads, select_by="ate_p",
                       max_steps_per_epoch=max_steps_per_epoch)
     out = Path(out_dir) / variant
     summary = train(v.model, train_seqs, val_seqs, out, cfg, progress=progress, resume=resume)
