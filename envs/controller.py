@@ -146,11 +146,7 @@ class CascadedController:
 
         # Velocity PID -> acceleration command (world).
         ex, ey, ez = cx - vx, cy - vy, cz - vz
-        lim = cfg.vel_int_limit
-        ix, iy, iz = self._vel_int
-        kx, ky, kz = cfg.vel_ki
-        ix, iy, iz = (_clip(ix + kx * ex * dt, lim), _clip(iy + ky * ey * dt, lim), _clip(iz + kz * ez * dt, lim))
-        self._vel_int = (ix, iy, iz)
+        ix, iy, iz = self._vel_int = _integrate(self._vel_int, cfg.vel_ki, (ex, ey, ez), dt, cfg.vel_int_limit)
         ffx, ffy, ffz = _floats(target.acc)
         kx, ky, kz = cfg.vel_kp
         ax, ay, az = kx * ex + ix + ffx, ky * ey + iy + ffy, kz * ez + iz + ffz
@@ -199,11 +195,7 @@ class CascadedController:
 
         # Body-rate PID (D on the measured rate) -> angular acceleration -> torque J alpha + w x J w.
         ex, ey, ez = cx - wx, cy - wy, cz - wz
-        lim = cfg.rate_int_limit
-        ix, iy, iz = self._rate_int
-        kx, ky, kz = cfg.rate_ki
-        ix, iy, iz = (_clip(ix + kx * ex * dt, lim), _clip(iy + ky * ey * dt, lim), _clip(iz + kz * ez * dt, lim))
-        self._rate_int = (ix, iy, iz)
+        ix, iy, iz = self._rate_int = _integrate(self._rate_int, cfg.rate_ki, (ex, ey, ez), dt, cfg.rate_int_limit)
         kx, ky, kz = cfg.rate_kp
         ax, ay, az = kx * ex + ix, ky * ey + iy, kz * ez + iz
         if self._prev_omega is not None and dt > 0.0:
@@ -240,6 +232,12 @@ class CascadedController:
 def _floats(v: np.ndarray | tuple | list) -> list[float]:
     """A small vector as a list of Python floats."""
     return v.tolist() if isinstance(v, np.ndarray) else [float(x) for x in v]
+
+
+def _integrate(integ: tuple[float, float, float], ki: tuple[float, float, float],
+               err: tuple[float, float, float], dt: float, lim: float) -> tuple[float, float, float]:
+    """Anti-windup integrator step: each axis integ + ki * err * dt, clipped to +-lim."""
+    return tuple(_clip(i + k * e * dt, lim) for i, k, e in zip(integ, ki, err))  # type: ignore[return-value]
 
 
 def _clip(x: float, lim: float) -> float:
