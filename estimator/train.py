@@ -55,11 +55,12 @@ class TrainConfig:
         val_stride: start spacing of the fixed validation windows [frames] (None = window).
         val_batch_size: validation windows per forward pass.
         select_by: validation figure that picks best.pt: ``loss`` or ``ate_p``.
-        scale_warmup_frac: fraction of all steps over which the L_scale weight ramps from 0 to the paper's
-            0.005. A deviation from the paper's fixed weights: from a near-zero prediction, L_scale pushes
-            every step's |delta_p| outward in whatever direction it points, and with it in full from step 0
-            no translation was learnt in 200 steps (per-frame correlation with the truth ~0), against 0.2-0.35
-            without it (measured on the paper-sized simulated set, 2 CPU threads).
+        aux_start_frac, aux_full_frac: a curriculum on the paper's fixed weights (a deviation): the auxiliary
+            terms L_mh^p, L_mh^R, L_scale and L_res are off for the first aux_start_frac of all steps, then
+            ramp linearly to the paper's weights at aux_full_frac. With the full objective from step 0 no
+            translation was learnt in 200 steps (per-frame correlation with the truth ~0.0), against 0.2-0.4
+            with L_step alone: from a near-zero prediction, L_scale pushes each step's |delta_p| outward in
+            whatever direction it points (measured on the paper-sized simulated set, 2 CPU threads).
         imu_normalization: ``data`` sets the model's IMU mean/scale from the training windows,
             ``model`` keeps the model config's fixed values.
         seed: seeds the model initialisation and the window sampling.
@@ -86,7 +87,8 @@ class TrainConfig:
     val_batch_size: int = 32
     select_by: str = "loss"
     imu_normalization: str = "data"
-    scale_warmup_frac: float = 0.5
+    aux_start_frac: float = 0.35
+    aux_full_frac: float = 0.65
     seed: int = 0
     num_threads: int = 2
     log_every: int = 10
@@ -107,9 +109,12 @@ class TrainConfig:
             at_least(name, 0.0)
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"TrainConfig.lr={self.lr!r}; expected a finite value > 0")
-        for name in ("warmup_frac", "min_lr_frac", "scale_warmup_frac"):
+        for name in ("warmup_frac", "min_lr_frac", "aux_start_frac", "aux_full_frac"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"TrainConfig.{name}={getattr(self, name)!r}; expected in [0, 1]")
+        if self.aux_full_frac < self.aux_start_frac:
+            raise ValueError(f"TrainConfig.aux_full_frac={self.aux_full_frac} must be >= aux_start_frac="
+                             f"{self.aux_start_frac}")
         if self.schedule not in SCHEDULES:
             raise ValueError(f"TrainConfig.schedule={self.schedule!r}; expected one of {SCHEDULES}")
         if self.select_by not in SELECT_BY:
@@ -160,22 +165,25 @@ def _forward(model: TIOFormer, batch: dict, device: torch.device) -> dict:
     return model(x, batch["imu"].to(device), preprocess.view_validity(a[:, 1:]))
 
 
-def scale_ramp(step: int, total_steps: int, config: TrainConfig) -> float:
-    """Factor (0..1) on the L_scale weight at optimiser step ``step``: 0 at the start, rising linearly to 1
-    at ``scale_warmup_frac`` of training (1 throughout when scale_warmup_frac is 0)."""
-    ramp = config.scale_warmup_frac * total_steps
-    return 1.0 if ramp <= 0 else min(1.0, step / ramp)
+def aux_weight(step: int, total_steps: int, config: TrainConfig) -> float:
+    """Factor (0..1) on the auxiliary loss weights (L_mh^p, L_mh^R, L_scale, L_res) at optimiser step
+    ``step``: 0 before ``aux_start_frac`` of training, then rising linearly to 1 at ``aux_full_frac``."""
+    start, full = config.aux_start_frac * total_steps, config.aux_full_frac * total_steps
+    if step >= full:
+        return 1.0
+    return 0.0 if step < start else (step - start) / max(full - start, 1.0)
 
 
 def _batch_loss(model: TIOFormer, batch: dict, config: TrainConfig, device: torch.device,
-                scale_factor: float = 1.0) -> tuple[dict, dict]:
+                aux: float = 1.0) -> tuple[dict, dict]:
+    """The paper's loss terms of one batch; ``loss`` weighs the auxiliary terms by ``aux`` (curriculum)."""
     out = _forward(model, batch, device)
     terms = tio_loss(
         out["delta_p"], out["delta_phi"], batch["delta_p"].to(device), batch["delta_phi"].to(device),
         batch["rot"][:, 0].to(device), config.loss,
     )
-    if scale_factor != 1.0:
-        terms["loss"] = terms["loss"] - (1.0 - scale_factor) * config.loss.w_scale * terms["scale"]
+    if aux != 1.0:
+        terms["loss"] = terms["step"] + aux * (terms["loss"] - terms["step"])
     return terms, out
 
 
@@ -304,7 +312,7 @@ def train(
                 for g in optimizer.param_groups:
                     g["lr"] = lr
                 terms, _ = _batch_loss(model, batch, config, device,
-                                       scale_ramp(state["global_step"], total_steps, config))
+                                       aux_weight(state["global_step"], total_steps, config))
                 if not torch.isfinite(terms["loss"]):
                     raise FloatingPointError(f"training loss became {float(terms['loss'])} at step {state['global_step']}")
                 optimizer.zero_grad(set_to_none=True)

@@ -83,7 +83,9 @@ def flights():
 
 
 def _cfg(**kw):
-    base = dict(window=12, batch_size=4, epochs=2, samples_per_epoch=24, lr=3e-3, num_threads=1, log_every=2, seed=0)
+    # The paper objective from the first step (no curriculum), so that epoch losses are comparable.
+    base = dict(window=12, batch_size=4, epochs=2, samples_per_epoch=24, lr=3e-3, num_threads=1, log_every=2, seed=0,
+                aux_start_frac=0.0, aux_full_frac=0.0)
     return TrainConfig(**(base | kw))
 
 
@@ -188,11 +190,11 @@ def test_evaluate_segments_and_strapdown_baseline(flights):
     assert res_m["trajectories"][0]["pos_est"].shape == res_m["trajectories"][0]["pos_gt"].shape
 
 
-def test_scale_term_weight_ramps_in_over_the_configured_fraction():
-    from estimator.train import TrainConfig, scale_ramp
+def test_auxiliary_loss_weights_follow_the_curriculum():
+    from estimator.train import TrainConfig, aux_weight
 
-    cfg = TrainConfig(scale_warmup_frac=0.5)
-    assert [scale_ramp(s, 100, cfg) for s in (0, 25, 50, 99)] == [0.0, 0.5, 1.0, 1.0]
-    assert scale_ramp(0, 100, TrainConfig(scale_warmup_frac=0.0)) == 1.0
-    with pytest.raises(ValueError, match="scale_warmup_frac"):
-        TrainConfig(scale_warmup_frac=1.5)
+    cfg = TrainConfig(aux_start_frac=0.2, aux_full_frac=0.6)
+    assert [aux_weight(s, 100, cfg) for s in (0, 19, 20, 40, 60, 99)] == [0.0, 0.0, 0.0, 0.5, 1.0, 1.0]
+    assert aux_weight(0, 100, TrainConfig(aux_start_frac=0.0, aux_full_frac=0.0)) == 1.0
+    with pytest.raises(ValueError, match="aux_full_frac"):
+        TrainConfig(aux_start_frac=0.5, aux_full_frac=0.4)
