@@ -31,6 +31,7 @@ def trained(small_dataset, tmp_path_factory) -> Path:
     ckpt = runs / "ckpts"
     ckpt.mkdir()
     (ckpt / "naive.pt").write_bytes(Path(s["best_path"]).read_bytes())
+    (ckpt / "naive.train.json").write_text(json.dumps(s, default=str))
     return ckpt
 
 
@@ -44,7 +45,7 @@ def test_splits_load_as_flight_sequences(small_dataset):
 def test_eval_writes_the_main_table_with_dead_reckoning_and_each_checkpoint(small_dataset, trained, tmp_path):
     out = tmp_path / "eval"
     assert main(["eval-estimator", "--data", str(small_dataset), "--checkpoints", str(trained),
-                 "--out", str(out), "--json"]) == 0
+                 "--out", str(out), "--json", "--model-card"]) == 0
     report = json.loads((out / "results.json").read_text())
     methods = [r["method"] for r in report["rows"]]
     assert methods == ["IMU dead reckoning", VARIANTS["naive"].label]
@@ -53,6 +54,8 @@ def test_eval_writes_the_main_table_with_dead_reckoning_and_each_checkpoint(smal
     table = (out / "table.md").read_text()
     assert table.startswith("| Method | ATE_p (m)") and "IMU dead reckoning" in table
     assert list(out.glob("traj_*.png"))
+    card = (trained / "MODEL_CARD.md").read_text()
+    assert "--variant naive --epochs 1 --ship" in card and "| IMU dead reckoning |" in card
 
 
 def test_export_onnx_reports_parity_over_test_flights(small_dataset, trained, tmp_path, monkeypatch):

@@ -211,12 +211,53 @@ def training_throughput(steps: int = 6, threads: int = 2) -> Figure:
                   f"{steps} steps of {b} x {L} frames, {np.mean(times[1:]):.2f} s per step")
 
 
+def _env_steps_per_s(make: Callable[[], Any], steps: int, batch: int) -> float:
+    """Env steps per wall second of `steps` zero-action steps (times `batch` envs per step)."""
+    env = make()
+    env.reset(seed=0)
+    action = np.zeros(env.action_space.shape, dtype=np.float32)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(action)
+        if batch == 1 and (term or trunc):
+            env.reset()
+    wall = time.perf_counter() - t0
+    env.close()
+    return steps * batch / wall
+
+
+def env_realtime_factor(steps: int = 300) -> list[Figure]:
+    """Hover env steps on one core as a real-time factor (one step = 1/15 s of flight), ground truth and
+    with the estimator in the loop; and the vector env with N = 8 against 8 separate envs."""
+    import torch
+
+    from envs.tio_env import HoverEnv
+    from envs.vector import HoverVectorEnv
+
+    torch.set_num_threads(1)
+    model, which = _bench_model()
+    figs = []
+    for source in ("ground_truth", "estimator"):
+        kw = {"model": model} if source == "estimator" else {}
+        sps = _env_steps_per_s(lambda: HoverEnv(scene="office", state_source=source, **kw), steps, 1)
+        figs.append(Figure(f"Hover env real-time factor, {source} (1 core)", sps / 15.0, "x",
+                           ">= 25x" if source == "estimator" else "reported", sps / 15.0 >= 25 or source != "estimator",
+                           f"{sps:.0f} env steps/s over {steps} steps ({which} estimator)"))
+    single = figs[-1].value * 15.0
+    vec = _env_steps_per_s(lambda: HoverVectorEnv(num_envs=8, scene="office", state_source="estimator", model=model),
+                           steps // 4, 8)
+    figs.append(Figure("vector env N=8 / 8 separate envs (estimator)", vec / single, "x", ">= 1.5x", vec / single >= 1.5,
+                       f"{vec:.0f} vs {single:.0f} env steps/s, one batched estimator call per step"))
+    return figs
+
+
 BENCHES: dict[str, Callable[[], Figure | list[Figure]]] = {
     "sim": sim_realtime_factor,
     "collect": paper_collection_wall_time,
     "latency": estimator_step_latency,
     "memory": estimator_memory_bound,
     "train": training_throughput,
+    "env": env_realtime_factor,
 }
 
 

@@ -116,6 +116,8 @@ def _eval_est_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variants", nargs="+", default=None,
                    help="checkpoints to evaluate (default: every one in estimator/checkpoints)")
     p.add_argument("--checkpoints", default=None, help="folder of <variant>.pt files (default: the shipped ones)")
+    p.add_argument("--model-card", action="store_true",
+                   help="rewrite estimator/checkpoints/MODEL_CARD.md from this evaluation")
 
 
 @command("eval-estimator", "open-loop metrics on a dataset's test split, against the baselines", _eval_est_args)
@@ -123,6 +125,10 @@ def eval_estimator_cmd(args: argparse.Namespace) -> dict[str, Any]:
     from tio_gym.estimation import CHECKPOINT_DIR, evaluate_all
 
     report = evaluate_all(args.data, args.out, args.variants, args.checkpoints or CHECKPOINT_DIR)
+    if args.model_card:
+        from tio_gym.estimation import write_model_card
+
+        print(f"model card: {write_model_card(report, checkpoint_dir=args.checkpoints or CHECKPOINT_DIR)}")
     print((Path(args.out) / "table.md").read_text(), end="")
     print(f"test flights: {report['test_flights']}; table, results.json and plots in {args.out}")
     return report

@@ -7,6 +7,7 @@ import dataclasses
 import json
 import os
 import shutil
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -76,9 +77,10 @@ def train_variant(variant: str, data: str | os.PathLike, out_dir: str | os.PathL
     cfg = TrainConfig(epochs=epochs, seed=seed, augment=v.augment, num_threads=threads, select_by="ate_p",
                       max_steps_per_epoch=max_steps_per_epoch)
     out = Path(out_dir) / variant
+    t0 = time.perf_counter()
     summary = train(v.model, train_seqs, val_seqs, out, cfg, progress=progress, resume=resume)
     summary = {"variant": variant, "data": str(data), "train_flights": len(train_seqs),
-               "val_flights": len(val_seqs), **summary}
+               "val_flights": len(val_seqs), "wall_s": time.perf_counter() - t0, **summary}
     if ship:
         CHECKPOINT_DIR.mkdir(parents=True, exist_ok=True)
         tmp = CHECKPOINT_DIR / f".{variant}.pt.tmp"
@@ -147,6 +149,54 @@ def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: 
     (out / "results.json").write_text(json.dumps(_plain(report), indent=1))
     report["plots"] = [str(p) for p in _plot_trajectories(results, out, plots)]
     return report
+
+
+def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike = CHECKPOINT_DIR) -> Path:
+    """Write checkpoint_dir/MODEL_CARD.md: data, commands, training figures and the test-split table from
+    `evaluate_all`'s report (re-made by `tio-gym eval-estimator --data DIR --model-card`)."""
+    ckpt = Path(checkpoint_dir)
+    lines = ["# Shipped estimator checkpoints", "",
+             "Made by these commands on a 2-core CPU machine (no GPU):", "", "```bash",
+             "tio-gym collect --preset paper --workers 2 --out data/paper"]
+    trained = []
+    for name in VARIANTS:
+        info = ckpt / f"{name}.train.json"
+        if (ckpt / f"{name}.pt").is_file() and info.is_file():
+            s = json.loads(info.read_text())
+            trained.append((name, s))
+            lines.append(f"tio-gym train-estimator --data data/paper --variant {name} "
+                         f"--epochs {s['train_config']['epochs']} --ship")
+    lines += [f"tio-gym eval-estimator --data {report['data']} --model-card", "```", "",
+              "## Training", "",
+              "| checkpoint | model | parameters | epochs | optimiser steps | best epoch (val ATE) | train frames/s | wall |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for name, s in trained:
+        m = s["model_config"]
+        lines.append(f"| `{name}.pt` | fusion {m['fusion']}, memory {m['memory']}, inputs {m['inputs']} | "
+                     f"{s['num_parameters']:,} | {s['epochs_run']} | {s['global_step']} | {s['best_epoch']} "
+                     f"({s['best_val'].get('ate_p', float('nan')):.3f} m) | {s['train_frames_per_s']:.0f} | "
+                     f"{s.get('wall_s', float('nan')) / 60:.1f} min |")
+    if trained:
+        tc = trained[0][1]["train_config"]
+        lines += ["", f"Data: `{trained[0][1]['data']}`, {trained[0][1]['train_flights']} training and "
+                  f"{trained[0][1]['val_flights']} validation flights (random flights, 70:15:15 per scene). "
+                  f"Windows of {tc['window']} frames, batch {tc['batch_size']}, AdamW lr {tc['lr']} "
+                  f"(cosine, {tc['warmup_frac']:.0%} warm-up), the paper's loss and degradation augmentation; the "
+                  f"auxiliary loss terms are off for the first {tc['aux_start_frac']:.0%} of steps and reach the "
+                  f"paper's weights at {tc['aux_full_frac']:.0%} (see estimator/train.py). Best checkpoint by "
+                  "validation ATE. One seed per model (the paper reports three)."]
+    lines += ["", "## Test split (open loop from the initial pose, 4-7 m segments)", "",
+              f"{report['test_flights']} test flights (held-out random flights and every canonical path).", "",
+              markdown_table(report["rows"]), "", "ATE_p by scene (m):", "",
+              "| method | " + " | ".join(sorted(next(iter(report["ate_by_scene"].values())))) + " |",
+              "| --- |" + " --- |" * len(next(iter(report["ate_by_scene"].values())))]
+    for method, by in report["ate_by_scene"].items():
+        lines.append(f"| {method} | " + " | ".join(f"{by[k]:.3f}" for k in sorted(by)) + " |")
+    path = ckpt / "MODEL_CARD.md"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, path)
+    return path
 
 
 def _plot_trajectories(results: dict[str, Any], out: Path, count: int) -> list[Path]:
