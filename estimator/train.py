@@ -61,6 +61,10 @@ class TrainConfig:
             translation was learnt in 200 steps (per-frame correlation with the truth ~0.0), against 0.2-0.4
             with L_step alone: from a near-zero prediction, L_scale pushes each step's |delta_p| outward in
             whatever direction it points (measured on the paper-sized simulated set, 2 CPU threads).
+            Switching them on after 35 % of a 35-epoch run then erased most of what L_step had learnt
+            (validation correlation 0.44 -> 0.1 within 8 epochs): once predictions are noisy, L_scale,
+            in its linear regime on every step, pulls all |delta_p| down. The shipped checkpoint therefore
+            trains on L_step alone (aux_start_frac = aux_full_frac = 1, the paper's single-step ablation).
         imu_normalization: ``data`` sets the model's IMU mean/scale from the training windows,
             ``model`` keeps the model config's fixed values.
         seed: seeds the model initialisation and the window sampling.

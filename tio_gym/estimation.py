@@ -65,9 +65,13 @@ def load_split(folder: str | os.PathLike, split: str) -> list[FlightSequence]:
 
 def train_variant(variant: str, data: str | os.PathLike, out_dir: str | os.PathLike, epochs: int,
                   seed: int = 0, resume: bool = False, ship: bool = False, progress: bool = True,
-                  max_steps_per_epoch: int | None = None, threads: int = 2) -> dict[str, Any]:
+                  max_steps_per_epoch: int | None = None, threads: int = 2, aux_start: float = 0.35,
+                  aux_full: float = 0.65) -> dict[str, Any]:
     """Train one named variant on a dataset's train split (validating on val); optionally copy the best
-    checkpoint into estimator/checkpoints/<variant>.pt with the training summary beside it."""
+    checkpoint into estimator/checkpoints/<variant>.pt with the training summary beside it.
+
+    aux_start / aux_full: the curriculum of the auxiliary loss terms (TrainConfig.aux_start_frac /
+    aux_full_frac); 1 and 1 train on L_step alone (the paper's single-step ablation)."""
     from estimator.train import TrainConfig, train
 
     if variant not in VARIANTS:
@@ -75,7 +79,7 @@ def train_variant(variant: str, data: str | os.PathLike, out_dir: str | os.PathL
     v = VARIANTS[variant]
     train_seqs, val_seqs = load_split(data, "train"), load_split(data, "val")
     cfg = TrainConfig(epochs=epochs, seed=seed, augment=v.augment, num_threads=threads, select_by="ate_p",
-                      max_steps_per_epoch=max_steps_per_epoch)
+                      max_steps_per_epoch=max_steps_per_epoch, aux_start_frac=aux_start, aux_full_frac=aux_full)
     out = Path(out_dir) / variant
     t0 = time.perf_counter()
     summary = train(v.model, train_seqs, val_seqs, out, cfg, progress=progress, resume=resume)
