@@ -124,9 +124,14 @@ def _plots(rec: FlightRecord, methods: dict[str, tuple[np.ndarray, np.ndarray]],
         ax.plot(gt[:, i], gt[:, j], "k-", lw=2, label="truth")
         for name, (pos, _) in methods.items():
             ax.plot(pos[:, i], pos[:, j], lw=1, label=name)
+        # Frame the truth: an estimate that drifts off (IMU dead reckoning) leaves the plot.
+        for lim, c in ((ax.set_xlim, i), (ax.set_ylim, j)):
+            lo, hi = gt[:, c].min(), gt[:, c].max()
+            pad = max(1.0, 0.5 * (hi - lo))
+            lim(lo - pad, hi + pad)
         ax.set(xlabel=f"{lx} (m)", ylabel=f"{ly} (m)", aspect="equal")
     axes[0].legend(fontsize=8)
-    fig.suptitle("paths from the initial pose, unaligned")
+    fig.suptitle("paths from the initial pose, unaligned (framed on the truth)")
     fig.savefig(out / "paths.png", dpi=90, bbox_inches="tight")
     plt.close(fig)
 

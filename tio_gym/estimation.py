@@ -221,6 +221,9 @@ def _plot_trajectories(results: dict[str, Any], out: Path, count: int) -> list[P
             est = res["trajectories"][k]["pos_est"]
             ax.plot(est[:, 0], est[:, 1], lw=1, label=res["row"]["method"])
         ax.plot(*gt[0, :2], "ko")
+        pad = max(1.0, 0.5 * float(np.ptp(gt[:, :2], axis=0).max()))  # frame the truth; drifting estimates leave
+        ax.set_xlim(gt[:, 0].min() - pad, gt[:, 0].max() + pad)
+        ax.set_ylim(gt[:, 1].min() - pad, gt[:, 1].max() + pad)
         ax.set(title=first[k]["name"], xlabel="x (m)", ylabel="y (m)", aspect="equal")
         ax.legend(fontsize=7)
         path = out / f"traj_{k:03d}.png"
