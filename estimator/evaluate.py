@@ -20,7 +20,9 @@ from estimator.model import TIOFormer
 from estimator.strapdown import strapdown
 
 Degrade = Callable[[np.ndarray, np.ndarray, np.random.Generator], tuple[np.ndarray, np.ndarray]]
-ESTIMATORS = ("strapdown",)
+# Non-learned references: IMU strapdown dead reckoning, and "zero_motion" (the pose held at the start:
+# the score of an estimator that has learnt no motion at all).
+ESTIMATORS = ("strapdown", "zero_motion")
 
 
 @torch.no_grad()
@@ -98,7 +100,10 @@ def evaluate(
     per_seq, trajs = [], []
     for k, seg in enumerate(segs):
         if isinstance(estimator, str):
-            dp, dphi = strapdown_increments(seg)
+            if estimator == "strapdown":
+                dp, dphi = strapdown_increments(seg)
+            else:
+                dp = dphi = np.zeros((seg.num_frames - 1, 3))
         else:
             dp, dphi = predict_increments(estimator, seg, degrade, np.random.default_rng([seed, k]))
         rot_gt = seg.rot

@@ -48,14 +48,14 @@ def test_eval_writes_the_main_table_with_dead_reckoning_and_each_checkpoint(smal
                  "--out", str(out), "--json", "--model-card"]) == 0
     report = json.loads((out / "results.json").read_text())
     methods = [r["method"] for r in report["rows"]]
-    assert methods == ["IMU dead reckoning", VARIANTS["naive"].label]
+    assert methods == ["IMU dead reckoning", "zero motion (reference)", VARIANTS["naive"].label]
     for r in report["rows"]:
         assert r["num_sequences"] >= 1 and np.isfinite(r["ate_p"]) and r["ate_p"] > 0
     table = (out / "table.md").read_text()
     assert table.startswith("| Method | ATE_p (m)") and "IMU dead reckoning" in table
     assert list(out.glob("traj_*.png"))
     card = (trained / "MODEL_CARD.md").read_text()
-    assert "--variant naive --epochs 1 --ship" in card and "| IMU dead reckoning |" in card
+    assert "--variant naive --epochs 1 --aux-start 0.35 --aux-full 0.65 --ship" in card and "| IMU dead reckoning |" in card
 
 
 def test_export_onnx_reports_parity_over_test_flights(small_dataset, trained, tmp_path, monkeypatch):

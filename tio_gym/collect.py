@@ -75,11 +75,17 @@ def fly(job: FlightJob, config: SimConfig) -> FlightRecord:
 def _record(sim: Simulation, traj: Any, job: FlightJob, config: SimConfig, attempt: int,
             duration_s: float) -> FlightRecord | None:
     ctrl = CascadedController(config.quad, ControllerConfig())
-    dt = 1.0 / config.imu.rate_hz
+    rate = config.imu.rate_hz
+    dt = 1.0 / rate
+    # The setpoints at every control time, sampled in one vectorised call (per-call sampling cost a third
+    # of the simulation's time, measured).
+    sp = traj.sample(np.arange(int(np.ceil(duration_s * rate)) + 2) * dt)
+    last = len(sp.yaw) - 1
 
     def controller(t: float, gyro: np.ndarray, acc: np.ndarray, truth: Any) -> np.ndarray:
-        sp = traj.sample(max(t, 0.0))
-        target = Setpoint(pos=sp.pos, vel=sp.vel, acc=sp.acc, yaw=float(sp.yaw), yaw_rate=float(sp.yaw_rate))
+        k = min(max(int(round(t * rate)), 0), last)
+        target = Setpoint(pos=sp.pos[k], vel=sp.vel[k], acc=sp.acc[k], yaw=float(sp.yaw[k]),
+                          yaw_rate=float(sp.yaw_rate[k]))
         # Motion-capture lab: position, velocity and attitude from the truth, body rates from the gyro.
         return ctrl.compute(truth.pos, truth.vel, truth.quat, gyro, target, dt)
 

@@ -134,7 +134,8 @@ def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     names = variants or [n for n in VARIANTS if (Path(checkpoint_dir) / f"{n}.pt").is_file()]
-    results = {"strapdown": evaluate("strapdown", test, name="IMU dead reckoning")}
+    results = {"strapdown": evaluate("strapdown", test, name="IMU dead reckoning"),
+               "zero_motion": evaluate("zero_motion", test, name="zero motion (reference)")}
     for n in names:
         if n not in VARIANTS:
             raise ValueError(f"unknown variant {n!r}; expected one of {', '.join(VARIANTS)}")
@@ -168,8 +169,9 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
         if (ckpt / f"{name}.pt").is_file() and info.is_file():
             s = json.loads(info.read_text())
             trained.append((name, s))
-            lines.append(f"tio-gym train-estimator --data data/paper --variant {name} "
-                         f"--epochs {s['train_config']['epochs']} --ship")
+            tc = s["train_config"]
+            lines.append(f"tio-gym train-estimator --data data/paper --variant {name} --epochs {tc['epochs']} "
+                         f"--aux-start {tc['aux_start_frac']:g} --aux-full {tc['aux_full_frac']:g} --ship")
     lines += [f"tio-gym eval-estimator --data {report['data']} --model-card", "```", "",
               "## Training", "",
               "| checkpoint | model | parameters | epochs | optimiser steps | best epoch (val ATE) | train frames/s | wall |",
@@ -185,10 +187,12 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
         lines += ["", f"Data: `{trained[0][1]['data']}`, {trained[0][1]['train_flights']} training and "
                   f"{trained[0][1]['val_flights']} validation flights (random flights, 70:15:15 per scene). "
                   f"Windows of {tc['window']} frames, batch {tc['batch_size']}, AdamW lr {tc['lr']} "
-                  f"(cosine, {tc['warmup_frac']:.0%} warm-up), the paper's loss and degradation augmentation; the "
-                  f"auxiliary loss terms are off for the first {tc['aux_start_frac']:.0%} of steps and reach the "
-                  f"paper's weights at {tc['aux_full_frac']:.0%} (see estimator/train.py). Best checkpoint by "
-                  "validation ATE. One seed per model (the paper reports three)."]
+                  f"(cosine, {tc['warmup_frac']:.0%} warm-up), the paper's degradation augmentation, and "
+                  + ("L_step alone (the paper's single-step ablation; why in estimator/train.py, TrainConfig)"
+                     if tc["aux_start_frac"] >= 1 else
+                     f"the paper's loss with its auxiliary terms off for the first {tc['aux_start_frac']:.0%} of "
+                     f"steps, at the paper's weights from {tc['aux_full_frac']:.0%}")
+                  + ". Best checkpoint by validation ATE. One seed per model (the paper reports three)."]
     lines += ["", "## Test split (open loop from the initial pose, 4-7 m segments)", "",
               f"{report['test_flights']} test flights (held-out random flights and every canonical path).", "",
               markdown_table(report["rows"]), "", "ATE_p by scene (m):", "",
@@ -196,6 +200,15 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
               "| --- |" + " --- |" * len(next(iter(report["ate_by_scene"].values())))]
     for method, by in report["ate_by_scene"].items():
         lines.append(f"| {method} | " + " | ".join(f"{by[k]:.3f}" for k in sorted(by)) + " |")
+    ref = next((r for r in report["rows"] if r["method"].startswith("zero motion")), None)
+    if ref is not None:
+        lines += ["", "## Against the zero-motion reference", "",
+                  "A learned estimator earns its keep only below the ATE of holding the initial pose:", ""]
+        for r in report["rows"]:
+            if r is not ref and not r["method"].startswith("IMU dead"):
+                change = 100.0 * (r["ate_p"] / ref["ate_p"] - 1.0)
+                lines.append(f"- {r['method']}: ATE_p {r['ate_p']:.3f} m, {change:+.0f} % against "
+                             f"{ref['ate_p']:.3f} m{'' if change < 0 else ' (no better than not moving)'}")
     path = ckpt / "MODEL_CARD.md"
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text("\n".join(lines) + "\n")
