@@ -97,7 +97,8 @@ class StreamLog:
     omega: list[np.ndarray] = field(default_factory=list)
 
     def arrays(self) -> dict[str, np.ndarray]:
-        return {k: np.asarray(v) for k, v in dataclasses.asdict(self).items()}
+        # Not dataclasses.asdict: it deep-copies every sample (4 ms per simulated second, measured).
+        return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
 
 class Simulation:

@@ -202,10 +202,13 @@ class ToFArray:
         if pos.shape not in ((3,), (6, 3)) or quat.shape not in ((4,), (6, 4)):
             raise ValueError(f"ToFArray.capture: pos {pos.shape} must be (3,) or (6, 3) and quat "
                              f"{quat.shape} (4,) or (6, 4)")
-        rot = np.broadcast_to(quat_to_matrix(quat), (6, 3, 3))
-        pos = np.broadcast_to(pos, (6, 3))
-        origin = pos + np.einsum("vij,vj->vi", rot, self._origin_b)  # (6, 3)
-        dirs = np.einsum("vij,vabkj->vabki", rot, self._dirs)  # (6, 8, 8, K, 3) world
+        rot = quat_to_matrix(quat)
+        if rot.ndim == 2:  # one pose for all views: plain matrix products (einsum costs more here)
+            origin = pos + self._origin_b @ rot.T  # (6, 3)
+            dirs = self._dirs @ rot.T  # (6, 8, 8, K, 3) world
+        else:
+            origin = pos + np.einsum("vij,vj->vi", rot, self._origin_b)
+            dirs = np.einsum("vij,vabkj->vabki", rot, self._dirs)
         start = np.broadcast_to(origin[:, None, None, None, :], dirs.shape).reshape(-1, 3)
         dirs_f = dirs.reshape(-1, 3)
         length = self._length.reshape(-1)
@@ -217,7 +220,7 @@ class ToFArray:
         uid_c = np.where(known, uid, 0)
         refl = np.where(known, scene.reflectivity_by_body[uid_c], 0.0)
         specular = known & scene.specular_by_body[uid_c]
-        cos_inc = np.abs(np.einsum("nc,nc->n", normal, dirs_f))
+        cos_inc = np.abs((normal * dirs_f).sum(axis=1))
         signal = refl * cos_inc / np.maximum(dist, 1e-3) ** 2
         signal = np.where(specular & (cos_inc < self._cos_cone), 0.0, signal)
         signal = np.where(hit, signal, 0.0).reshape(6, GRID, GRID, self._k2)
@@ -254,10 +257,11 @@ class ToFArray:
         end = start + dirs * length[:, None]
         res = p.rayTestBatch(start, end, numThreads=self.num_threads, collisionFilterMask=mask,
                              physicsClientId=client_id)
-        n = len(res)
-        uid = np.fromiter((r[0] for r in res), dtype=np.int64, count=n)
-        frac = np.fromiter((r[2] for r in res), dtype=np.float64, count=n)
-        normal = np.fromiter((x for r in res for x in r[4]), dtype=np.float64, count=3 * n).reshape(n, 3)
+        # One transpose of pybullet's tuples in C (zip) beats three generator passes over them.
+        uid_t, _, frac_t, _, normal_t = zip(*res)
+        uid = np.array(uid_t, dtype=np.int64)
+        frac = np.array(frac_t, dtype=np.float64)
+        normal = np.array(normal_t, dtype=np.float64)
         dist = frac * length
         if ignore_body is not None:
             # Fallback when the drone's filter group includes the static bit: re-cast past its hull.

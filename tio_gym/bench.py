@@ -25,10 +25,10 @@ class Figure:
         return f"| {self.name} | {self.value:,.3g} {self.unit} | {self.target} | {'yes' if self.ok else 'NO'} | {self.how} |"
 
 
-def sim_realtime_factor(scene: str = "office", flight_s: float = 30.0, seed: int = 0) -> Figure:
+def sim_realtime_factor(scene: str = "office", flight_s: float = 120.0, seed: int = 0) -> Figure:
     """Flight time / wall time of one simulation on one core, all sensors on, flying a random trajectory."""
     from envs.simulation import SimConfig, Simulation
-    from tio_gym.collect import FlightJob, _record
+    from tio_gym.collect import FlightJob, record_flight
 
     job = FlightJob(scene, "random", seed, flight_s)
     config = SimConfig()
@@ -37,7 +37,7 @@ def sim_realtime_factor(scene: str = "office", flight_s: float = 30.0, seed: int
 
         traj = make_trajectory("random", sim.scene, np.random.default_rng(seed), duration_s=flight_s)
         t0 = time.perf_counter()
-        rec = _record(sim, traj, job, config, 0, flight_s)
+        rec = record_flight(sim, traj, job, config, 0, flight_s)
         wall = time.perf_counter() - t0
     if rec is None:
         raise RuntimeError(f"benchmark flight in {scene} crashed; cannot time it")

@@ -65,27 +65,31 @@ def fly(job: FlightJob, config: SimConfig) -> FlightRecord:
             rng = np.random.default_rng([job.seed, attempt])
             params = {"duration_s": job.duration_s, **job.trajectory_params}
             traj = make_trajectory(job.trajectory, sim.scene, rng, **params)
-            rec = _record(sim, traj, job, config, attempt, min(job.duration_s, traj.duration_s))
+            rec = record_flight(sim, traj, job, config, attempt, min(job.duration_s, traj.duration_s))
             if rec is not None:
                 return rec
             last_error = f"crashed into body {sim.crash_body} (attempt {attempt})"
     raise FlightCrashed(f"{job.file}: every one of {MAX_ATTEMPTS} trajectories crashed; last: {last_error}")
 
 
-def _record(sim: Simulation, traj: Any, job: FlightJob, config: SimConfig, attempt: int,
-            duration_s: float) -> FlightRecord | None:
+def record_flight(sim: Simulation, traj: Any, job: FlightJob, config: SimConfig, attempt: int,
+                  duration_s: float) -> FlightRecord | None:
+    """Fly `traj` for `duration_s` [s] on ground truth (motion-capture lab: position, velocity and attitude
+    from the truth, body rates from the gyro) and return the record, or None if the drone crashed."""
     ctrl = CascadedController(config.quad, ControllerConfig())
     rate = config.imu.rate_hz
     dt = 1.0 / rate
     # The setpoints at every control time, sampled in one vectorised call (per-call sampling cost a third
     # of the simulation's time, measured).
     sp = traj.sample(np.arange(int(np.ceil(duration_s * rate)) + 2) * dt)
-    last = len(sp.yaw) - 1
+    # As Python floats: the controller works on floats, and numpy views cost more than the arithmetic.
+    pos, vel, acc_ff = sp.pos.tolist(), sp.vel.tolist(), sp.acc.tolist()
+    yaw, yaw_rate = sp.yaw.tolist(), sp.yaw_rate.tolist()
+    last = len(yaw) - 1
 
     def controller(t: float, gyro: np.ndarray, acc: np.ndarray, truth: Any) -> np.ndarray:
         k = min(max(int(round(t * rate)), 0), last)
-        target = Setpoint(pos=sp.pos[k], vel=sp.vel[k], acc=sp.acc[k], yaw=float(sp.yaw[k]),
-                          yaw_rate=float(sp.yaw_rate[k]))
+        target = Setpoint(pos=pos[k], vel=vel[k], acc=acc_ff[k], yaw=yaw[k], yaw_rate=yaw_rate[k])
         # Motion-capture lab: position, velocity and attitude from the truth, body rates from the gyro.
         return ctrl.compute(truth.pos, truth.vel, truth.quat, gyro, target, dt)
 

@@ -19,7 +19,7 @@ from estimator.data import FlightSequence
 from estimator.evaluate import strapdown_increments
 from estimator.metrics import integrate, trajectory_metrics
 from policies.trajectories import make_trajectory
-from tio_gym.collect import FlightJob, _record
+from tio_gym.collect import FlightJob, record_flight
 from tio_gym.dataset import FlightRecord
 from tio_gym.inspect import VIEWS
 
@@ -63,7 +63,7 @@ def run_demo(out_dir: str | Path = "runs/demo") -> dict[str, Any]:
     t0 = time.perf_counter()
     with Simulation(SCENE, SEED, config) as sim:
         traj = make_trajectory(TRAJECTORY, sim.scene, np.random.default_rng(SEED), duration_s=DURATION_S)
-        rec = _record(sim, traj, job, config, 0, DURATION_S)
+        rec = record_flight(sim, traj, job, config, 0, DURATION_S)
     sim_wall = time.perf_counter() - t0
     if rec is None:
         raise RuntimeError("the demo flight crashed into the scene")
