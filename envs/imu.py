@@ -133,6 +133,7 @@ class Imu:
             self.bias_acc += n[3]
         else:
             gyro, acc = omega.copy(), force.copy()
-        np.clip(gyro, -c.gyro_saturation, c.gyro_saturation, out=gyro)
-        np.clip(acc, -c.acc_saturation, c.acc_saturation, out=acc)
+        # Saturation with the bare ufuncs: np.clip's Python wrapper costs more than the clipping on (B, 3).
+        np.minimum(np.maximum(gyro, -c.gyro_saturation, out=gyro), c.gyro_saturation, out=gyro)
+        np.minimum(np.maximum(acc, -c.acc_saturation, out=acc), c.acc_saturation, out=acc)
         return gyro, acc
