@@ -26,10 +26,11 @@ ESTIMATORS = ("strapdown", "zero_motion")
 
 
 @torch.no_grad()
-def predict_increments(
+def model_outputs(
     model: TIOFormer, seq: FlightSequence, degrade: Degrade | None = None, rng: np.random.Generator | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Model increments (delta_p (T-1, 3) [m], delta_phi (T-1, 3) [rad]) float64 of a whole flight.
+) -> dict[str, np.ndarray | None]:
+    """The model's whole-flight outputs as float64 numpy: ``delta_p`` (T-1, 3) [m], ``delta_phi`` (T-1, 3)
+    [rad] and ``view_attn`` (T-1, heads, V) of the IMU-guided fusion (None for the other fusions).
 
     ``degrade(range_m, A, rng) -> (range_m, A)`` (e.g. ``estimator.augment.pixel_loss`` bound to a
     ratio and mode) is applied to the (T, 6, 8, 8) arrays after the reliability mask, before imputation.
@@ -49,7 +50,18 @@ def predict_increments(
     model.eval()
     out = model(x, imu, preprocess.view_validity(a[:, 1:]))
     model.train(was_training)
-    return out["delta_p"][0].double().cpu().numpy(), out["delta_phi"][0].double().cpu().numpy()
+    attn = out.get("view_attn")
+    return {"delta_p": out["delta_p"][0].double().cpu().numpy(), "delta_phi": out["delta_phi"][0].double().cpu().numpy(),
+            "view_attn": None if attn is None else attn[0].double().cpu().numpy()}
+
+
+def predict_increments(
+    model: TIOFormer, seq: FlightSequence, degrade: Degrade | None = None, rng: np.random.Generator | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Model increments (delta_p (T-1, 3) [m], delta_phi (T-1, 3) [rad]) float64 of a whole flight
+    (:func:`model_outputs` without the attention)."""
+    out = model_outputs(model, seq, degrade, rng)
+    return out["delta_p"], out["delta_phi"]
 
 
 def strapdown_increments(seq: FlightSequence) -> tuple[np.ndarray, np.ndarray]:

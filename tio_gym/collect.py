@@ -5,11 +5,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import multiprocessing as mp
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Iterable
 
 import numpy as np
 from tqdm import tqdm
@@ -19,6 +18,7 @@ from envs.simulation import SimConfig, Simulation
 from envs.controller import CascadedController, ControllerConfig, Setpoint
 from policies.trajectories import TRAJECTORY_KINDS, make_trajectory
 from tio_gym import __version__
+from tio_gym.backend import check_backend, run_items
 from tio_gym.dataset import (
     DatasetError, FlightRecord, manifest_entry, read_attrs, write_manifest, write_sequence,
 )
@@ -188,15 +188,19 @@ def _worker(args: tuple[FlightJob, SimConfig, str]) -> dict[str, Any]:
 
 
 def collect(jobs: Iterable[FlightJob], out_dir: str | os.PathLike, config: SimConfig | None = None,
-            workers: int = 1, progress: bool = True, split_seed: int = 0) -> dict[str, Any]:
+            workers: int = 1, progress: bool = True, split_seed: int = 0, backend: str = "local",
+            address: str | None = None) -> dict[str, Any]:
     """Record every job not already complete in `out_dir`, then write manifest.json.
 
+    backend / address: where the flights run (tio_gym.backend.run_items); each file depends only on
+    its job, so every backend writes the same files.
     Returns a summary: files written, skipped (already complete), failed, flight seconds and metres.
     """
     config = config or SimConfig()
     jobs = list(jobs)
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
+    check_backend(backend, address)
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -214,13 +218,7 @@ def collect(jobs: Iterable[FlightJob], out_dir: str | os.PathLike, config: SimCo
     skipped = len(entries)
     failures: list[str] = []
     bar = tqdm(total=len(jobs), initial=skipped, unit="flight", desc="collect", disable=not progress)
-    results: Iterator[dict[str, Any]]
-    pool = None
-    if workers > 1 and len(todo) > 1:
-        pool = mp.get_context("spawn").Pool(min(workers, len(todo)))
-        results = pool.imap_unordered(_worker, [(j, config, str(out)) for j in todo])
-    else:
-        results = (_worker((j, config, str(out))) for j in todo)
+    results = run_items(_worker, [(j, config, str(out)) for j in todo], backend, workers, address)
     try:
         for res in results:
             if "error" in res:
@@ -232,9 +230,7 @@ def collect(jobs: Iterable[FlightJob], out_dir: str | os.PathLike, config: SimCo
             bar.set_postfix(flight_s=f"{sum(e['duration_s'] for e in entries):.0f}")
     finally:
         bar.close()
-        if pool is not None:
-            pool.terminate()
-            pool.join()
+        results.close()
     write_manifest(out, entries, split_seed)
     return {"files": len(entries), "written": len(entries) - skipped, "skipped": skipped,
             "failed": failures, "flight_s": sum(e["duration_s"] for e in entries),

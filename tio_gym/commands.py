@@ -26,6 +26,14 @@ def _collect_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=60.0, help="seconds per flight (default 60)")
     p.add_argument("--workers", type=_positive_int, default=1, help="worker processes (default 1)")
     p.add_argument("--no-noise", action="store_true", help="turn every sensor noise source off")
+    _backend_args(p)
+
+
+def _backend_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", choices=["local", "ray"], default="local",
+                   help="local: a process pool of --workers (default); ray: Ray tasks, on --address or a "
+                        "local Ray instance of --workers CPUs")
+    p.add_argument("--address", default=None, help="Ray cluster address (HOST:PORT, ray://HOST:PORT or auto)")
 
 
 @command("collect", "record flights flown on ground truth into a dataset folder (HDF5 + manifest.json)",
@@ -47,7 +55,7 @@ def collect_cmd(args: argparse.Namespace) -> dict[str, Any]:
     config = SimConfig()
     if args.no_noise:
         config = config.without_noise()
-    summary = collect(jobs, out, config, workers=args.workers)
+    summary = collect(jobs, out, config, workers=args.workers, backend=args.backend, address=args.address)
     print(f"{summary['files']} files in {summary['out']} ({summary['written']} written, "
           f"{summary['skipped']} already complete): {summary['flight_s']:.0f} s, {summary['length_m']:.0f} m")
     for err in summary["failed"]:
@@ -258,3 +266,49 @@ def train_policy_cmd(args: argparse.Namespace) -> dict[str, Any]:
           f"{s['wall_s']:.1f} s ({s['steps_per_s']:.0f} env steps/s); policy {s['policy']}, "
           f"{len(s['checkpoints'])} checkpoints, TensorBoard logs in {s['tensorboard']}")
     return s
+
+
+def _stress_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", choices=["paper", "quick"], default="paper",
+                   help="paper: the full sweep (default); quick: one seed, fewer levels, a few minutes")
+    p.add_argument("--config", default=None, help="YAML sweep file of StressConfig fields, over the preset")
+    p.add_argument("--data", default=None, help="dataset folder with a test split (default: the preset's)")
+    p.add_argument("--checkpoints", default=None, help="folder of <variant>.pt files (default: the shipped ones)")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="seeds (default: the preset's)")
+    p.add_argument("--scenes", nargs="+", default=None, help="closed-loop scenes (default: the preset's)")
+    p.add_argument("--degradation", action="append", default=None,
+                   help="closed-loop degradation string (repeat for several; '' for the clean run)")
+    p.add_argument("--max-segments", type=_positive_int, default=None, help="open-loop test segments at most")
+    p.add_argument("--episodes", type=_positive_int, default=None,
+                   help="closed-loop episodes per scene, degradation and seed")
+    p.add_argument("--workers", type=_positive_int, default=1, help="worker processes (default 1)")
+    _backend_args(p)
+
+
+@command("stress", "sweep degradations x scenes x seeds, open and closed loop: report, results and figures",
+         _stress_args)
+def stress_cmd(args: argparse.Namespace) -> dict[str, Any]:
+    import dataclasses
+
+    from tio_gym.stress import PRESETS, load_config, stress
+
+    config = PRESETS[args.preset]
+    if args.config:
+        config = load_config(args.config, config)
+    overrides = {k: v for k, v in (("data", args.data), ("checkpoints", args.checkpoints), ("seeds", args.seeds),
+                                   ("scenes", args.scenes), ("closed_degradations", args.degradation),
+                                   ("max_segments", args.max_segments), ("closed_episodes", args.episodes))
+                 if v is not None}
+    config = dataclasses.replace(config, **overrides)
+    summary = stress(config, args.out, backend=args.backend, workers=args.workers, address=args.address)
+    for v, h in summary.get("views_headline", {}).items():
+        print(f"lost views, {v}: mean relative ATE increase {h['mean_rel_ate_pct']:.1f} %, "
+              f"mean failure {h['mean_failure_pct']:.1f} %")
+    for v, h in summary.get("pixels_headline", {}).items():
+        print(f"missing pixels {h['ratio']:g}, {v}: ATE {h['ate_ratio']['mean']:.2f}x clean, "
+              f"failure {h['failure_pct']['mean']:.0f} %")
+    for r in summary.get("closed", []):
+        print(f"closed loop {r['state_source']} {r['degradation'] or 'clean'}: success {r['success_pct']['mean']:.0f} %"
+              f", crash {r['crash_pct']['mean']:.0f} % over {r['episodes']} episodes")
+    print(f"report: {summary['report']}")
+    return summary

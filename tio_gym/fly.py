@@ -65,8 +65,9 @@ def _estimator_model(state_source: str, checkpoint: str | os.PathLike | None, mo
     return load_checkpoint(checkpoint)[0]
 
 
-def _episode(env: Any, actor: Any, seed: int, task: str) -> dict[str, Any]:
-    """Fly one episode; its figures and paths."""
+def fly_episode(env: Any, actor: Any, seed: int, task: str) -> dict[str, Any]:
+    """Fly one episode from reset(seed=seed): its record (module docstring), true and estimated positions
+    (gt, est: (steps + 1, 3)) and the targets (marks)."""
     obs, info = env.reset(seed=seed)
     if hasattr(actor, "reset"):
         actor.reset()
@@ -240,7 +241,7 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
 
         flown, t0 = [], time.perf_counter()
         for k in tqdm(range(episodes), desc="fly", unit="episode", file=sys.stderr, disable=not progress):
-            flown.append(_episode(env, actor, seed + k, task))
+            flown.append(fly_episode(env, actor, seed + k, task))
         wall = time.perf_counter() - t0
         scene_obj = env.unwrapped.flights.scene
     finally:

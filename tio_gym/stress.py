@@ -1,0 +1,728 @@
+"""`tio-gym stress`: how the estimator, and the waypoint follower that trusts it, hold up under
+degraded sensing (the paper's Experiments on directional degradation, controlled missing and
+view attention), swept over degradations x scenes x seeds.
+
+Four experiments, each a set of independent cells (one model x degradation x seed on the recorded
+test segments, or one scene x degradation x seed of closed-loop episodes), run on a backend
+(tio_gym.backend) and saved one file per cell as it finishes, so an interrupted sweep resumes from
+the cells it finished:
+
+- ``views``: open loop on the 4-7 m test segments with K views lost (persistent / random / burst),
+  cross-attention (``tio_former``) against concatenation fusion (``concat``): the relative ATE increase
+  ATE_K / ATE_clean - 1 and the failure rate (segments with EDR > 20 %, estimator.metrics);
+- ``pixels``: open loop with a fraction RHO of the valid pixels lost, the augmented model against the
+  one trained without augmentation (``no_aug``): ATE, ATE / ATE_clean and the failure rate;
+- ``closed``: the waypoint follower (policies.waypoint) in tio_gym/Waypoints-v0 on the estimator,
+  each scene under each degradation, with ground truth as the ceiling: success and crash rate;
+- ``attention``: the IMU-guided view attention (mean over heads) by the dominant direction of the
+  true body-frame motion, over frames faster than ATTENTION_MIN_SPEED_M_S.
+
+Open-loop degradations are the envs' own (envs.degradation.DegradationApplier on the raw frames;
+segment k draws from ``numpy.random.default_rng([seed, k])``); the terms that act on the simulator
+(imu_noise, no_return) are closed-loop only. Every figure is a mean with the sample standard deviation
+over seeds and the count behind it. With one trained model per variant, the seeds vary the
+degradation draws (open loop) and the episodes (closed loop), not the training.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from envs.degradation import PIXEL_LOSS_MODES, VIEW_LOSS_MODES, DegradationApplier, parse_degradation
+from envs.scenes import SCENE_NAMES
+from estimator.data import FlightSequence
+from tio_gym.backend import run_items
+from tio_gym.estimation import CHECKPOINT_DIR, VARIANTS
+
+VIEW_NAMES = ("front", "right", "back", "down", "left", "up")  # DESIGN section 4 order
+# Dominant body-frame motion axis -> the view looking that way (DESIGN section 4 boresights).
+MOTION_TO_VIEW = {(0, 1): 0, (1, -1): 1, (0, -1): 2, (2, -1): 3, (1, 1): 4, (2, 1): 5}
+ATTENTION_MIN_SPEED_M_S = 0.1  # m/s, frames slower than this have no meaningful direction of motion
+FRAME_DT_S = 1.0 / 15.0  # s, ToF frame period (DESIGN section 3)
+FAILURE_EDR_PCT = 20.0  # %, a segment fails beyond this endpoint drift rate (DESIGN section 10)
+# The paper's figures this sweep is compared against (Experiments: directional degradation, controlled missing).
+PAPER_VIEW_LOSS_REL_ATE_PCT = {"cross_attention": 57.0, "concat": 152.0}  # mean over 1-5 lost views
+PAPER_MAX_AUG_ATE_RATIO_AT_70 = 2.5  # the augmented model stays below this multiple of its clean ATE
+CLOSED_ENV_ID = "tio_gym/Waypoints-v0"
+EXPERIMENTS = ("views", "pixels", "closed", "attention")
+
+
+def _tuple(value: Any, name: str) -> tuple:
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+        raise ValueError(f"stress config {name}={value!r}: expected a list")
+    return tuple(value)
+
+
+@dataclass(frozen=True)
+class StressConfig:
+    """What `tio-gym stress` sweeps; an empty list (or attention_variant "") turns an experiment off.
+
+    Attributes:
+        data: dataset folder whose test split gives the open-loop segments.
+        checkpoints: folder of the estimator checkpoints (<variant>.pt); default the shipped ones.
+        seeds: degradation / episode seeds; every figure is a mean and std over them.
+        view_counts: numbers K of lost views (1..6); view_modes: persistent | random | burst.
+        view_variants: checkpoints compared under view loss (the paper: cross-attention, concat).
+        pixel_ratios: missing-pixel fractions RHO in (0, 1]; pixel_mode: discrete | patch | burst.
+        pixel_variants: checkpoints compared under missing pixels (augmented, not augmented).
+        max_segments: open loop on at most this many test segments, evenly spaced (None = all).
+        scenes: closed-loop scenes.
+        closed_degradations: degradation strings flown closed loop ("" = clean).
+        closed_episodes: episodes per scene, degradation and seed (episode k of seed s: reset seed 1000 s + k).
+        closed_variant: the checkpoint the closed-loop estimator runs.
+        closed_max_steps: frames per closed-loop episode (None = the env's default).
+        attention_variant: the checkpoint whose view attention is mapped ("" = off; needs cross-attention).
+    """
+
+    data: str = "data/paper"
+    checkpoints: str = str(CHECKPOINT_DIR)
+    seeds: tuple[int, ...] = (0, 1, 2)
+    view_counts: tuple[int, ...] = (1, 2, 3, 4, 5)
+    view_modes: tuple[str, ...] = VIEW_LOSS_MODES
+    view_variants: tuple[str, ...] = ("tio_former", "concat")
+    pixel_ratios: tuple[float, ...] = (0.1, 0.3, 0.5, 0.7)
+    pixel_mode: str = "discrete"
+    pixel_variants: tuple[str, ...] = ("tio_former", "no_aug")
+    max_segments: int | None = None
+    scenes: tuple[str, ...] = ("corridor", "office", "pantry", "meeting_room")
+    closed_degradations: tuple[str, ...] = ("", "view_loss=1:persistent", "view_loss=3:random",
+                                            "pixel_loss=0.3:patch", "pixel_loss=0.5:burst", "range_noise=0.02",
+                                            "no_return=black+glass")
+    closed_episodes: int = 2
+    closed_variant: str = "tio_former"
+    closed_max_steps: int | None = None
+    attention_variant: str = "tio_former"
+
+    def __post_init__(self) -> None:
+        for name in ("seeds", "view_counts", "view_modes", "view_variants", "pixel_ratios", "pixel_variants",
+                     "scenes", "closed_degradations"):
+            object.__setattr__(self, name, _tuple(getattr(self, name), name))
+        if not self.seeds or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in self.seeds):
+            raise ValueError(f"stress config seeds={list(self.seeds)}: expected at least one integer >= 0")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ValueError(f"stress config seeds={list(self.seeds)}: repeated seed")
+        for k in self.view_counts:
+            if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= 6:
+                raise ValueError(f"stress config view_counts: {k!r} is not a number of lost views in 1..6")
+        _choices("view_modes", self.view_modes, VIEW_LOSS_MODES)
+        if self.pixel_mode not in PIXEL_LOSS_MODES:
+            raise ValueError(f"stress config pixel_mode={self.pixel_mode!r}; expected one of {PIXEL_LOSS_MODES}")
+        for r in self.pixel_ratios:
+            if isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 < r <= 1.0:
+                raise ValueError(f"stress config pixel_ratios: {r!r} is not a missing-pixel fraction in (0, 1]")
+        for name in ("view_variants", "pixel_variants"):
+            _choices(name, getattr(self, name), tuple(VARIANTS))
+        for name in ("closed_variant", "attention_variant"):
+            v = getattr(self, name)
+            if v and v not in VARIANTS:
+                raise ValueError(f"stress config {name}={v!r}; expected one of {', '.join(VARIANTS)}")
+        if self.attention_variant and VARIANTS[self.attention_variant].model.fusion != "cross_attention":
+            raise ValueError(f"stress config attention_variant={self.attention_variant!r} has no view attention "
+                             f"(fusion {VARIANTS[self.attention_variant].model.fusion})")
+        _choices("scenes", self.scenes, SCENE_NAMES)
+        for d in self.closed_degradations:
+            if not isinstance(d, str):
+                raise ValueError(f"stress config closed_degradations: {d!r} is not a degradation string")
+            parse_degradation(d)  # ValueError naming the bad term
+        for name in ("closed_episodes",):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"stress config {name}={v!r}; expected an integer >= 1")
+        for name in ("max_segments", "closed_max_steps"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise ValueError(f"stress config {name}={v!r}; expected an integer >= 1 or null")
+        if self.closed_degradations and not self.scenes:
+            raise ValueError("stress config: closed_degradations need at least one scene")
+
+    @property
+    def experiments(self) -> tuple[str, ...]:
+        """The experiments this config runs."""
+        on = {"views": bool(self.view_counts and self.view_modes and self.view_variants),
+              "pixels": bool(self.pixel_ratios and self.pixel_variants),
+              "closed": bool(self.closed_degradations), "attention": bool(self.attention_variant)}
+        return tuple(e for e in EXPERIMENTS if on[e])
+
+
+def _choices(name: str, values: tuple, allowed: tuple) -> None:
+    bad = [v for v in values if v not in allowed]
+    if bad:
+        raise ValueError(f"stress config {name}: {bad} not in {list(allowed)}")
+
+
+PRESETS: dict[str, StressConfig] = {
+    "paper": StressConfig(),
+    # Minutes on a laptop: the shape of every figure, not its precision.
+    "quick": StressConfig(seeds=(0,), view_counts=(1, 3, 5), view_modes=("persistent",), pixel_ratios=(0.3, 0.7),
+                          max_segments=24, scenes=("office",), closed_degradations=("", "view_loss=3:persistent"),
+                          closed_episodes=1),
+}
+
+
+def load_config(path: str | os.PathLike, base: StressConfig | None = None) -> StressConfig:
+    """A StressConfig from a YAML mapping of its field names (over `base`, default the paper preset)."""
+    import yaml
+
+    try:
+        raw = yaml.safe_load(Path(path).read_text())
+    except yaml.YAMLError as e:
+        raise ValueError(f"sweep file {path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    if raw is None:
+        raw = {}
+    if not isinstance(raw, dict):
+        raise ValueError(f"sweep file {path}: expected a mapping of stress settings, got {type(raw).__name__}")
+    known = {f.name for f in dataclasses.fields(StressConfig)}
+    unknown = sorted(set(map(str, raw)) - known)
+    if unknown:
+        raise ValueError(f"sweep file {path}: unknown key(s) {unknown}; allowed: {sorted(known)}")
+    if "closed_degradations" in raw and isinstance(raw["closed_degradations"], list):
+        raw["closed_degradations"] = ["" if d is None else d for d in raw["closed_degradations"]]
+    try:
+        return dataclasses.replace(base or PRESETS["paper"], **raw)
+    except TypeError as e:
+        raise ValueError(f"sweep file {path}: {e}") from None
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One unit of the sweep; `context` pins what its result depends on besides its fields."""
+
+    experiment: str  # views | pixels | closed | attention
+    variant: str  # checkpoint name, or "ground_truth" for the closed-loop ceiling
+    degradation: str = ""
+    seed: int = 0
+    scene: str = ""
+    context: tuple[tuple[str, Any], ...] = field(default=(), compare=True)
+
+    @property
+    def key(self) -> str:
+        blob = json.dumps(dataclasses.asdict(self), sort_keys=True, default=str).encode()
+        return f"{self.experiment}_{hashlib.sha1(blob).hexdigest()[:16]}"
+
+
+def _sha1(path: Path) -> str:
+    return hashlib.sha1(path.read_bytes()).hexdigest()[:16]
+
+
+def checkpoint_path(config: StressConfig, variant: str) -> Path:
+    """The checkpoint file of a variant; FileNotFoundError naming the command that makes it."""
+    path = Path(config.checkpoints) / f"{variant}.pt"
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"checkpoint {path} is missing; make it with `tio-gym train-estimator --data {config.data} "
+            f"--variant {variant} --ship` (or point --checkpoints at a folder holding it)")
+    return path
+
+
+def plan(config: StressConfig) -> list[Cell]:
+    """Every cell of the sweep, in a fixed order."""
+    exps = config.experiments
+    ckpt = {}
+    needed = set()
+    if "views" in exps:
+        needed |= set(config.view_variants)
+    if "pixels" in exps:
+        needed |= set(config.pixel_variants)
+    if "closed" in exps:
+        needed.add(config.closed_variant)
+    if "attention" in exps:
+        needed.add(config.attention_variant)
+    for v in sorted(needed):
+        ckpt[v] = _sha1(checkpoint_path(config, v))
+    open_ctx = (("data", str(Path(config.data).resolve())), ("max_segments", config.max_segments))
+    cells: list[Cell] = []
+
+    def open_cells(experiment: str, variants: tuple[str, ...], degradations: list[str]) -> None:
+        for v in variants:
+            ctx = open_ctx + (("checkpoint", ckpt[v]),)
+            cells.append(Cell(experiment, v, "", 0, context=ctx))  # clean: no draw, one seed suffices
+            cells.extend(Cell(experiment, v, d, s, context=ctx) for d in degradations for s in config.seeds)
+
+    if "views" in exps:
+        open_cells("views", config.view_variants,
+                   [f"view_loss={k}:{m}" for m in config.view_modes for k in config.view_counts])
+    if "pixels" in exps:
+        open_cells("pixels", config.pixel_variants,
+                   [f"pixel_loss={r:g}:{config.pixel_mode}" for r in config.pixel_ratios])
+    if "closed" in exps:
+        ctx = (("episodes", config.closed_episodes), ("max_steps", config.closed_max_steps))
+        for scene in config.scenes:
+            for s in config.seeds:
+                cells.append(Cell("closed", "ground_truth", "", s, scene, ctx))
+                cells.extend(Cell("closed", config.closed_variant, d, s, scene,
+                                  ctx + (("checkpoint", ckpt[config.closed_variant]),))
+                             for d in config.closed_degradations)
+    if "attention" in exps:
+        cells.append(Cell("attention", config.attention_variant, "", 0,
+                          context=open_ctx + (("checkpoint", ckpt[config.attention_variant]),)))
+    return cells
+
+
+# ---------------------------------------------------------------------------------------------- cells
+
+
+def degrade_sequence(seq: FlightSequence, degradation: str, rng: np.random.Generator) -> FlightSequence:
+    """A copy of a recorded flight whose ToF frames went through the envs' DegradationApplier."""
+    deg = parse_degradation(degradation)
+    if deg.imu_noise_scale != 1.0 or deg.no_return:
+        raise ValueError(f"degradation {degradation!r}: imu_noise and no_return act on the simulator; "
+                         f"fly them closed loop (closed_degradations), not on recorded flights")
+    applier = DegradationApplier(deg)
+    applier.reset(rng)
+    range_mm, status = np.empty_like(seq.range_mm), np.empty_like(seq.status)
+    for t in range(seq.num_frames):
+        range_mm[t], status[t] = applier.apply(seq.range_mm[t], seq.status[t])
+    return dataclasses.replace(seq, range_mm=range_mm, status=status)
+
+
+@functools.lru_cache(maxsize=2)
+def _segments(data: str, max_segments: int | None) -> tuple[FlightSequence, ...]:
+    from estimator.data import segment_sequences
+    from tio_gym.estimation import load_split
+
+    segs = segment_sequences(load_split(data, "test"))
+    if not segs:
+        raise ValueError(f"{data}: no 4-7 m segment in the test split")
+    if max_segments is not None and len(segs) > max_segments:
+        idx = np.unique(np.linspace(0, len(segs) - 1, max_segments).round().astype(int))
+        segs = [segs[i] for i in idx]
+    return tuple(segs)
+
+
+@functools.lru_cache(maxsize=4)
+def _model(path: str) -> Any:
+    from estimator import load_checkpoint
+
+    return load_checkpoint(path)[0]
+
+
+def _open_cell(cell: Cell, config: StressConfig) -> dict[str, Any]:
+    from estimator.evaluate import evaluate
+
+    segs = list(_segments(config.data, config.max_segments))
+    if cell.degradation:
+        segs = [degrade_sequence(s, cell.degradation, np.random.default_rng([cell.seed, k]))
+                for k, s in enumerate(segs)]
+    res = evaluate(_model(str(checkpoint_path(config, cell.variant))), segs, segment=False, keep_trajectories=False)
+    per = res["per_sequence"]
+    return {"ate_p": [m["ate_p"] for m in per], "edr_pct": [m["edr_pct"] for m in per],
+            "failed": [bool(m["failed"]) for m in per]}
+
+
+def _closed_cell(cell: Cell, config: StressConfig) -> dict[str, Any]:
+    from policies.waypoint import WaypointFollower
+    from tio_gym.fly import fly_episode, make_env
+
+    gt = cell.variant == "ground_truth"
+    model = None if gt else _model(str(checkpoint_path(config, cell.variant)))
+    env = make_env(CLOSED_ENV_ID, scene=cell.scene, state_source="ground_truth" if gt else "estimator",
+                   degradation=cell.degradation, max_episode_steps=config.closed_max_steps, model=model)
+    try:
+        actor = WaypointFollower.from_env(env)
+        records = [fly_episode(env, actor, 1000 * cell.seed + k, "waypoints")["record"]
+                   for k in range(config.closed_episodes)]
+    finally:
+        env.close()
+    return {"episodes": records}
+
+
+def _attention_cell(cell: Cell, config: StressConfig) -> dict[str, Any]:
+    from estimator.evaluate import model_outputs
+
+    model = _model(str(checkpoint_path(config, cell.variant)))
+    sums, counts = np.zeros((6, 6)), np.zeros(6, dtype=np.int64)
+    for seg in _segments(config.data, config.max_segments):
+        attn = model_outputs(model, seg)["view_attn"]
+        if attn is None:
+            raise ValueError(f"variant {cell.variant} has no view attention")
+        alpha = attn.mean(axis=1)  # (T-1, V): mean over heads
+        dp = seg.targets()[0]
+        fast = np.linalg.norm(dp, axis=1) / FRAME_DT_S > ATTENTION_MIN_SPEED_M_S
+        axis = np.abs(dp).argmax(axis=1)
+        sign = np.sign(dp[np.arange(len(dp)), axis]).astype(int)
+        for t in np.flatnonzero(fast):
+            d = MOTION_TO_VIEW[(int(axis[t]), int(sign[t]))]
+            sums[d] += alpha[t]
+            counts[d] += 1
+    return {"attention_sum": sums.tolist(), "counts": counts.tolist()}
+
+
+def run_cell(args: tuple[Cell, StressConfig]) -> dict[str, Any]:
+    """One cell's result (module docstring), on one torch thread so every backend gives the same numbers."""
+    import torch
+
+    cell, config = args
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    try:
+        if cell.experiment in ("views", "pixels"):
+            result = _open_cell(cell, config)
+        elif cell.experiment == "closed":
+            result = _closed_cell(cell, config)
+        else:
+            result = _attention_cell(cell, config)
+    finally:
+        torch.set_num_threads(threads)
+    return {"cell": dataclasses.asdict(cell), "key": cell.key, "result": result, "wall_s": time.perf_counter() - t0}
+
+
+# ------------------------------------------------------------------------------------------ the sweep
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=float))
+    os.replace(tmp, path)
+
+
+def _load_done(cells_dir: Path, cells: list[Cell]) -> dict[str, dict[str, Any]]:
+    """Results of the planned cells already on disk (unreadable or foreign files are redone)."""
+    done = {}
+    for cell in cells:
+        path = cells_dir / f"{cell.key}.json"
+        if not path.is_file():
+            continue
+        try:
+            rec = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        if rec.get("key") == cell.key and "result" in rec:
+            done[cell.key] = rec
+    return done
+
+
+def stress(config: StressConfig, out_dir: str | os.PathLike = "runs/stress", backend: str = "local",
+           workers: int = 1, address: str | None = None, progress: bool = True) -> dict[str, Any]:
+    """Run (or resume) the sweep, then write OUT/report.md, OUT/results.json and the figures; returns
+    the summary."""
+    from tqdm import tqdm
+
+    from tio_gym.backend import check_backend
+
+    check_backend(backend, address)
+    if not config.experiments:
+        raise ValueError("stress config turns every experiment off; nothing to run")
+    cells = plan(config)
+    if any(c.experiment in ("views", "pixels", "attention") for c in cells):
+        _segments(config.data, config.max_segments)  # fail early on a missing or empty dataset
+    out = Path(out_dir)
+    cells_dir = out / "cells"
+    try:
+        cells_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OSError(f"output folder {out} is not writable ({e.strerror})") from None
+    done = _load_done(cells_dir, cells)
+    todo = [c for c in cells if c.key not in done]
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(cells), initial=len(done), unit="cell", desc="stress", disable=not progress, file=sys.stderr)
+    results = run_items(run_cell, [(c, config) for c in todo], backend, workers, address)
+    try:
+        for rec in results:
+            _write_json(cells_dir / f"{rec['key']}.json", rec)
+            done[rec["key"]] = rec
+            bar.update(1)
+    finally:
+        bar.close()
+        results.close()
+    summary = summarise(config, cells, done)
+    summary["run"] = {"cells": len(cells), "resumed": len(cells) - len(todo), "backend": backend, "workers": workers,
+                      "wall_s": time.perf_counter() - t0,
+                      "cell_s_total": float(sum(done[c.key]["wall_s"] for c in cells))}
+    summary["figures"] = [str(p) for p in _figures(summary, out)]
+    _write_json(out / "results.json", {"config": dataclasses.asdict(config), **summary})
+    report = report_markdown(config, summary)
+    (out / ".report.md.tmp").write_text(report)
+    os.replace(out / ".report.md.tmp", out / "report.md")
+    summary["report"] = str(out / "report.md")
+    return summary
+
+
+# ------------------------------------------------------------------------------------------ summaries
+
+
+def _stat(values: list[float]) -> dict[str, float | int]:
+    """Mean, sample std (0 for one value) and count."""
+    v = np.asarray(values, dtype=np.float64)
+    return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0, "n": int(len(v))}
+
+
+def summarise(config: StressConfig, cells: list[Cell], done: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The sweep's figures from its cell results (module docstring)."""
+    res = {c.key: done[c.key]["result"] for c in cells}
+    by = {(c.experiment, c.variant, c.degradation, c.seed, c.scene): res[c.key] for c in cells}
+    out: dict[str, Any] = {}
+    for exp, variants, degr in (
+        ("views", config.view_variants, [(m, k, f"view_loss={k}:{m}") for m in config.view_modes
+                                         for k in config.view_counts]),
+        ("pixels", config.pixel_variants, [(config.pixel_mode, r, f"pixel_loss={r:g}:{config.pixel_mode}")
+                                           for r in config.pixel_ratios]),
+    ):
+        if exp not in config.experiments:
+            continue
+        table = {}
+        for v in variants:
+            clean = by[(exp, v, "", 0, "")]
+            ate0 = float(np.mean(clean["ate_p"]))
+            rows = [{"mode": None, "level": 0, "degradation": "", "ate_p": _stat([ate0]),
+                     "rel_ate_pct": _stat([0.0]), "ate_ratio": _stat([1.0]),
+                     "failure_pct": _stat([100.0 * float(np.mean(clean["failed"]))]), "segments": len(clean["ate_p"])}]
+            for mode, level, d in degr:
+                per = [by[(exp, v, d, s, "")] for s in config.seeds]
+                ates = [float(np.mean(p["ate_p"])) for p in per]
+                rows.append({"mode": mode, "level": level, "degradation": d, "ate_p": _stat(ates),
+                             "rel_ate_pct": _stat([100.0 * (a / ate0 - 1.0) for a in ates]),
+                             "ate_ratio": _stat([a / ate0 for a in ates]),
+                             "failure_pct": _stat([100.0 * float(np.mean(p["failed"])) for p in per]),
+                             "segments": len(per[0]["ate_p"])})
+            table[v] = {"label": VARIANTS[v].label, "clean_ate_p": ate0, "rows": rows}
+        out[exp] = table
+    if "views" in out:
+        out["views_headline"] = {
+            v: {"fusion": VARIANTS[v].model.fusion,
+                "mean_rel_ate_pct": float(np.mean([r["rel_ate_pct"]["mean"] for r in t["rows"][1:]])),
+                "mean_failure_pct": float(np.mean([r["failure_pct"]["mean"] for r in t["rows"][1:]]))}
+            for v, t in out["views"].items()}
+    if "pixels" in out:
+        top = max(config.pixel_ratios)
+        out["pixels_headline"] = {
+            v: {"augment": VARIANTS[v].augment, "ratio": top,
+                "ate_ratio": next(r["ate_ratio"] for r in t["rows"][1:] if r["level"] == top),
+                "failure_pct": next(r["failure_pct"] for r in t["rows"][1:] if r["level"] == top)}
+            for v, t in out["pixels"].items()}
+    if "closed" in config.experiments:
+        rows = []
+        sources = [("ground_truth", "")] + [(config.closed_variant, d) for d in config.closed_degradations]
+        for variant, d in sources:
+            per_seed = []
+            for s in config.seeds:
+                eps = [e for scene in config.scenes for e in by[("closed", variant, d, s, scene)]["episodes"]]
+                per_seed.append(eps)
+            flat = [e for eps in per_seed for e in eps]
+            rows.append({
+                "state_source": "ground_truth" if variant == "ground_truth" else "estimator", "variant": variant,
+                "degradation": d,
+                "success_pct": _stat([100.0 * np.mean([e["success"] for e in eps]) for eps in per_seed]),
+                "crash_pct": _stat([100.0 * np.mean([e["crashed"] for e in eps]) for eps in per_seed]),
+                "final_error_m": _stat([float(np.median([e["final_error_m"] for e in eps])) for eps in per_seed]),
+                "ate_m": _stat([float(np.mean([e["ate_m"] for e in eps])) for eps in per_seed]),
+                "episodes": len(flat),
+                "by_scene": {scene: {
+                    "success_pct": 100.0 * float(np.mean([e["success"] for s in config.seeds
+                                                          for e in by[("closed", variant, d, s, scene)]["episodes"]])),
+                    "crash_pct": 100.0 * float(np.mean([e["crashed"] for s in config.seeds
+                                                        for e in by[("closed", variant, d, s, scene)]["episodes"]]))}
+                    for scene in config.scenes}})
+        out["closed"] = rows
+    if "attention" in config.experiments:
+        r = by[("attention", config.attention_variant, "", 0, "")]
+        sums, counts = np.array(r["attention_sum"]), np.array(r["counts"])
+        mean = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], np.nan)
+        out["attention"] = {"variant": config.attention_variant, "motion": list(VIEW_NAMES), "views": list(VIEW_NAMES),
+                            "mean": mean.tolist(), "frames": counts.tolist(),
+                            "diagonal_share": float(np.nanmean(np.diag(mean)))}
+    return out
+
+
+def _pm(s: dict[str, float], digits: int = 1, unit: str = "") -> str:
+    return f"{s['mean']:.{digits}f}{unit} ± {s['std']:.{digits}f}" if s["n"] > 1 else f"{s['mean']:.{digits}f}{unit}"
+
+
+def report_markdown(config: StressConfig, summary: dict[str, Any]) -> str:
+    """The sweep's report: tables (mean ± std over seeds, with counts), the paper comparison, figures."""
+    n_seeds = len(config.seeds)
+    lines = ["# tio-gym stress report", "",
+             f"Dataset `{config.data}` (test split, 4-7 m segments"
+             + (f", at most {config.max_segments}" if config.max_segments else "") + f"); checkpoints "
+             f"`{config.checkpoints}`; seeds {list(config.seeds)}. Each figure is the mean ± sample std over "
+             f"the {n_seeds} seed(s); with one trained model per variant the seeds vary the degradation draws "
+             "and the episodes, not the training. Failure: a segment whose EDR exceeds 20 %.", ""]
+    if "views" in summary:
+        lines += ["## Lost views (open loop)", "",
+                  "Relative ATE increase against the clean run (ATE_K / ATE_clean - 1) and the failure rate.", ""]
+        lines += ["| variant | mode | K | ATE_p (m) | rel. ATE increase (%) | failure (%) | segments x seeds |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        for v, t in summary["views"].items():
+            for r in t["rows"]:
+                lines.append(f"| {t['label']} | {r['mode'] or 'clean'} | {r['level']} | {_pm(r['ate_p'], 3)} | "
+                             f"{_pm(r['rel_ate_pct'])} | {_pm(r['failure_pct'])} | "
+                             f"{r['segments']} x {r['ate_p']['n']} |")
+        lines += ["", "Mean over K = " + ", ".join(map(str, config.view_counts)) + " and the modes "
+                  + ", ".join(config.view_modes) + ", against the paper (Fig. on directional degradation):", ""]
+        lines += ["| variant | fusion | mean rel. ATE increase (%) | paper (%) | mean failure (%) |",
+                  "| --- | --- | --- | --- | --- |"]
+        head = summary["views_headline"]
+        for v, h in head.items():
+            paper = PAPER_VIEW_LOSS_REL_ATE_PCT.get(h["fusion"])
+            lines.append(f"| {VARIANTS[v].label} | {h['fusion']} | {h['mean_rel_ate_pct']:.1f} | "
+                         f"{'-' if paper is None else f'{paper:.0f}'} | {h['mean_failure_pct']:.1f} |")
+        lines += ["", _views_verdict(head), "", "![views](views.png)", ""]
+    if "pixels" in summary:
+        lines += ["## Missing pixels (open loop)", "",
+                  f"Mode `{config.pixel_mode}`; the largest ratio lies outside the training perturbations "
+                  "(rho up to 0.5).", "",
+                  "| variant | missing ratio | ATE_p (m) | ATE / clean | failure (%) | segments x seeds |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for v, t in summary["pixels"].items():
+            for r in t["rows"]:
+                lines.append(f"| {t['label']} | {r['level']:g} | {_pm(r['ate_p'], 3)} | {_pm(r['ate_ratio'], 2)} | "
+                             f"{_pm(r['failure_pct'])} | {r['segments']} x {r['ate_p']['n']} |")
+        lines += ["", _pixels_verdict(summary["pixels_headline"]), "", "![pixels](pixels.png)", ""]
+    if "closed" in summary:
+        lines += ["## Closed loop: the waypoint follower on the estimate", "",
+                  f"`{CLOSED_ENV_ID}`, scenes {', '.join(config.scenes)}, {config.closed_episodes} episode(s) per "
+                  "scene and seed. Success: every waypoint reached within 0.25 m (true position).", "",
+                  "| state source | degradation | success (%) | crash (%) | median final error (m) | ATE of the "
+                  "estimate (m) | episodes |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        for r in summary["closed"]:
+            lines.append(f"| {r['state_source']} | {r['degradation'] or 'none'} | {_pm(r['success_pct'])} | "
+                         f"{_pm(r['crash_pct'])} | {_pm(r['final_error_m'], 2)} | {_pm(r['ate_m'], 2)} | "
+                         f"{r['episodes']} |")
+        lines += ["", "By scene (success / crash %, all seeds):", "",
+                  "| state source | degradation | " + " | ".join(config.scenes) + " |",
+                  "| --- | --- |" + " --- |" * len(config.scenes)]
+        for r in summary["closed"]:
+            cells = [f"{r['by_scene'][s]['success_pct']:.0f} / {r['by_scene'][s]['crash_pct']:.0f}"
+                     for s in config.scenes]
+            lines.append(f"| {r['state_source']} | {r['degradation'] or 'none'} | " + " | ".join(cells) + " |")
+        lines += ["", "![closed loop](closed.png)", ""]
+    if "attention" in summary:
+        a = summary["attention"]
+        lines += ["## View attention by direction of motion", "",
+                  f"Mean IMU-guided attention of `{a['variant']}` (mean over heads) on the clean test segments, "
+                  f"rows the dominant body-frame direction of the true motion (frames faster than "
+                  f"{ATTENTION_MIN_SPEED_M_S} m/s), columns the views. A uniform split is 0.167.", "",
+                  "| motion | frames | " + " | ".join(VIEW_NAMES) + " |", "| --- | --- |" + " --- |" * 6]
+        for i, name in enumerate(VIEW_NAMES):
+            vals = " | ".join("-" if math.isnan(x) else f"{x:.3f}" for x in a["mean"][i])
+            lines.append(f"| {name} | {a['frames'][i]} | {vals} |")
+        lines += ["", f"Mean weight on the view facing the motion: {a['diagonal_share']:.3f} (uniform 0.167).", "",
+                  "![attention](attention.png)", ""]
+    run = summary.get("run", {})
+    if run:
+        lines += [f"{run['cells']} cells ({run['resumed']} resumed from an earlier run) on the `{run['backend']}` "
+                  f"backend with {run['workers']} worker(s): {run['wall_s']:.0f} s wall, "
+                  f"{run['cell_s_total']:.0f} s of cell time.", ""]
+    return "\n".join(lines)
+
+
+def _views_verdict(head: dict[str, dict[str, float]]) -> str:
+    ca = [h for h in head.values() if h["fusion"] == "cross_attention"]
+    cc = [h for h in head.values() if h["fusion"] == "concat"]
+    if not (ca and cc):
+        return "The paper's comparison needs one cross-attention and one concat variant."
+    a, c = ca[0]["mean_rel_ate_pct"], cc[0]["mean_rel_ate_pct"]
+    pa, pc = PAPER_VIEW_LOSS_REL_ATE_PCT["cross_attention"], PAPER_VIEW_LOSS_REL_ATE_PCT["concat"]
+    agree = a < c
+    return (f"The paper: cross-attention {pa:.0f} % against concatenation {pc:.0f} % (cross-attention degrades "
+            f"{pc - pa:.0f} points less). Here: {a:.1f} % against {c:.1f} % ({c - a:+.1f} points). "
+            + ("The direction agrees with the paper." if agree else
+               "**The simulation disagrees with the paper's direction**: cross-attention does not degrade less.")
+            + f" Sizes: {a - pa:+.1f} points from the paper's cross-attention figure, {c - pc:+.1f} from its "
+              "concatenation figure.")
+
+
+def _pixels_verdict(head: dict[str, dict[str, Any]]) -> str:
+    aug = [h for h in head.values() if h["augment"]]
+    raw = [h for h in head.values() if not h["augment"]]
+    if not (aug and raw):
+        return "The paper's comparison needs one augmented and one unaugmented variant."
+    a, r = aug[0], raw[0]
+    top = a["ratio"]
+    limit = PAPER_MAX_AUG_ATE_RATIO_AT_70
+    ok_aug = a["ate_ratio"]["mean"] < limit
+    diverged = r["ate_ratio"]["mean"] >= limit or r["failure_pct"]["mean"] >= 50.0
+    return (f"The paper: at 70 % missing pixels the augmented model keeps ATE under {limit}x its clean value "
+            f"while the unaugmented one diverges. Here, at {100 * top:.0f} %: augmented {a['ate_ratio']['mean']:.2f}x "
+            f"(failure {a['failure_pct']['mean']:.0f} %), unaugmented {r['ate_ratio']['mean']:.2f}x (failure "
+            f"{r['failure_pct']['mean']:.0f} %). "
+            + ("The augmented model stays under the bound" if ok_aug else
+               f"**The augmented model exceeds the paper's bound by {a['ate_ratio']['mean'] - limit:.2f}x**")
+            + ("; the unaugmented one diverges (as the paper)." if diverged else
+               "; **the unaugmented one does not diverge here** (ATE under "
+               f"{limit}x clean, failure under 50 %), unlike the paper."))
+
+
+# ------------------------------------------------------------------------------------------- figures
+
+
+def _figures(summary: dict[str, Any], out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    if "views" in summary:
+        modes = sorted({r["mode"] for t in summary["views"].values() for r in t["rows"][1:]},
+                       key=VIEW_LOSS_MODES.index)
+        fig, axes = plt.subplots(2, len(modes), figsize=(4 * len(modes), 6.5), squeeze=False)
+        for j, mode in enumerate(modes):
+            for v, t in summary["views"].items():
+                rows = [r for r in t["rows"][1:] if r["mode"] == mode]
+                k = [r["level"] for r in rows]
+                for i, key in enumerate(("rel_ate_pct", "failure_pct")):
+                    axes[i, j].errorbar(k, [r[key]["mean"] for r in rows], yerr=[r[key]["std"] for r in rows],
+                                        marker="o", capsize=3, label=t["label"])
+            axes[0, j].set(title=f"{mode} view loss", ylabel="relative ATE increase (%)")
+            axes[1, j].set(xlabel="lost views K", ylabel="failure rate (%)")
+        axes[0, 0].legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "views.png", dpi=90)
+        plt.close(fig)
+        paths.append(out / "views.png")
+    if "pixels" in summary:
+        fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+        for v, t in summary["pixels"].items():
+            rho = [r["level"] for r in t["rows"]]
+            for ax, key in zip(axes, ("ate_p", "failure_pct")):
+                ax.errorbar(rho, [r[key]["mean"] for r in t["rows"]], yerr=[r[key]["std"] for r in t["rows"]],
+                            marker="o", capsize=3, label=t["label"])
+        axes[0].set(xlabel="missing-pixel ratio", ylabel="ATE_p (m)")
+        axes[1].set(xlabel="missing-pixel ratio", ylabel="failure rate (%)")
+        axes[0].legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "pixels.png", dpi=90)
+        plt.close(fig)
+        paths.append(out / "pixels.png")
+    if "closed" in summary:
+        rows = summary["closed"]
+        names = [("truth" if r["state_source"] == "ground_truth" else r["degradation"] or "estimator, clean")
+                 for r in rows]
+        x = np.arange(len(rows))
+        fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(rows)), 4))
+        for off, key, label in ((-0.2, "success_pct", "success"), (0.2, "crash_pct", "crash")):
+            ax.bar(x + off, [r[key]["mean"] for r in rows], 0.4, yerr=[r[key]["std"] for r in rows], capsize=3,
+                   label=label)
+        ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
+        ax.set(ylabel="% of episodes", ylim=(0, 105), title="waypoint follower, closed loop")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "closed.png", dpi=90)
+        plt.close(fig)
+        paths.append(out / "closed.png")
+    if "attention" in summary:
+        a = summary["attention"]
+        fig, ax = plt.subplots(figsize=(5.5, 4.5))
+        im = ax.imshow(np.array(a["mean"], dtype=float), cmap="magma", vmin=0)
+        ax.set_xticks(range(6), VIEW_NAMES)
+        ax.set_yticks(range(6), [f"{m} ({n})" for m, n in zip(VIEW_NAMES, a["frames"])])
+        ax.set(xlabel="view", ylabel="dominant motion (frames)", title="IMU-guided view attention")
+        fig.colorbar(im, ax=ax)
+        fig.tight_layout()
+        fig.savefig(out / "attention.png", dpi=90)
+        plt.close(fig)
+        paths.append(out / "attention.png")
+    return paths
