@@ -1,16 +1,26 @@
 """`tio-gym demo` writes its report, plots and table from the shipped defaults."""
 
+import json
 from pathlib import Path
 
 from tio_gym.cli import main
 
 
-def test_demo_writes_report_plots_and_prints_the_table(tmp_path, capsys):
+def test_demo_flies_closed_loop_on_each_state_source_and_writes_report_and_plots(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path), "--json"]) == 0
     out = capsys.readouterr().out
-    assert "| method | ATE_p (m)" in out and "TIO-Former (streaming)" in out and "IMU dead reckoning" in out
+    assert "| state source | success | waypoints" in out
+    for name in ("TIO-Former (shipped)", "ground truth", "IMU dead reckoning"):
+        assert f"| {name} |" in out
     report = (tmp_path / "report.md").read_text()
     assert "office" in report and "![paths](paths.png)" in report
     for name in ("paths.png", "errors.png", "tof.png"):
         assert (tmp_path / name).stat().st_size > 5_000
-    assert Path(tmp_path / "demo.json").is_file()
+    figures = json.loads(Path(tmp_path / "demo.json").read_text())
+    rows = {r["state_source"]: r for r in figures["rows"]}
+    truth = rows["ground_truth"]
+    assert truth["ate_m"] == 0.0  # ground truth is its own estimate
+    assert truth["success"] and truth["reached"] == figures["waypoints"]  # the ceiling flies the course
+    for r in rows.values():
+        assert r["duration_s"] > 0 and r["end"] in ("all waypoints", "crashed", "left the room", "estimate diverged",
+                                                    "time limit")

@@ -1,9 +1,12 @@
 """`tio-gym demo`: the main job on the shipped defaults.
 
-A scripted figure-eight course through the office scene, flown by the cascaded controller on ground
-truth (as in a motion-capture lab), with the shipped streaming TIO-Former and IMU dead reckoning
-estimating the pose from the drone's own ToF and IMU readings alongside. Writes runs/demo/report.md
-with plots of the paths, the position error over time and the six ToF grids at one frame.
+One closed-loop waypoint episode in the office scene (tio_gym/Waypoints-v0, reset seed SEED), flown
+three times by the waypoint follower (policies.waypoint) with the same waypoints: on the shipped
+streaming TIO-Former estimate, on ground truth (the ceiling: a motion-capture lab) and on IMU dead
+reckoning (the floor). The policy and the onboard inner loop see only the chosen estimate; success,
+crashes and errors are scored from the truth, with the env's own termination (a crash, leaving the
+room, an estimate more than 1 m off, or the time limit). Writes runs/demo/report.md with plots of the
+paths, the estimate error over time and the six ToF grids at one frame.
 """
 
 from __future__ import annotations
@@ -14,144 +17,148 @@ from typing import Any
 
 import numpy as np
 
-from envs.simulation import SimConfig, Simulation
-from estimator.data import FlightSequence
-from estimator.evaluate import strapdown_increments
-from estimator.metrics import integrate, trajectory_metrics
-from policies.trajectories import make_trajectory
-from tio_gym.collect import FlightJob, record_flight
-from tio_gym.dataset import FlightRecord
+from envs.state_source import FRAME_DT_S
+from estimator.metrics import ate_p
 from tio_gym.inspect import VIEWS
 
+ENV_ID = "tio_gym/Waypoints-v0"
 SCENE = "office"
-TRAJECTORY = "figure_eight"
-DURATION_S = 40.0  # s of flight
 SEED = 0
+SOURCES = (("estimator", "TIO-Former (shipped)"), ("ground_truth", "ground truth"), ("imu_only", "IMU dead reckoning"))
 
 
-def _sequence(rec: FlightRecord) -> FlightSequence:
-    return FlightSequence(range_mm=rec.range_mm, status=rec.status, imu=rec.frame_imu, pos=rec.frame_pos,
-                          quat=rec.frame_quat, vel=rec.frame_vel, name="demo", scene=SCENE, trajectory=TRAJECTORY)
+def _fly(state_source: str) -> dict[str, Any]:
+    """One episode on a state source: the true and estimated paths, the raw ToF frames, the outcome."""
+    from policies.waypoint import WaypointFollower
+    from tio_gym.fly import make_env
 
-
-def _streaming_estimate(rec: FlightRecord) -> tuple[np.ndarray, np.ndarray, float]:
-    """Run the shipped TIO-Former frame by frame, as onboard; returns positions, rotations, ms per step."""
-    import torch
-
-    from envs.rotations import quat_to_matrix
-    from estimator import StreamingOdometry, load_pretrained
-
-    torch.set_num_threads(1)
-    odo = StreamingOdometry(load_pretrained(), num_envs=1)
-    odo.reset(rec.frame_pos[:1], rec.frame_quat[:1])
-    pos, quat, times = [], [], []
-    for k in range(len(rec.frame_t)):
+    env = make_env(ENV_ID, scene=SCENE, state_source=state_source)
+    try:
+        actor = WaypointFollower.from_env(env)
         t0 = time.perf_counter()
-        est = odo.step(rec.range_mm[k:k + 1], rec.status[k:k + 1], rec.frame_imu[k:k + 1])
-        times.append(time.perf_counter() - t0)
-        pos.append(est.pos[0])
-        quat.append(est.quat[0])
-    return np.array(pos), quat_to_matrix(np.array(quat)), 1e3 * float(np.mean(times[1:]))
+        obs, info = env.reset(seed=SEED)
+        flights = env.unwrapped.flights
+        def tof_frame() -> tuple[np.ndarray, np.ndarray]:
+            return flights.frames[0].range_mm.copy(), flights.frames[0].status.copy()
+
+        gt, est, tof = [info["gt_pos"]], [info["est_pos"]], [tof_frame()]
+        terminated = truncated = False
+        while not (terminated or truncated):
+            action, _ = actor.predict(obs, deterministic=True)
+            obs, _, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32))
+            gt.append(info["gt_pos"])
+            est.append(info["est_pos"])
+            tof.append(tof_frame())
+        wall = time.perf_counter() - t0
+        waypoints = flights.tasks[0].waypoints.copy()
+        scene = flights.scene
+    finally:
+        env.close()
+    gt, est = np.array(gt), np.array(est)
+    steps = len(gt) - 1
+    end = ("crashed" if info["crashed"] else "left the room" if info["out_of_bounds"] else
+           "estimate diverged" if info["diverged"] else "all waypoints" if info["is_success"] else "time limit")
+    return {"gt": gt, "est": est, "tof": tof, "waypoints": waypoints, "scene": scene, "steps": steps,
+            "duration_s": steps * FRAME_DT_S, "success": bool(info["is_success"]),
+            "reached": int(info["waypoint_index"]), "end": end, "final_error_m": float(info["target_error_m"]),
+            "ate_m": ate_p(est, gt), "wall_s": wall, "realtime_factor": steps * FRAME_DT_S / max(wall, 1e-9)}
 
 
 def run_demo(out_dir: str | Path = "runs/demo") -> dict[str, Any]:
-    """Fly the demo course, estimate it, write the report and return its figures."""
+    """Fly the demo episode on each state source, write the report and return its figures."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    config = SimConfig()
-    job = FlightJob(SCENE, TRAJECTORY, SEED, DURATION_S)
-    t0 = time.perf_counter()
-    with Simulation(SCENE, SEED, config) as sim:
-        traj = make_trajectory(TRAJECTORY, sim.scene, np.random.default_rng(SEED), duration_s=DURATION_S)
-        rec = record_flight(sim, traj, job, config, 0, DURATION_S)
-    sim_wall = time.perf_counter() - t0
-    if rec is None:
-        raise RuntimeError("the demo flight crashed into the scene")
-    seq = _sequence(rec)
-    rot_gt = seq.rot
-    methods: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    notes = []
-    try:
-        pos, rot, ms = _streaming_estimate(rec)
-        methods["TIO-Former (streaming)"] = (pos, rot)
-        notes.append(f"TIO-Former streaming step: {ms:.2f} ms mean on one thread (PyTorch).")
-    except FileNotFoundError as e:
-        notes.append(f"TIO-Former not run: {e}")
-    dp, dphi = strapdown_increments(seq)
-    methods["IMU dead reckoning"] = integrate(dp, dphi, seq.pos[0], rot_gt[0])
-    rows = []
-    for name, (pos, rot) in methods.items():
-        m = trajectory_metrics(pos, rot, seq.pos, rot_gt)
-        rows.append({"method": name, "ate_p": m["ate_p"], "edr_pct": m["edr_pct"],
-                     "final_error_m": float(np.linalg.norm(pos[-1] - seq.pos[-1]))})
-    figures = {"scene": SCENE, "trajectory": TRAJECTORY, "duration_s": rec.duration_s, "length_m": rec.length_m,
-               "sim_wall_s": sim_wall, "realtime_factor": rec.duration_s / sim_wall, "rows": rows,
-               "valid_fraction": {v: float(np.isin(rec.status[:, i], (0, 10)).mean()) for i, v in enumerate(VIEWS)}}
-    figures["plots"] = [str(p) for p in _plots(rec, methods, out)]
-    table = _table(rows)
+    runs = {name: _fly(source) for source, name in SOURCES}
+    rows = [{"method": name, "state_source": source, **{k: runs[name][k] for k in (
+        "success", "reached", "end", "duration_s", "final_error_m", "ate_m", "realtime_factor")}}
+        for source, name in SOURCES]
+    n_wp = len(next(iter(runs.values()))["waypoints"])
+    table = _table(rows, n_wp)
+    figures: dict[str, Any] = {"env_id": ENV_ID, "scene": SCENE, "seed": SEED, "waypoints": n_wp, "rows": rows}
+    figures["plots"] = [str(p) for p in _plots(runs, out)]
+    est_run = runs[SOURCES[0][1]]
     report = [
         "# tio-gym demo", "",
-        f"A {rec.duration_s:.0f} s {TRAJECTORY.replace('_', '-')} course ({rec.length_m:.1f} m) in the `{SCENE}` "
-        "scene, flown by the cascaded controller on ground truth; the estimators below see only the drone's "
-        "six 8x8 ToF arrays and its IMU, integrated open loop from the initial pose (no alignment).", "",
+        f"One closed-loop `{ENV_ID}` episode in the `{SCENE}` scene (reset seed {SEED}: {n_wp} waypoints), flown "
+        "by the waypoint follower three times with the same waypoints. The policy and the onboard inner loop "
+        "see only the named state estimate; outcomes come from the truth. An episode ends on a crash, on "
+        "leaving the room, when the estimate is more than 1 m off the truth, or at the time limit; success "
+        "is every waypoint reached within 0.25 m.", "",
         table, "",
-        f"Simulated in {sim_wall:.1f} s ({figures['realtime_factor']:.0f}x real time, all sensors on).",
-        *notes, "",
-        "Valid-zone fraction per view: " + ", ".join(f"{v} {f:.2f}" for v, f in figures["valid_fraction"].items()), "",
+        "ATE: RMSE of the estimated against the true position over the episode, from the true start pose, "
+        "no alignment. Real-time factor: simulated over wall-clock seconds, all sensors on, the estimator "
+        "(PyTorch, CPU) in the loop where used.", "",
+        f"The shipped estimator's open-loop standing on the test split is in estimator/checkpoints/MODEL_CARD.md "
+        f"(`tio-gym eval-estimator`); here it flew {est_run['duration_s']:.1f} s ({est_run['end']}).", "",
         "![paths](paths.png)", "", "![errors](errors.png)", "", "![tof](tof.png)", "",
     ]
-    (out / "report.md").write_text("\n".join(report))
+    (out / ".report.md.tmp").write_text("\n".join(report))
+    (out / ".report.md.tmp").replace(out / "report.md")
     figures["report"] = str(out / "report.md")
     figures["table"] = table
     return figures
 
 
-def _table(rows: list[dict[str, Any]]) -> str:
-    lines = ["| method | ATE_p (m) | EDR (%) | final error (m) |", "| --- | --- | --- | --- |"]
-    lines += [f"| {r['method']} | {r['ate_p']:.3f} | {r['edr_pct']:.2f} | {r['final_error_m']:.3f} |" for r in rows]
+def _table(rows: list[dict[str, Any]], n_wp: int) -> str:
+    lines = ["| state source | success | waypoints | end | flown (s) | final error (m) | ATE of estimate (m) | "
+             "real time |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines += [f"| {r['method']} | {'yes' if r['success'] else 'no'} | {r['reached']}/{n_wp} | {r['end']} | "
+              f"{r['duration_s']:.1f} | {r['final_error_m']:.2f} | {r['ate_m']:.3f} | {r['realtime_factor']:.1f}x |"
+              for r in rows]
     return "\n".join(lines)
 
 
-def _plots(rec: FlightRecord, methods: dict[str, tuple[np.ndarray, np.ndarray]], out: Path) -> list[Path]:
+def _plots(runs: dict[str, dict[str, Any]], out: Path) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
 
-    gt = rec.frame_pos
-    fig, axes = plt.subplots(1, 2, figsize=(11, 5))
-    for ax, (i, j, lx, ly) in zip(axes, [(0, 1, "x", "y"), (0, 2, "x", "z")]):
-        ax.plot(gt[:, i], gt[:, j], "k-", lw=2, label="truth")
-        for name, (pos, _) in methods.items():
-            ax.plot(pos[:, i], pos[:, j], lw=1, label=name)
-        # Frame the truth: an estimate that drifts off (IMU dead reckoning) leaves the plot.
-        for lim, c in ((ax.set_xlim, i), (ax.set_ylim, j)):
-            lo, hi = gt[:, c].min(), gt[:, c].max()
-            pad = max(1.0, 0.5 * (hi - lo))
-            lim(lo - pad, hi + pad)
-        ax.set(xlabel=f"{lx} (m)", ylabel=f"{ly} (m)", aspect="equal")
-    axes[0].legend(fontsize=8)
-    fig.suptitle("paths from the initial pose, unaligned (framed on the truth)")
-    fig.savefig(out / "paths.png", dpi=90, bbox_inches="tight")
+    first = next(iter(runs.values()))
+    scene, wps = first["scene"], first["waypoints"]
+    lo, hi = scene.bounds_lo, scene.bounds_hi
+    fig, axes = plt.subplots(1, len(runs), figsize=(5 * len(runs), 5))
+    for ax, (name, r) in zip(axes, runs.items()):
+        ax.add_patch(Rectangle(lo[:2], *(hi - lo)[:2], fill=False, ec="k", lw=1.5))
+        for b in scene.boxes:  # furniture and inner walls (floor and ceiling lie outside the room's z)
+            if lo[2] <= b.center[2] <= hi[2]:
+                ax.add_patch(Rectangle(b.center[:2] - b.half_extents[:2], *(2 * b.half_extents[:2]), color="0.85",
+                                       lw=0))
+        ax.plot(r["gt"][:, 0], r["gt"][:, 1], "g-", lw=2, label="true")
+        ax.plot(r["est"][:, 0], r["est"][:, 1], "r--", lw=1, label="estimated")
+        ax.plot(*r["gt"][0, :2], "ko", label="start")
+        ax.plot(wps[:, 0], wps[:, 1], "b^", label="waypoints")
+        for i, w in enumerate(wps):
+            ax.annotate(str(i + 1), w[:2], textcoords="offset points", xytext=(4, 4), fontsize=8)
+        ax.set(title=f"{name}: {r['reached']}/{len(wps)}, {r['end']}", xlabel="x (m)", ylabel="y (m)",
+               aspect="equal", xlim=(lo[0] - 0.2, hi[0] + 0.2), ylim=(lo[1] - 0.2, hi[1] + 0.2))
+    axes[0].legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(out / "paths.png", dpi=90)
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(8, 4))
-    for name, (pos, _) in methods.items():
-        ax.plot(rec.frame_t, np.linalg.norm(pos - gt, axis=1), label=name)
-    ax.set(xlabel="t (s)", ylabel="position error (m)", yscale="log")
+    for name, r in runs.items():
+        t = np.arange(len(r["gt"])) * FRAME_DT_S
+        ax.plot(t, np.linalg.norm(r["est"] - r["gt"], axis=1) + 1e-4, label=name)
+    ax.axhline(1.0, color="k", ls=":", lw=1, label="divergence limit")
+    ax.set(xlabel="t (s)", ylabel="|estimate - truth| (m)", yscale="log")
     ax.legend(fontsize=8)
     fig.savefig(out / "errors.png", dpi=90, bbox_inches="tight")
     plt.close(fig)
 
-    k = len(rec.frame_t) // 2
+    tof = first["tof"]
+    k = len(tof) // 2
+    range_mm, status = tof[k]
     fig, axes = plt.subplots(1, 6, figsize=(15, 3))
     for i, ax in enumerate(axes):
-        grid = np.where(rec.status[k, i] == 255, np.nan, rec.range_mm[k, i] * 1e-3)
+        grid = np.where(status[i] == 255, np.nan, range_mm[i] * 1e-3)
         im = ax.imshow(grid, vmin=0, vmax=4, cmap="viridis")
         ax.set_title(f"{VIEWS[i]} (m)")
         ax.set_xticks([]), ax.set_yticks([])
     fig.colorbar(im, ax=axes, fraction=0.02)
-    fig.suptitle(f"ToF grids at t = {rec.frame_t[k]:.1f} s (blank: no target)")
+    fig.suptitle(f"ToF grids at t = {k * FRAME_DT_S:.1f} s of the {next(iter(runs))} run (blank: no target)")
     fig.savefig(out / "tof.png", dpi=90, bbox_inches="tight")
     plt.close(fig)
     return [out / "paths.png", out / "errors.png", out / "tof.png"]
