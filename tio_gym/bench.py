@@ -251,6 +251,19 @@ def env_realtime_factor(steps: int = 300) -> list[Figure]:
     return figs
 
 
+def demo_wall_time() -> Figure:
+    """Wall time of `tio-gym demo` (three closed-loop episodes and the report), into a temporary folder."""
+    from tio_gym.demo import run_demo
+
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        figures = run_demo(tmp)
+        wall = time.perf_counter() - t0
+    flown = sum(r["duration_s"] for r in figures["rows"])
+    return Figure("tio-gym demo wall time", wall, "s", "< 120 s", wall < 120,
+                  f"{flown:.1f} s flown over {len(figures['rows'])} closed-loop episodes, report and plots")
+
+
 BENCHES: dict[str, Callable[[], Figure | list[Figure]]] = {
     "sim": sim_realtime_factor,
     "collect": paper_collection_wall_time,
@@ -258,6 +271,7 @@ BENCHES: dict[str, Callable[[], Figure | list[Figure]]] = {
     "memory": estimator_memory_bound,
     "train": training_throughput,
     "env": env_realtime_factor,
+    "demo": demo_wall_time,
 }
 
 
