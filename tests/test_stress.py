@@ -80,7 +80,7 @@ def test_sweep_writes_report_results_and_figures_with_counts(dataset, checkpoint
     assert s["pixels_headline"]["no_aug"]["ratio"] == 0.5
     closed = s["closed"]
     assert [(r["state_source"], r["degradation"]) for r in closed] == [
-        ("ground_truth", ""), ("estimator", ""), ("estimator", "view_loss=2:persistent")]
+        ("ground_truth", ""), ("imu_only", ""), ("estimator", ""), ("estimator", "view_loss=2:persistent")]
     assert all(r["episodes"] == 2 for r in closed)  # 1 scene x 2 seeds x 1 episode
     att = s["attention"]
     rows = np.array(att["mean"], dtype=float)

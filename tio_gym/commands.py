@@ -269,8 +269,10 @@ def train_policy_cmd(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _stress_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", choices=["paper", "quick"], default="paper",
-                   help="paper: the full sweep (default); quick: one seed, fewer levels, a few minutes")
+    p.add_argument("--preset", choices=["paper", "quick", "closed_loop"], default="paper",
+                   help="paper: the full sweep (default); quick: one seed, fewer levels, a few minutes; "
+                        "closed_loop: the waypoint follower, 2 seeds x 10 episodes per scene, on the estimator, ground "
+                        "truth and IMU dead reckoning")
     p.add_argument("--config", default=None, help="YAML sweep file of StressConfig fields, over the preset")
     p.add_argument("--data", default=None, help="dataset folder with a test split (default: the preset's)")
     p.add_argument("--checkpoints", default=None, help="folder of <variant>.pt files (default: the shipped ones)")

@@ -57,6 +57,7 @@ PAPER_VIEW_LOSS_REL_ATE_PCT = {"cross_attention": 57.0, "concat": 152.0}  # mean
 PAPER_MAX_AUG_ATE_RATIO_AT_70 = 2.5  # the augmented model stays below this multiple of its clean ATE
 CLOSED_ENV_ID = "tio_gym/Waypoints-v0"
 EXPERIMENTS = ("views", "pixels", "closed", "attention")
+REFERENCE_SOURCES = ("ground_truth", "imu_only")  # closed-loop state sources that need no checkpoint
 
 
 def _tuple(value: Any, name: str) -> tuple:
@@ -82,6 +83,7 @@ class StressConfig:
         closed_degradations: degradation strings flown closed loop ("" = clean).
         closed_episodes: episodes per scene, degradation and seed (episode k of seed s: reset seed 1000 s + k).
         closed_variant: the checkpoint the closed-loop estimator runs.
+        closed_references: state sources flown clean beside it (ground_truth: the ceiling, imu_only: the floor).
         closed_max_steps: frames per closed-loop episode (None = the env's default).
         attention_variant: the checkpoint whose view attention is mapped ("" = off; needs cross-attention).
     """
@@ -102,12 +104,13 @@ class StressConfig:
                                             "no_return=black+glass")
     closed_episodes: int = 2
     closed_variant: str = "tio_former"
+    closed_references: tuple[str, ...] = REFERENCE_SOURCES
     closed_max_steps: int | None = None
     attention_variant: str = "tio_former"
 
     def __post_init__(self) -> None:
         for name in ("seeds", "view_counts", "view_modes", "view_variants", "pixel_ratios", "pixel_variants",
-                     "scenes", "closed_degradations"):
+                     "scenes", "closed_degradations", "closed_references"):
             object.__setattr__(self, name, _tuple(getattr(self, name), name))
         if not self.seeds or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in self.seeds):
             raise ValueError(f"stress config seeds={list(self.seeds)}: expected at least one integer >= 0")
@@ -132,6 +135,7 @@ class StressConfig:
             raise ValueError(f"stress config attention_variant={self.attention_variant!r} has no view attention "
                              f"(fusion {VARIANTS[self.attention_variant].model.fusion})")
         _choices("scenes", self.scenes, SCENE_NAMES)
+        _choices("closed_references", self.closed_references, REFERENCE_SOURCES)
         for d in self.closed_degradations:
             if not isinstance(d, str):
                 raise ValueError(f"stress config closed_degradations: {d!r} is not a degradation string")
@@ -168,6 +172,10 @@ PRESETS: dict[str, StressConfig] = {
     "quick": StressConfig(seeds=(0,), view_counts=(1, 3, 5), view_modes=("persistent",), pixel_ratios=(0.3, 0.7),
                           max_segments=24, scenes=("office",), closed_degradations=("", "view_loss=3:persistent"),
                           closed_episodes=1),
+    # The closed-loop figure of the env issue: the waypoint follower, 2 x 10 episodes per named scene, on the
+    # estimator beside ground truth (the ceiling) and IMU dead reckoning (the floor).
+    "closed_loop": StressConfig(seeds=(0, 1), view_counts=(), pixel_ratios=(), attention_variant="",
+                                closed_degradations=("",), closed_episodes=10),
 }
 
 
@@ -200,7 +208,7 @@ class Cell:
     """One unit of the sweep; `context` pins what its result depends on besides its fields."""
 
     experiment: str  # views | pixels | closed | attention
-    variant: str  # checkpoint name, or "ground_truth" for the closed-loop ceiling
+    variant: str  # checkpoint name, or a REFERENCE_SOURCES state source (closed loop)
     degradation: str = ""
     seed: int = 0
     scene: str = ""
@@ -260,7 +268,7 @@ def plan(config: StressConfig) -> list[Cell]:
         ctx = (("episodes", config.closed_episodes), ("max_steps", config.closed_max_steps))
         for scene in config.scenes:
             for s in config.seeds:
-                cells.append(Cell("closed", "ground_truth", "", s, scene, ctx))
+                cells.extend(Cell("closed", ref, "", s, scene, ctx) for ref in config.closed_references)
                 cells.extend(Cell("closed", config.closed_variant, d, s, scene,
                                   ctx + (("checkpoint", ckpt[config.closed_variant]),))
                              for d in config.closed_degradations)
@@ -325,9 +333,9 @@ def _closed_cell(cell: Cell, config: StressConfig) -> dict[str, Any]:
     from policies.waypoint import WaypointFollower
     from tio_gym.fly import fly_episode, make_env
 
-    gt = cell.variant == "ground_truth"
-    model = None if gt else _model(str(checkpoint_path(config, cell.variant)))
-    env = make_env(CLOSED_ENV_ID, scene=cell.scene, state_source="ground_truth" if gt else "estimator",
+    ref = cell.variant in REFERENCE_SOURCES
+    model = None if ref else _model(str(checkpoint_path(config, cell.variant)))
+    env = make_env(CLOSED_ENV_ID, scene=cell.scene, state_source=cell.variant if ref else "estimator",
                    degradation=cell.degradation, max_episode_steps=config.closed_max_steps, model=model)
     try:
         actor = WaypointFollower.from_env(env)
@@ -504,7 +512,8 @@ def summarise(config: StressConfig, cells: list[Cell], done: dict[str, dict[str,
             for v, t in out["pixels"].items()}
     if "closed" in config.experiments:
         rows = []
-        sources = [("ground_truth", "")] + [(config.closed_variant, d) for d in config.closed_degradations]
+        sources = [(r, "") for r in config.closed_references] + [(config.closed_variant, d)
+                                                                  for d in config.closed_degradations]
         for variant, d in sources:
             per_seed = []
             for s in config.seeds:
@@ -512,7 +521,7 @@ def summarise(config: StressConfig, cells: list[Cell], done: dict[str, dict[str,
                 per_seed.append(eps)
             flat = [e for eps in per_seed for e in eps]
             rows.append({
-                "state_source": "ground_truth" if variant == "ground_truth" else "estimator", "variant": variant,
+                "state_source": variant if variant in REFERENCE_SOURCES else "estimator", "variant": variant,
                 "degradation": d,
                 "success_pct": _stat([100.0 * np.mean([e["success"] for e in eps]) for eps in per_seed]),
                 "crash_pct": _stat([100.0 * np.mean([e["crashed"] for e in eps]) for eps in per_seed]),
@@ -699,7 +708,7 @@ def _figures(summary: dict[str, Any], out: Path) -> list[Path]:
         paths.append(out / "pixels.png")
     if "closed" in summary:
         rows = summary["closed"]
-        names = [("truth" if r["state_source"] == "ground_truth" else r["degradation"] or "estimator, clean")
+        names = [(r["state_source"] if r["state_source"] != "estimator" else r["degradation"] or "estimator, clean")
                  for r in rows]
         x = np.arange(len(rows))
         fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(rows)), 4))
