@@ -226,6 +226,7 @@ def train(
     config: TrainConfig = TrainConfig(),
     progress: bool = True,
     resume: bool = False,
+    init_checkpoint: str | Path | None = None,
 ) -> dict:
     """Train TIO-Former and return a summary.
 
@@ -237,6 +238,8 @@ def train(
         progress: show a tqdm bar per epoch.
         resume: continue from ``out_dir/last.pt`` when it exists (weights, optimiser, counters, history,
             RNG); a fresh run otherwise. ``config.epochs`` may be raised to extend a finished run.
+        init_checkpoint: start a fresh run from this checkpoint's weights (same model config; its IMU
+            normalisation is kept): fine-tuning with another objective or schedule. Ignored on resume.
 
     Returns:
         dict: ``best_path``, ``last_path``, ``best_epoch``, ``best_val`` (the validation figures of
@@ -281,6 +284,14 @@ def train(
     model = TIOFormer(model_config).to(device)
     if config.imu_normalization == "data":
         model.set_imu_normalization(*_imu_stats(train_seqs))
+    if init_checkpoint is not None and not (resume and last_path.exists()):
+        try:
+            start, _ = load_checkpoint(init_checkpoint, map_location=device)
+        except (ValueError, FileNotFoundError) as e:
+            raise ValueError(f"cannot start from {init_checkpoint}: {e}") from e
+        if start.config != model_config:
+            raise ValueError(f"cannot start from {init_checkpoint}: it holds a different model config ({start.config})")
+        model.load_state_dict(start.state_dict())
     optimizer = torch.optim.AdamW(_param_groups(model, config.weight_decay), lr=config.lr)
     state = {"epoch": 0, "global_step": 0, "best_score": math.inf, "best_epoch": -1, "best_val": {}, "history": []}
 

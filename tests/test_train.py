@@ -1,5 +1,6 @@
 """Training loop: a tiny model learns on synthetic box-room flights, checkpoints, resumes, evaluates."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -148,6 +149,26 @@ def test_interrupted_run_resumed_matches_an_uninterrupted_one(flights, tmp_path,
     b, _ = load_checkpoint(resumed["last_path"])
     for (k, va), vb in zip(a.state_dict().items(), b.state_dict().values()):
         torch.testing.assert_close(va, vb, rtol=0, atol=1e-6, msg=k)
+
+
+def test_fine_tuning_starts_from_the_given_weights_and_checks_the_config(flights, tmp_path):
+    train_seqs, val_seqs = flights
+    first = train(TINY, train_seqs, val_seqs, tmp_path / "a", _cfg(epochs=1), progress=False)
+    start, _ = load_checkpoint(first["last_path"])
+    # One step at a vanishing learning rate: the fine-tuned weights are the starting ones, not a fresh init.
+    tuned = train(TINY, train_seqs, val_seqs, tmp_path / "b", _cfg(epochs=1, samples_per_epoch=4, lr=1e-12),
+                  progress=False, init_checkpoint=first["last_path"])
+    fresh = train(TINY, train_seqs, val_seqs, tmp_path / "c", _cfg(epochs=1, samples_per_epoch=4, lr=1e-12),
+                  progress=False)
+    b, _ = load_checkpoint(tuned["last_path"])
+    c, _ = load_checkpoint(fresh["last_path"])
+    w = "head.0.weight" if "head.0.weight" in b.state_dict() else next(iter(b.state_dict()))
+    torch.testing.assert_close(b.state_dict()[w], start.state_dict()[w], rtol=0, atol=1e-6)
+    assert not torch.allclose(c.state_dict()[w], start.state_dict()[w])
+    other = dataclasses.replace(TINY, d_model=TINY.d_model * 2)
+    with pytest.raises(ValueError, match="cannot start from .*different model config"):
+        train(other, train_seqs, val_seqs, tmp_path / "d", _cfg(epochs=1), progress=False,
+              init_checkpoint=first["last_path"])
 
 
 def test_corrupt_checkpoint_raises_a_clear_error(flights, tmp_path):

@@ -105,6 +105,8 @@ def _train_est_args(p: argparse.ArgumentParser) -> None:
                    help="fraction of training before the auxiliary loss terms start (default 0.35; 1 = L_step only)")
     p.add_argument("--aux-full", type=float, default=0.65,
                    help="fraction of training at which they reach the paper's weights (default 0.65)")
+    p.add_argument("--init", default=None,
+                   help="start from this checkpoint's weights (same architecture): fine-tuning")
     p.add_argument("--ship", action="store_true",
                    help="copy the best checkpoint to estimator/checkpoints/<variant>.pt")
 
@@ -116,7 +118,7 @@ def train_estimator_cmd(args: argparse.Namespace) -> dict[str, Any]:
     out = args.out if args.out != "runs/train-estimator" else "runs/train"
     s = train_variant(args.variant, args.data, out, args.epochs, seed=args.seed, resume=args.resume,
                       ship=args.ship, max_steps_per_epoch=args.max_steps_per_epoch, threads=args.threads,
-                      aux_start=args.aux_start, aux_full=args.aux_full)
+                      aux_start=args.aux_start, aux_full=args.aux_full, init=args.init)
     best = s.get("best_val", {})
     print(f"{args.variant}: best epoch {s.get('best_epoch')} val loss {best.get('loss', float('nan')):.4f} "
           f"val ATE {best.get('ate_p', float('nan')):.3f} m; {s.get('train_frames_per_s', 0):.0f} frames/s; "

@@ -66,12 +66,13 @@ def load_split(folder: str | os.PathLike, split: str) -> list[FlightSequence]:
 def train_variant(variant: str, data: str | os.PathLike, out_dir: str | os.PathLike, epochs: int,
                   seed: int = 0, resume: bool = False, ship: bool = False, progress: bool = True,
                   max_steps_per_epoch: int | None = None, threads: int = 2, aux_start: float = 0.35,
-                  aux_full: float = 0.65) -> dict[str, Any]:
+                  aux_full: float = 0.65, init: str | os.PathLike | None = None) -> dict[str, Any]:
     """Train one named variant on a dataset's train split (validating on val); optionally copy the best
     checkpoint into estimator/checkpoints/<variant>.pt with the training summary beside it.
 
     aux_start / aux_full: the curriculum of the auxiliary loss terms (TrainConfig.aux_start_frac /
-    aux_full_frac); 1 and 1 train on L_step alone (the paper's single-step ablation)."""
+    aux_full_frac); 1 and 1 train on L_step alone (the paper's single-step ablation).
+    init: a checkpoint of the same architecture to start from (fine-tuning), recorded in the summary."""
     from estimator.train import TrainConfig, train
 
     if variant not in VARIANTS:
@@ -82,9 +83,10 @@ def train_variant(variant: str, data: str | os.PathLike, out_dir: str | os.PathL
                       max_steps_per_epoch=max_steps_per_epoch, aux_start_frac=aux_start, aux_full_frac=aux_full)
     out = Path(out_dir) / variant
     t0 = time.perf_counter()
-    summary = train(v.model, train_seqs, val_seqs, out, cfg, progress=progress, resume=resume)
+    summary = train(v.model, train_seqs, val_seqs, out, cfg, progress=progress, resume=resume, init_checkpoint=init)
     summary = {"variant": variant, "data": str(data), "train_flights": len(train_seqs),
-               "val_flights": len(val_seqs), "wall_s": time.perf_counter() - t0, **summary}
+               "val_flights": len(val_seqs), "wall_s": time.perf_counter() - t0,
+               "init": None if init is None else str(init), **summary}
     if ship:
         CHECKPOINT_DIR.mkdir(parents=True, exist_ok=True)
         tmp = CHECKPOINT_DIR / f".{variant}.pt.tmp"
@@ -171,15 +173,18 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
             trained.append((name, s))
             tc = s["train_config"]
             lines.append(f"tio-gym train-estimator --data data/paper --variant {name} --epochs {tc['epochs']} "
-                         f"--aux-start {tc['aux_start_frac']:g} --aux-full {tc['aux_full_frac']:g} --ship")
+                         f"--aux-start {tc['aux_start_frac']:g} --aux-full {tc['aux_full_frac']:g}"
+                         + (f" --init {s['init']}" if s.get("init") else "") + " --ship")
     lines += [f"tio-gym eval-estimator --data {report['data']} --model-card", "```", "",
               "## Training", "",
-              "| checkpoint | model | parameters | epochs | optimiser steps | best epoch (val ATE) | train frames/s | wall |",
-              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+              "| checkpoint | model | augmentation | parameters | epochs | optimiser steps | best epoch (val ATE) | "
+              "train frames/s | wall |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, s in trained:
         m = s["model_config"]
         lines.append(f"| `{name}.pt` | fusion {m['fusion']}, memory {m['memory']}, inputs {m['inputs']} | "
-                     f"{s['num_parameters']:,} | {s['epochs_run']} | {s['global_step']} | {s['best_epoch']} "
+                     f"{'yes' if s['train_config'].get('augment', True) else 'no'} | {s['num_parameters']:,} | "
+                     f"{s['epochs_run']} | {s['global_step']} | {s['best_epoch']} "
                      f"({s['best_val'].get('ate_p', float('nan')):.3f} m) | {s['train_frames_per_s']:.0f} | "
                      f"{s.get('wall_s', float('nan')) / 60:.1f} min |")
     if trained:
@@ -187,7 +192,8 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
         lines += ["", f"Data: `{trained[0][1]['data']}`, {trained[0][1]['train_flights']} training and "
                   f"{trained[0][1]['val_flights']} validation flights (random flights, 70:15:15 per scene). "
                   f"Windows of {tc['window']} frames, batch {tc['batch_size']}, AdamW lr {tc['lr']} "
-                  f"(cosine, {tc['warmup_frac']:.0%} warm-up), the paper's degradation augmentation, and "
+                  f"(cosine, {tc['warmup_frac']:.0%} warm-up), the paper's degradation augmentation (where the "
+                  "table says so), and "
                   + ("L_step alone (the paper's single-step ablation; why in estimator/train.py, TrainConfig)"
                      if tc["aux_start_frac"] >= 1 else
                      f"the paper's loss with its auxiliary terms off for the first {tc['aux_start_frac']:.0%} of "
