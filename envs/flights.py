@@ -43,6 +43,7 @@ class FlightConfig:
     failure_penalty: float = 10.0  # reward subtracted on a crash, leaving the room or a diverged estimate
     max_obs_speed_mps: float = 5.0  # m/s, estimated velocities are clipped to this in the observation
     velocity_tau_s: float = 0.0  # s, low-pass on the estimator's frame-difference velocity (0 = none)
+    estimator_runtime: str = "torch"  # torch | onnx: where the estimator's model step runs (estimator.streaming)
     action: ActionConfig = field(default_factory=ActionConfig)
 
     def __post_init__(self) -> None:
@@ -54,6 +55,8 @@ class FlightConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"FlightConfig.{name}={v!r}: expected a finite value >= 0")
+        if self.estimator_runtime not in ("torch", "onnx"):
+            raise ValueError(f"FlightConfig.estimator_runtime={self.estimator_runtime!r}: expected 'torch' or 'onnx'")
 
 
 @dataclass
@@ -106,7 +109,8 @@ class FlightBatch:
             tof = self.sim_config.tof
             self.appliers = [DegradationApplier(self.degradation, tof.min_mm, tof.max_mm) for _ in range(num_envs)]
             self.source = make_state_source(state_source, num_envs, model=model,
-                                            velocity_tau_s=self.config.velocity_tau_s)
+                                            velocity_tau_s=self.config.velocity_tau_s,
+                                            runtime=self.config.estimator_runtime)
         except Exception:
             self.close()
             raise

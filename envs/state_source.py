@@ -120,19 +120,19 @@ class EstimatorSource(StateSource):
 
     model: a TIOFormer (eval mode); None loads the shipped checkpoint (estimator.load_pretrained).
     velocity_tau_s: time constant [s] of a first-order low-pass on the frame-difference velocity
-    (0 = the raw difference).
+    (0 = the raw difference). runtime: ``torch`` or ``onnx`` (estimator.StreamingOdometry).
     """
 
     name = "estimator"
 
-    def __init__(self, num_envs: int, model=None, velocity_tau_s: float = 0.0) -> None:
+    def __init__(self, num_envs: int, model=None, velocity_tau_s: float = 0.0, runtime: str = "torch") -> None:
         super().__init__(num_envs)
         from estimator import StreamingOdometry, load_pretrained
 
         if not (math.isfinite(velocity_tau_s) and velocity_tau_s >= 0.0):
             raise ValueError(f"velocity_tau_s={velocity_tau_s!r}: expected a finite time constant >= 0 s")
         self.model = load_pretrained() if model is None else model
-        self.odometry = StreamingOdometry(self.model, num_envs)
+        self.odometry = StreamingOdometry(self.model, num_envs, runtime=runtime)
         self._alpha = FRAME_DT_S / (velocity_tau_s + FRAME_DT_S)
 
     def reset(self, pos: np.ndarray, quat: np.ndarray, vel: np.ndarray, env_ids: np.ndarray | None = None) -> None:
@@ -188,13 +188,15 @@ def _restore(odo, held: tuple, keep_new: np.ndarray) -> None:
     odo._last_imu = torch.where(k[:, None], odo._last_imu, last_imu)
 
 
-def make_state_source(name: str, num_envs: int, model=None, velocity_tau_s: float = 0.0) -> StateSource:
-    """The state source called `name` (one of STATE_SOURCES) for num_envs envs; `model` only for 'estimator'."""
+def make_state_source(name: str, num_envs: int, model=None, velocity_tau_s: float = 0.0,
+                      runtime: str = "torch") -> StateSource:
+    """The state source called `name` (one of STATE_SOURCES) for num_envs envs; `model`, `velocity_tau_s`
+    and `runtime` only matter for 'estimator'."""
     if name == "ground_truth":
         return GroundTruthSource(num_envs)
     if name == "imu_only":
         return ImuOnlySource(num_envs)
     if name == "estimator":
-        return EstimatorSource(num_envs, model=model, velocity_tau_s=velocity_tau_s)
+        return EstimatorSource(num_envs, model=model, velocity_tau_s=velocity_tau_s, runtime=runtime)
     raise ValueError(f"unknown state_source {name!r}; expected one of {', '.join(STATE_SOURCES)}")
 

@@ -8,6 +8,9 @@
 Each step runs the causal preprocessing (estimator.preprocess), one batched model step for all envs and the
 pose integration of Eq. 1 in float64: R_t = R_{t-1} Exp(dphi_t), p_t = p_{t-1} + R_{t-1} dp_t.
 The first step after a reset of an env only fills its previous frame and returns the reset pose (zero deltas).
+With ``runtime="onnx"`` the model step runs in ONNX Runtime (the estimator.export graph for this batch
+size, one thread) instead of PyTorch: the same numbers up to float32 rounding, several times faster on
+a CPU, without the view attention (``Estimate.view_attn`` is None).
 The state has a fixed size whatever the flight's length: preprocessing grids, the model's bounded memory,
 the last IMU sample and the pose.
 
@@ -102,15 +105,51 @@ def _as_tensor(name: str, a, shape: tuple[int, ...]) -> torch.Tensor:
     return t
 
 
+RUNTIMES = ("torch", "onnx")
+
+
+class _OnnxStep:
+    """The model's streaming step in ONNX Runtime, with the signature of TIOFormer._step."""
+
+    def __init__(self, model: TIOFormer, batch_size: int):
+        import tempfile
+        from pathlib import Path
+
+        import onnxruntime as ort
+
+        from .export import export_onnx, state_names
+
+        if next(model.parameters()).dtype != torch.float32:
+            raise ValueError("the onnx runtime needs a float32 model")
+        self.names = state_names(model)
+        self.masked = model.config.fusion == "mean_pool"
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = opts.inter_op_num_threads = 1
+        with tempfile.TemporaryDirectory() as tmp:  # the session keeps the graph in memory
+            path = export_onnx(model.cpu(), Path(tmp) / "step.onnx", batch_size=batch_size)
+            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+    def __call__(self, x: torch.Tensor, imu: torch.Tensor, mem: MemoryState, view_valid: torch.Tensor):
+        feeds = {"x": np.ascontiguousarray(x.numpy()), "imu": np.ascontiguousarray(imu.numpy())}
+        if self.masked:
+            feeds["view_valid"] = np.ascontiguousarray(view_valid.numpy())
+        feeds.update({f"in_{n}": np.ascontiguousarray(mem[n].numpy()) for n in self.names})
+        out = [torch.from_numpy(o) for o in self.session.run(None, feeds)]
+        return out[0], out[1], None, MemoryState(dict(zip(self.names, out[2:])))
+
+
 class StreamingOdometry:
     """Online odometry for `num_envs` streams with one batched model step per frame (see module docstring)."""
 
-    def __init__(self, model: TIOFormer, num_envs: int):
+    def __init__(self, model: TIOFormer, num_envs: int, runtime: str = "torch"):
         if not isinstance(model, TIOFormer):
             raise ValueError(f"model must be a TIOFormer, got {type(model).__name__}")
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if runtime not in RUNTIMES:
+            raise ValueError(f"runtime={runtime!r}; expected one of {RUNTIMES}")
         self.model = model.eval()
+        self.runtime = runtime
         self.num_envs = b = int(num_envs)
         self._pos = np.zeros((b, 3))
         self._quat = np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (b, 1))
@@ -119,6 +158,12 @@ class StreamingOdometry:
         self._pre = preprocess.init_state(b, dtype=self._dtype, device=self._device)
         self._mem: MemoryState = model.init_state(b)
         self._last_imu = torch.tensor(IMU_AT_REST, dtype=self._dtype, device=self._device).repeat(b, 1)
+        if runtime == "onnx":
+            if self._device.type != "cpu":
+                raise ValueError("the onnx runtime runs on the CPU; move the model there")
+            self._step = _OnnxStep(model, b)
+        else:
+            self._step = model._step
 
     def _ids(self, env_ids) -> np.ndarray:
         if env_ids is None:
@@ -181,7 +226,7 @@ class StreamingOdometry:
         active = self._pre.has_prev.clone()  # envs with a previous frame produce an increment
         x, self._pre = preprocess.preprocess_step(range_m, a, self._pre)
         view_valid = preprocess.view_validity(a)
-        dp_t, dphi_t, alpha, mem = self.model._step(x, imu_t, self._mem, view_valid)
+        dp_t, dphi_t, alpha, mem = self._step(x, imu_t, self._mem, view_valid)
         ok = active & torch.isfinite(dp_t).all(-1) & torch.isfinite(dphi_t).all(-1)
         self._mem = mem.where(ok, self._mem)
         okc = ok.unsqueeze(-1)

@@ -95,6 +95,24 @@ class _Spy:
         return self.loop(t, gyro, acc, truth)
 
 
+def test_onnx_estimator_runtime_flies_the_episode_the_torch_runtime_flies():
+    pytest.importorskip("onnxruntime")
+    paths = {}
+    for runtime in ("torch", "onnx"):
+        env = make_env(HoverEnv, "estimator", flight_config=FlightConfig(diverge_m=50.0, estimator_runtime=runtime))
+        env.reset(seed=4)
+        est = []
+        for _ in range(20):
+            _, _, terminated, truncated, info = env.step(np.array([0.2, -0.1, 0.0, 0.1], dtype=np.float32))
+            est.append(info["est_pos"])
+            if terminated or truncated:
+                break
+        paths[runtime] = np.array(est)
+        env.close()
+    assert len(paths["torch"]) > 5 and np.abs(np.diff(paths["torch"], axis=0)).max() > 1e-4  # it moves
+    np.testing.assert_allclose(paths["onnx"], paths["torch"], rtol=0, atol=1e-4)
+
+
 @pytest.mark.parametrize("source", ["estimator", "imu_only"])
 def test_inner_loop_never_reads_the_truth(source):
     env = make_env(HoverEnv, source)

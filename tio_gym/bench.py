@@ -231,19 +231,21 @@ def env_realtime_factor(steps: int = 300) -> list[Figure]:
     with the estimator in the loop; and the vector env with N = 8 against 8 separate envs."""
     import torch
 
+    from envs.flights import FlightConfig
     from envs.tio_env import HoverEnv
     from envs.vector import HoverVectorEnv
 
     torch.set_num_threads(1)
     model, which = _bench_model()
     figs = []
-    for source in ("ground_truth", "estimator"):
-        kw = {"model": model} if source == "estimator" else {}
+    for source, runtime in (("ground_truth", None), ("estimator", "torch"), ("estimator", "onnx")):
+        kw = {"model": model, "flight_config": FlightConfig(estimator_runtime=runtime)} if runtime else {}
         sps = _env_steps_per_s(lambda: HoverEnv(scene="office", state_source=source, **kw), steps, 1)
-        figs.append(Figure(f"Hover env real-time factor, {source} (1 core)", sps / 15.0, "x",
-                           ">= 25x" if source == "estimator" else "reported", sps / 15.0 >= 25 or source != "estimator",
-                           f"{sps:.0f} env steps/s over {steps} steps ({which} estimator)"))
-    single = figs[-1].value * 15.0
+        name = source if runtime is None else f"{source} ({runtime})"
+        figs.append(Figure(f"Hover env real-time factor, {name} (1 core)", sps / 15.0, "x",
+                           ">= 25x" if runtime else "reported", sps / 15.0 >= 25 or not runtime,
+                           f"{sps:.0f} env steps/s over {steps} steps" + (f" ({which} estimator)" if runtime else "")))
+    single = figs[1].value * 15.0
     vec = _env_steps_per_s(lambda: HoverVectorEnv(num_envs=8, scene="office", state_source="estimator", model=model),
                            steps // 4, 8)
     figs.append(Figure("vector env N=8 / 8 separate envs (estimator)", vec / single, "x", ">= 1.5x", vec / single >= 1.5,
