@@ -205,6 +205,8 @@ def _fly_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--estimator-checkpoint", default=None,
                    help="TIO-Former checkpoint for --state-source estimator (default: the shipped one)")
     p.add_argument("--plots", type=int, default=4, help="episodes to plot (default 4)")
+    p.add_argument("--estimator-runtime", choices=["torch", "onnx"], default="torch",
+                   help="where the estimator's model step runs (default torch; onnx is about 2x faster)")
 
 
 @command("fly", "closed-loop episodes of a policy in an env: success, crashes, true error, ATE, coverage",
@@ -214,7 +216,8 @@ def fly_cmd(args: argparse.Namespace) -> dict[str, Any]:
 
     report = fly(args.env, args.policy, args.state_source, args.episodes, args.scene, args.seed, args.degradation,
                  args.out, max_episode_steps=args.max_steps, task_params=_task_params(args.task_params),
-                 estimator_checkpoint=args.estimator_checkpoint, plots=args.plots)
+                 estimator_checkpoint=args.estimator_checkpoint, plots=args.plots,
+                 estimator_runtime=args.estimator_runtime)
     print(report.pop("table"))
     print(f"results.json, table.md and {len(report['plots'])} plots in {args.out}")
     return report

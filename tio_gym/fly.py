@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from envs.flights import FlightConfig
 from envs.registration import ENV_IDS
 from envs.state_source import FRAME_DT_S
 from envs.tasks import REACH_RADIUS_M
@@ -207,11 +208,12 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
         seed: int = 0, degradation: str = "", out_dir: str | os.PathLike = "runs/fly", *,
         max_episode_steps: int | None = None, task_params: dict | None = None,
         estimator_checkpoint: str | os.PathLike | None = None, model: Any = None, plots: int = 4,
-        progress: bool = True) -> dict[str, Any]:
+        progress: bool = True, estimator_runtime: str = "torch") -> dict[str, Any]:
     """Fly `episodes` episodes of `policy` in `env_id` and write the report (module docstring); returns it.
 
     model: a TIOFormer for the estimator state source (default: the shipped checkpoint, or the one at
-    estimator_checkpoint); task_params: the task's config fields (envs.tasks).
+    estimator_checkpoint); task_params: the task's config fields (envs.tasks); estimator_runtime: torch or
+    onnx (envs.flights.FlightConfig.estimator_runtime).
     """
     from policies.explore import ReactiveExplorer
     from policies.rl import check_spaces
@@ -226,7 +228,8 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
     tof_obs = kind == "explore" or (kind == "sb3" and sb3.observation_space.shape == (TOF_OBS_DIM,))
     env = make_env(env_id, scene=scene, state_source=state_source, degradation=degradation, tof_obs=tof_obs,
                max_episode_steps=max_episode_steps, task_params=task_params,
-               model=_estimator_model(state_source, estimator_checkpoint, model))
+               model=_estimator_model(state_source, estimator_checkpoint, model),
+               flight_config=FlightConfig(estimator_runtime=estimator_runtime))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     try:
