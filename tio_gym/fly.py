@@ -7,7 +7,8 @@ env k of a vector env reset with `seed`.
 
 Success per task: Waypoints, every waypoint reached (true error under 0.25 m, envs.tasks.REACH_RADIUS_M);
 Hover, true final error under 0.25 m and no failure (crash, out of the room, diverged estimate);
-Explore, no crash and never out of the room. Every episode also reports the true final error to the
+Explore, the episode flown to its time limit: no crash, never out of the room, the estimate never diverged
+(an episode the estimate cut short has explored nothing). Every episode also reports the true final error to the
 current target, the ATE of the estimate against the truth over the episode (RMSE, no alignment,
 estimator.metrics.ate_p) and, for Explore, the coverage. Writes OUT/results.json, OUT/table.md and
 top-view plots of the true and estimated paths for the first few episodes.
@@ -93,7 +94,7 @@ def fly_episode(env: Any, actor: Any, seed: int, task: str) -> dict[str, Any]:
     elif task == "hover":
         success = not failed and final_error < REACH_RADIUS_M
     else:
-        success = not (crashed or out)
+        success = not failed
     rec: dict[str, Any] = {
         "seed": seed, "steps": steps, "duration_s": steps * FRAME_DT_S, "success": success, "crashed": crashed,
         "out_of_bounds": out, "diverged": diverged, "truncated": bool(truncated and not terminated),
