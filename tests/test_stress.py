@@ -91,6 +91,7 @@ def test_sweep_writes_report_results_and_figures_with_counts(dataset, checkpoint
     for heading in ("## Lost views", "## Missing pixels", "## Closed loop", "## View attention"):
         assert heading in report
     assert "57 %" in report  # the paper's figure stands beside ours
+    assert s["reference"]["segments"] == n_segs and "holding the initial pose (zero motion)" in report
     for png in ("views.png", "pixels.png", "closed.png", "attention.png"):
         assert (out / png).stat().st_size > 1000
     assert json.loads((out / "results.json").read_text())["run"]["cells"] == len(plan(cfg))

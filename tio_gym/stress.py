@@ -207,7 +207,7 @@ def load_config(path: str | os.PathLike, base: StressConfig | None = None) -> St
 class Cell:
     """One unit of the sweep; `context` pins what its result depends on besides its fields."""
 
-    experiment: str  # views | pixels | closed | attention
+    experiment: str  # views | pixels | closed | attention | reference
     variant: str  # checkpoint name, or a REFERENCE_SOURCES state source (closed loop)
     degradation: str = ""
     seed: int = 0
@@ -272,6 +272,8 @@ def plan(config: StressConfig) -> list[Cell]:
                 cells.extend(Cell("closed", config.closed_variant, d, s, scene,
                                   ctx + (("checkpoint", ckpt[config.closed_variant]),))
                              for d in config.closed_degradations)
+    if "views" in exps or "pixels" in exps:  # the zero-motion reference on the same segments
+        cells.append(Cell("reference", "zero_motion", context=open_ctx))
     if "attention" in exps:
         cells.append(Cell("attention", config.attention_variant, "", 0,
                           context=open_ctx + (("checkpoint", ckpt[config.attention_variant]),)))
@@ -323,7 +325,8 @@ def _open_cell(cell: Cell, config: StressConfig) -> dict[str, Any]:
     if cell.degradation:
         segs = [degrade_sequence(s, cell.degradation, np.random.default_rng([cell.seed, k]))
                 for k, s in enumerate(segs)]
-    res = evaluate(_model(str(checkpoint_path(config, cell.variant))), segs, segment=False, keep_trajectories=False)
+    estimator = "zero_motion" if cell.variant == "zero_motion" else _model(str(checkpoint_path(config, cell.variant)))
+    res = evaluate(estimator, segs, segment=False, keep_trajectories=False)
     per = res["per_sequence"]
     return {"ate_p": [m["ate_p"] for m in per], "edr_pct": [m["edr_pct"] for m in per],
             "failed": [bool(m["failed"]) for m in per]}
@@ -376,7 +379,7 @@ def run_cell(args: tuple[Cell, StressConfig]) -> dict[str, Any]:
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     try:
-        if cell.experiment in ("views", "pixels"):
+        if cell.experiment in ("views", "pixels", "reference"):
             result = _open_cell(cell, config)
         elif cell.experiment == "closed":
             result = _closed_cell(cell, config)
@@ -497,6 +500,10 @@ def summarise(config: StressConfig, cells: list[Cell], done: dict[str, dict[str,
                              "segments": len(per[0]["ate_p"])})
             table[v] = {"label": VARIANTS[v].label, "clean_ate_p": ate0, "rows": rows}
         out[exp] = table
+    if ("reference", "zero_motion", "", 0, "") in by:
+        ref = by[("reference", "zero_motion", "", 0, "")]
+        out["reference"] = {"ate_p": float(np.mean(ref["ate_p"])), "failure_pct": 100.0 * float(np.mean(ref["failed"])),
+                            "segments": len(ref["ate_p"])}
     if "views" in out:
         out["views_headline"] = {
             v: {"fusion": VARIANTS[v].model.fusion,
@@ -558,6 +565,12 @@ def report_markdown(config: StressConfig, summary: dict[str, Any]) -> str:
              f"`{config.checkpoints}`; seeds {list(config.seeds)}. Each figure is the mean ± sample std over "
              f"the {n_seeds} seed(s); with one trained model per variant the seeds vary the degradation draws "
              "and the episodes, not the training. Failure: a segment whose EDR exceeds 20 %.", ""]
+    if "reference" in summary:
+        r = summary["reference"]
+        lines += [f"Reference: holding the initial pose (zero motion) scores ATE_p {r['ate_p']:.3f} m and "
+                  f"{r['failure_pct']:.1f} % failures on these {r['segments']} segments. An estimator near that "
+                  "figure has learnt little of the motion from its ToF, and losing ToF cannot cost it much: read "
+                  "the relative increases below against each model's clean ATE.", ""]
     if "views" in summary:
         lines += ["## Lost views (open loop)", "",
                   "Relative ATE increase against the clean run (ATE_K / ATE_clean - 1) and the failure rate.", ""]
@@ -577,7 +590,13 @@ def report_markdown(config: StressConfig, summary: dict[str, Any]) -> str:
             paper = PAPER_VIEW_LOSS_REL_ATE_PCT.get(h["fusion"])
             lines.append(f"| {VARIANTS[v].label} | {h['fusion']} | {h['mean_rel_ate_pct']:.1f} | "
                          f"{'-' if paper is None else f'{paper:.0f}'} | {h['mean_failure_pct']:.1f} |")
-        lines += ["", _views_verdict(head), "", "![views](views.png)", ""]
+        lines += ["", _views_verdict(head), ""]
+        if "reference" in summary:
+            ref = summary["reference"]["ate_p"]
+            lines += ["Clean ATE against holding still: " + "; ".join(
+                f"{t['label']} {t['clean_ate_p']:.3f} m ({100 * (t['clean_ate_p'] / ref - 1):+.0f} % against "
+                f"{ref:.3f} m)" for t in summary["views"].values()) + ".", ""]
+        lines += ["![views](views.png)", ""]
     if "pixels" in summary:
         lines += ["## Missing pixels (open loop)", "",
                   f"Mode `{config.pixel_mode}`; the largest ratio lies outside the training perturbations "
