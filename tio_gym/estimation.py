@@ -86,7 +86,7 @@ def train_variant(variant: str, data: str | os.PathLike, out_dir: str | os.PathL
     summary = train(v.model, train_seqs, val_seqs, out, cfg, progress=progress, resume=resume, init_checkpoint=init)
     summary = {"variant": variant, "data": str(data), "train_flights": len(train_seqs),
                "val_flights": len(val_seqs), "wall_s": time.perf_counter() - t0,
-               "init": None if init is None else str(init), **summary}
+               "init": None if init is None else str(init), "resumed": bool(resume), **summary}
     if ship:
         CHECKPOINT_DIR.mkdir(parents=True, exist_ok=True)
         tmp = CHECKPOINT_DIR / f".{variant}.pt.tmp"
@@ -186,7 +186,7 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
                      f"{'yes' if s['train_config'].get('augment', True) else 'no'} | {s['num_parameters']:,} | "
                      f"{s['epochs_run']} | {s['global_step']} | {s['best_epoch']} "
                      f"({s['best_val'].get('ate_p', float('nan')):.3f} m) | {s['train_frames_per_s']:.0f} | "
-                     f"{s.get('wall_s', float('nan')) / 60:.1f} min |")
+                     f"{s.get('wall_s', float('nan')) / 60:.1f} min{' (after a resume)' if s.get('resumed') else ''} |")
     if trained:
         tc = trained[0][1]["train_config"]
         lines += ["", f"Data: `{trained[0][1]['data']}`, {trained[0][1]['train_flights']} training and "
