@@ -166,3 +166,21 @@ def test_stress_cli_errors_are_one_line(extra, message, tmp_path, dataset, check
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err
+
+
+def test_paper_verdicts_say_when_the_simulation_agrees_disagrees_or_cannot_tell():
+    from tio_gym.stress import _pixels_verdict, _views_verdict
+
+    head = {"tio_former": {"fusion": "cross_attention", "mean_rel_ate_pct": 20.0},
+            "concat": {"fusion": "concat", "mean_rel_ate_pct": 60.0}}
+    assert "agrees with the paper" in _views_verdict(head, {"tio_former": 0.5, "concat": 0.6}, 1.0)
+    assert "does not reproduce" in _views_verdict(head, {"tio_former": 0.95, "concat": 0.6}, 1.0)
+    flipped = {"tio_former": dict(head["tio_former"], mean_rel_ate_pct=70.0), "concat": head["concat"]}
+    assert "disagrees with the paper's direction" in _views_verdict(flipped, {"tio_former": 0.5, "concat": 0.6}, 1.0)
+    stat = lambda m: {"mean": m, "std": 0.0, "n": 3}  # noqa: E731
+    px = {"tio_former": {"augment": True, "ratio": 0.7, "ate_ratio": stat(1.4), "failure_pct": stat(10.0)},
+          "no_aug": {"augment": False, "ratio": 0.7, "ate_ratio": stat(3.1), "failure_pct": stat(70.0)}}
+    text = _pixels_verdict(px, {"tio_former": 0.5, "no_aug": 0.5}, 1.0)
+    assert "stays under the bound" in text and "diverges (as the paper)" in text and "holding still" not in text
+    text = _pixels_verdict(px, {"tio_former": 0.97, "no_aug": 0.5}, 1.0)
+    assert "no better than holding still (tio_former 0.970 m" in text

@@ -55,6 +55,9 @@ FAILURE_EDR_PCT = 20.0  # %, a segment fails beyond this endpoint drift rate (DE
 # The paper's figures this sweep is compared against (Experiments: directional degradation, controlled missing).
 PAPER_VIEW_LOSS_REL_ATE_PCT = {"cross_attention": 57.0, "concat": 152.0}  # mean over 1-5 lost views
 PAPER_MAX_AUG_ATE_RATIO_AT_70 = 2.5  # the augmented model stays below this multiple of its clean ATE
+# A model whose clean ATE is not below this fraction of the zero-motion ATE has learnt too little motion for
+# its robustness to mean anything (our threshold: 10 % better than holding still).
+NO_MOTION_LEARNT_FRAC = 0.9
 CLOSED_ENV_ID = "tio_gym/Waypoints-v0"
 EXPERIMENTS = ("views", "pixels", "closed", "attention")
 REFERENCE_SOURCES = ("ground_truth", "imu_only")  # closed-loop state sources that need no checkpoint
@@ -590,7 +593,9 @@ def report_markdown(config: StressConfig, summary: dict[str, Any]) -> str:
             paper = PAPER_VIEW_LOSS_REL_ATE_PCT.get(h["fusion"])
             lines.append(f"| {VARIANTS[v].label} | {h['fusion']} | {h['mean_rel_ate_pct']:.1f} | "
                          f"{'-' if paper is None else f'{paper:.0f}'} | {h['mean_failure_pct']:.1f} |")
-        lines += ["", _views_verdict(head), ""]
+        ref_ate = summary["reference"]["ate_p"] if "reference" in summary else None
+        clean = {v: t["clean_ate_p"] for v, t in summary["views"].items()}
+        lines += ["", _views_verdict(head, clean, ref_ate), ""]
         if "reference" in summary:
             ref = summary["reference"]["ate_p"]
             lines += ["Clean ATE against holding still: " + "; ".join(
@@ -607,7 +612,9 @@ def report_markdown(config: StressConfig, summary: dict[str, Any]) -> str:
             for r in t["rows"]:
                 lines.append(f"| {t['label']} | {r['level']:g} | {_pm(r['ate_p'], 3)} | {_pm(r['ate_ratio'], 2)} | "
                              f"{_pm(r['failure_pct'])} | {r['segments']} x {r['ate_p']['n']} |")
-        lines += ["", _pixels_verdict(summary["pixels_headline"]), "", "![pixels](pixels.png)", ""]
+        ref_ate = summary["reference"]["ate_p"] if "reference" in summary else None
+        clean = {v: t["clean_ate_p"] for v, t in summary["pixels"].items()}
+        lines += ["", _pixels_verdict(summary["pixels_headline"], clean, ref_ate), "", "![pixels](pixels.png)", ""]
     if "closed" in summary:
         lines += ["## Closed loop: the waypoint follower on the estimate", "",
                   f"`{CLOSED_ENV_ID}`, scenes {', '.join(config.scenes)}, {config.closed_episodes} episode(s) per "
@@ -646,41 +653,55 @@ def report_markdown(config: StressConfig, summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _views_verdict(head: dict[str, dict[str, float]]) -> str:
-    ca = [h for h in head.values() if h["fusion"] == "cross_attention"]
-    cc = [h for h in head.values() if h["fusion"] == "concat"]
+def _views_verdict(head: dict[str, dict[str, float]], clean: dict[str, float], reference: float | None) -> str:
+    """The paper comparison of the lost-view sweep; `clean` holds each variant's clean ATE [m] and
+    `reference` the zero-motion ATE [m] on the same segments (None when not run)."""
+    ca = [v for v, h in head.items() if h["fusion"] == "cross_attention"]
+    cc = [v for v, h in head.items() if h["fusion"] == "concat"]
     if not (ca and cc):
         return "The paper's comparison needs one cross-attention and one concat variant."
-    a, c = ca[0]["mean_rel_ate_pct"], cc[0]["mean_rel_ate_pct"]
+    a, c = head[ca[0]]["mean_rel_ate_pct"], head[cc[0]]["mean_rel_ate_pct"]
     pa, pc = PAPER_VIEW_LOSS_REL_ATE_PCT["cross_attention"], PAPER_VIEW_LOSS_REL_ATE_PCT["concat"]
-    agree = a < c
-    return (f"The paper: cross-attention {pa:.0f} % against concatenation {pc:.0f} % (cross-attention degrades "
-            f"{pc - pa:.0f} points less). Here: {a:.1f} % against {c:.1f} % ({c - a:+.1f} points). "
-            + ("The direction agrees with the paper." if agree else
-               "**The simulation disagrees with the paper's direction**: cross-attention does not degrade less.")
-            + f" Sizes: {a - pa:+.1f} points from the paper's cross-attention figure, {c - pc:+.1f} from its "
-              "concatenation figure.")
+    text = (f"The paper: cross-attention {pa:.0f} % against concatenation {pc:.0f} % (cross-attention degrades "
+            f"{pc - pa:.0f} points less). Here: {a:.1f} % against {c:.1f} % ({c - a:+.1f} points); sizes "
+            f"{a - pa:+.1f} points from the paper's cross-attention figure, {c - pc:+.1f} from its concatenation "
+            "figure. ")
+    learnt = reference is None or clean[ca[0]] < NO_MOTION_LEARNT_FRAC * reference
+    if a >= c:
+        return text + "**The simulation disagrees with the paper's direction**: cross-attention does not degrade less."
+    if not learnt:
+        return text + (f"**This does not reproduce the paper's finding**: the cross-attention model's clean ATE "
+                       f"({clean[ca[0]]:.3f} m) is no better than holding still ({reference:.3f} m), so it has "
+                       "little ToF information to lose; its small increase reflects what it has not learnt, "
+                       "not robustness.")
+    return text + "The direction agrees with the paper."
 
 
-def _pixels_verdict(head: dict[str, dict[str, Any]]) -> str:
-    aug = [h for h in head.values() if h["augment"]]
-    raw = [h for h in head.values() if not h["augment"]]
+def _pixels_verdict(head: dict[str, dict[str, Any]], clean: dict[str, float], reference: float | None) -> str:
+    """The paper comparison of the missing-pixel sweep (`clean`, `reference` as in _views_verdict)."""
+    aug = [v for v, h in head.items() if h["augment"]]
+    raw = [v for v, h in head.items() if not h["augment"]]
     if not (aug and raw):
         return "The paper's comparison needs one augmented and one unaugmented variant."
-    a, r = aug[0], raw[0]
-    top = a["ratio"]
-    limit = PAPER_MAX_AUG_ATE_RATIO_AT_70
+    a, r = head[aug[0]], head[raw[0]]
+    top, limit = a["ratio"], PAPER_MAX_AUG_ATE_RATIO_AT_70
     ok_aug = a["ate_ratio"]["mean"] < limit
     diverged = r["ate_ratio"]["mean"] >= limit or r["failure_pct"]["mean"] >= 50.0
-    return (f"The paper: at 70 % missing pixels the augmented model keeps ATE under {limit}x its clean value "
+    text = (f"The paper: at 70 % missing pixels the augmented model keeps ATE under {limit}x its clean value "
             f"while the unaugmented one diverges. Here, at {100 * top:.0f} %: augmented {a['ate_ratio']['mean']:.2f}x "
             f"(failure {a['failure_pct']['mean']:.0f} %), unaugmented {r['ate_ratio']['mean']:.2f}x (failure "
-            f"{r['failure_pct']['mean']:.0f} %). "
-            + ("The augmented model stays under the bound" if ok_aug else
-               f"**The augmented model exceeds the paper's bound by {a['ate_ratio']['mean'] - limit:.2f}x**")
-            + ("; the unaugmented one diverges (as the paper)." if diverged else
-               "; **the unaugmented one does not diverge here** (ATE under "
-               f"{limit}x clean, failure under 50 %), unlike the paper."))
+            f"{r['failure_pct']['mean']:.0f} %). ")
+    text += ("The augmented model stays under the bound" if ok_aug else
+             f"**The augmented model exceeds the paper's bound by {a['ate_ratio']['mean'] - limit:.2f}x**")
+    text += ("; the unaugmented one diverges (as the paper)." if diverged else
+             f"; **the unaugmented one does not diverge here** (ATE under {limit}x clean, failure under 50 %), "
+             "unlike the paper.")
+    weak = [v for v in (aug[0], raw[0]) if reference is not None and clean[v] >= NO_MOTION_LEARNT_FRAC * reference]
+    if weak:
+        text += (" Both figures say little where a model's clean ATE is no better than holding still ("
+                 + ", ".join(f"{v} {clean[v]:.3f} m" for v in weak) + f" against {reference:.3f} m): such a model "
+                 "relies little on the pixels it loses.")
+    return text
 
 
 # ------------------------------------------------------------------------------------------- figures
