@@ -250,6 +250,12 @@ def env_realtime_factor(steps: int = 300) -> list[Figure]:
                            steps // 4, 8)
     figs.append(Figure("vector env N=8 / 8 separate envs (estimator)", vec / single, "x", ">= 1.5x", vec / single >= 1.5,
                        f"{vec:.0f} vs {single:.0f} env steps/s, one batched estimator call per step"))
+    onnx = FlightConfig(estimator_runtime="onnx")
+    vec_onnx = _env_steps_per_s(lambda: HoverVectorEnv(num_envs=8, scene="office", state_source="estimator",
+                                                       model=model, flight_config=onnx), steps // 4, 8)
+    figs.append(Figure("vector env N=8 real-time factor, estimator (onnx) (1 core)", vec_onnx / 15.0, "x", ">= 25x",
+                       vec_onnx / 15.0 >= 25, f"{vec_onnx:.0f} env steps/s; the simulation alone (ground truth "
+                       f"row) bounds it"))
     return figs
 
 
