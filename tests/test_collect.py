@@ -1,7 +1,6 @@
 """The collection harness and the dataset format: round trip, resume, splits, inspect, bad input."""
 
 import json
-import shutil
 from pathlib import Path
 
 import h5py
@@ -10,7 +9,7 @@ import pytest
 
 from envs.simulation import SimConfig
 from tio_gym.cli import main
-from tio_gym.collect import FlightJob, collect, plan_jobs
+from tio_gym.collect import collect, plan_jobs
 from tio_gym.dataset import (
     DatasetError, assign_splits, read_manifest, read_sequence, split_files, write_sequence,
 )

@@ -169,7 +169,7 @@ def test_stress_cli_errors_are_one_line(extra, message, tmp_path, dataset, check
 
 
 def test_paper_verdicts_say_when_the_simulation_agrees_disagrees_or_cannot_tell():
-    from tio_gym.stress import _pixels_verdict, _views_verdict
+    from tio_gym.stress_report import _pixels_verdict, _views_verdict
 
     head = {"tio_former": {"fusion": "cross_attention", "mean_rel_ate_pct": 20.0},
             "concat": {"fusion": "concat", "mean_rel_ate_pct": 60.0}}

@@ -3,7 +3,6 @@ and record each flight into the HDF5 format of DESIGN section 6, in parallel and
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import os
 from dataclasses import dataclass, field

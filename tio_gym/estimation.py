@@ -17,7 +17,7 @@ import numpy as np
 
 from estimator.data import FlightSequence
 from estimator.model import TIOFormerConfig
-from tio_gym.dataset import DatasetError, read_attrs, read_manifest, split_files
+from tio_gym.dataset import DatasetError, read_attrs, split_files
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent.parent / "estimator" / "checkpoints"
 

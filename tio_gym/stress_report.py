@@ -1,0 +1,334 @@
+"""The report of a `tio-gym stress` sweep: figures from the cell results (mean and sample std over seeds,
+with counts), the Markdown report with the paper comparison, and the PNG figures (tio_gym.stress)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from envs.degradation import VIEW_LOSS_MODES
+from tio_gym.estimation import VARIANTS
+from tio_gym.stress import (
+    ATTENTION_MIN_SPEED_M_S, CLOSED_ENV_ID, REFERENCE_SOURCES, VIEW_NAMES, Cell, StressConfig,
+)
+
+# The paper's figures the sweep is compared against (Experiments: directional degradation, controlled missing).
+PAPER_VIEW_LOSS_REL_ATE_PCT = {"cross_attention": 57.0, "concat": 152.0}  # mean over 1-5 lost views
+PAPER_MAX_AUG_ATE_RATIO_AT_70 = 2.5  # the augmented model stays below this multiple of its clean ATE
+# A model whose clean ATE is not below this fraction of the zero-motion ATE has learnt too little motion for
+# its robustness to mean anything (our threshold: 10 % better than holding still).
+NO_MOTION_LEARNT_FRAC = 0.9
+
+
+def _stat(values: list[float]) -> dict[str, float | int]:
+    """Mean, sample std (0 for one value) and count."""
+    v = np.asarray(values, dtype=np.float64)
+    return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0, "n": int(len(v))}
+
+
+def summarise(config: StressConfig, cells: list[Cell], done: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The sweep's figures from its cell results (module docstring)."""
+    res = {c.key: done[c.key]["result"] for c in cells}
+    by = {(c.experiment, c.variant, c.degradation, c.seed, c.scene): res[c.key] for c in cells}
+    out: dict[str, Any] = {}
+    for exp, variants, degr in (
+        ("views", config.view_variants, [(m, k, f"view_loss={k}:{m}") for m in config.view_modes
+                                         for k in config.view_counts]),
+        ("pixels", config.pixel_variants, [(config.pixel_mode, r, f"pixel_loss={r:g}:{config.pixel_mode}")
+                                           for r in config.pixel_ratios]),
+    ):
+        if exp not in config.experiments:
+            continue
+        table = {}
+        for v in variants:
+            clean = by[(exp, v, "", 0, "")]
+            ate0 = float(np.mean(clean["ate_p"]))
+            rows = [{"mode": None, "level": 0, "degradation": "", "ate_p": _stat([ate0]),
+                     "rel_ate_pct": _stat([0.0]), "ate_ratio": _stat([1.0]),
+                     "failure_pct": _stat([100.0 * float(np.mean(clean["failed"]))]), "segments": len(clean["ate_p"])}]
+            for mode, level, d in degr:
+                per = [by[(exp, v, d, s, "")] for s in config.seeds]
+                ates = [float(np.mean(p["ate_p"])) for p in per]
+                rows.append({"mode": mode, "level": level, "degradation": d, "ate_p": _stat(ates),
+                             "rel_ate_pct": _stat([100.0 * (a / ate0 - 1.0) for a in ates]),
+                             "ate_ratio": _stat([a / ate0 for a in ates]),
+                             "failure_pct": _stat([100.0 * float(np.mean(p["failed"])) for p in per]),
+                             "segments": len(per[0]["ate_p"])})
+            table[v] = {"label": VARIANTS[v].label, "clean_ate_p": ate0, "rows": rows}
+        out[exp] = table
+    if ("reference", "zero_motion", "", 0, "") in by:
+        ref = by[("reference", "zero_motion", "", 0, "")]
+        out["reference"] = {"ate_p": float(np.mean(ref["ate_p"])), "failure_pct": 100.0 * float(np.mean(ref["failed"])),
+                            "segments": len(ref["ate_p"])}
+    if "views" in out:
+        out["views_headline"] = {
+            v: {"fusion": VARIANTS[v].model.fusion,
+                "mean_rel_ate_pct": float(np.mean([r["rel_ate_pct"]["mean"] for r in t["rows"][1:]])),
+                "mean_failure_pct": float(np.mean([r["failure_pct"]["mean"] for r in t["rows"][1:]]))}
+            for v, t in out["views"].items()}
+    if "pixels" in out:
+        top = max(config.pixel_ratios)
+        out["pixels_headline"] = {
+            v: {"augment": VARIANTS[v].augment, "ratio": top,
+                "ate_ratio": next(r["ate_ratio"] for r in t["rows"][1:] if r["level"] == top),
+                "failure_pct": next(r["failure_pct"] for r in t["rows"][1:] if r["level"] == top)}
+            for v, t in out["pixels"].items()}
+    if "closed" in config.experiments:
+        rows = []
+        sources = [(r, "") for r in config.closed_references] + [(config.closed_variant, d)
+                                                                  for d in config.closed_degradations]
+        for variant, d in sources:
+            per_seed = []
+            for s in config.seeds:
+                eps = [e for scene in config.scenes for e in by[("closed", variant, d, s, scene)]["episodes"]]
+                per_seed.append(eps)
+            flat = [e for eps in per_seed for e in eps]
+            rows.append({
+                "state_source": variant if variant in REFERENCE_SOURCES else "estimator", "variant": variant,
+                "degradation": d,
+                "success_pct": _stat([100.0 * np.mean([e["success"] for e in eps]) for eps in per_seed]),
+                "crash_pct": _stat([100.0 * np.mean([e["crashed"] for e in eps]) for eps in per_seed]),
+                "final_error_m": _stat([float(np.median([e["final_error_m"] for e in eps])) for eps in per_seed]),
+                "ate_m": _stat([float(np.mean([e["ate_m"] for e in eps])) for eps in per_seed]),
+                "episodes": len(flat),
+                "by_scene": {scene: {
+                    "success_pct": 100.0 * float(np.mean([e["success"] for s in config.seeds
+                                                          for e in by[("closed", variant, d, s, scene)]["episodes"]])),
+                    "crash_pct": 100.0 * float(np.mean([e["crashed"] for s in config.seeds
+                                                        for e in by[("closed", variant, d, s, scene)]["episodes"]]))}
+                    for scene in config.scenes}})
+        out["closed"] = rows
+    if "attention" in config.experiments:
+        r = by[("attention", config.attention_variant, "", 0, "")]
+        sums, counts = np.array(r["attention_sum"]), np.array(r["counts"])
+        mean = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], np.nan)
+        out["attention"] = {"variant": config.attention_variant, "motion": list(VIEW_NAMES), "views": list(VIEW_NAMES),
+                            "mean": mean.tolist(), "frames": counts.tolist(),
+                            "diagonal_share": float(np.nanmean(np.diag(mean)))}
+    return out
+
+
+def _pm(s: dict[str, float], digits: int = 1, unit: str = "") -> str:
+    return f"{s['mean']:.{digits}f}{unit} ± {s['std']:.{digits}f}" if s["n"] > 1 else f"{s['mean']:.{digits}f}{unit}"
+
+
+def report_markdown(config: StressConfig, summary: dict[str, Any]) -> str:
+    """The sweep's report: tables (mean ± std over seeds, with counts), the paper comparison, figures."""
+    n_seeds = len(config.seeds)
+    lines = ["# tio-gym stress report", "",
+             f"Dataset `{config.data}` (test split, 4-7 m segments"
+             + (f", at most {config.max_segments}" if config.max_segments else "") + f"); checkpoints "
+             f"`{config.checkpoints}`; seeds {list(config.seeds)}. Each figure is the mean ± sample std over "
+             f"the {n_seeds} seed(s); with one trained model per variant the seeds vary the degradation draws "
+             "and the episodes, not the training. Failure: a segment whose EDR exceeds 20 %.", ""]
+    if "reference" in summary:
+        r = summary["reference"]
+        lines += [f"Reference: holding the initial pose (zero motion) scores ATE_p {r['ate_p']:.3f} m and "
+                  f"{r['failure_pct']:.1f} % failures on these {r['segments']} segments. An estimator near that "
+                  "figure has learnt little of the motion from its ToF, and losing ToF cannot cost it much: read "
+                  "the relative increases below against each model's clean ATE.", ""]
+    if "views" in summary:
+        lines += ["## Lost views (open loop)", "",
+                  "Relative ATE increase against the clean run (ATE_K / ATE_clean - 1) and the failure rate.", ""]
+        lines += ["| variant | mode | K | ATE_p (m) | rel. ATE increase (%) | failure (%) | segments x seeds |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
+        for v, t in summary["views"].items():
+            for r in t["rows"]:
+                lines.append(f"| {t['label']} | {r['mode'] or 'clean'} | {r['level']} | {_pm(r['ate_p'], 3)} | "
+                             f"{_pm(r['rel_ate_pct'])} | {_pm(r['failure_pct'])} | "
+                             f"{r['segments']} x {r['ate_p']['n']} |")
+        lines += ["", "Mean over K = " + ", ".join(map(str, config.view_counts)) + " and the modes "
+                  + ", ".join(config.view_modes) + ", against the paper (Fig. on directional degradation):", ""]
+        lines += ["| variant | fusion | mean rel. ATE increase (%) | paper (%) | mean failure (%) |",
+                  "| --- | --- | --- | --- | --- |"]
+        head = summary["views_headline"]
+        for v, h in head.items():
+            paper = PAPER_VIEW_LOSS_REL_ATE_PCT.get(h["fusion"])
+            lines.append(f"| {VARIANTS[v].label} | {h['fusion']} | {h['mean_rel_ate_pct']:.1f} | "
+                         f"{'-' if paper is None else f'{paper:.0f}'} | {h['mean_failure_pct']:.1f} |")
+        ref_ate = summary["reference"]["ate_p"] if "reference" in summary else None
+        clean = {v: t["clean_ate_p"] for v, t in summary["views"].items()}
+        lines += ["", _views_verdict(head, clean, ref_ate), ""]
+        if "reference" in summary:
+            ref = summary["reference"]["ate_p"]
+            lines += ["Clean ATE against holding still: " + "; ".join(
+                f"{t['label']} {t['clean_ate_p']:.3f} m ({100 * (t['clean_ate_p'] / ref - 1):+.0f} % against "
+                f"{ref:.3f} m)" for t in summary["views"].values()) + ".", ""]
+        lines += ["![views](views.png)", ""]
+    if "pixels" in summary:
+        lines += ["## Missing pixels (open loop)", "",
+                  f"Mode `{config.pixel_mode}`; the largest ratio lies outside the training perturbations "
+                  "(rho up to 0.5).", "",
+                  "| variant | missing ratio | ATE_p (m) | ATE / clean | failure (%) | segments x seeds |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for v, t in summary["pixels"].items():
+            for r in t["rows"]:
+                lines.append(f"| {t['label']} | {r['level']:g} | {_pm(r['ate_p'], 3)} | {_pm(r['ate_ratio'], 2)} | "
+                             f"{_pm(r['failure_pct'])} | {r['segments']} x {r['ate_p']['n']} |")
+        ref_ate = summary["reference"]["ate_p"] if "reference" in summary else None
+        clean = {v: t["clean_ate_p"] for v, t in summary["pixels"].items()}
+        lines += ["", _pixels_verdict(summary["pixels_headline"], clean, ref_ate), "", "![pixels](pixels.png)", ""]
+    if "closed" in summary:
+        lines += ["## Closed loop: the waypoint follower on the estimate", "",
+                  f"`{CLOSED_ENV_ID}`, scenes {', '.join(config.scenes)}, {config.closed_episodes} episode(s) per "
+                  "scene and seed. Success: every waypoint reached within 0.25 m (true position).", "",
+                  "| state source | degradation | success (%) | crash (%) | median final error (m) | ATE of the "
+                  "estimate (m) | episodes |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        for r in summary["closed"]:
+            lines.append(f"| {r['state_source']} | {r['degradation'] or 'none'} | {_pm(r['success_pct'])} | "
+                         f"{_pm(r['crash_pct'])} | {_pm(r['final_error_m'], 2)} | {_pm(r['ate_m'], 2)} | "
+                         f"{r['episodes']} |")
+        lines += ["", "By scene (success / crash %, all seeds):", "",
+                  "| state source | degradation | " + " | ".join(config.scenes) + " |",
+                  "| --- | --- |" + " --- |" * len(config.scenes)]
+        for r in summary["closed"]:
+            cells = [f"{r['by_scene'][s]['success_pct']:.0f} / {r['by_scene'][s]['crash_pct']:.0f}"
+                     for s in config.scenes]
+            lines.append(f"| {r['state_source']} | {r['degradation'] or 'none'} | " + " | ".join(cells) + " |")
+        lines += ["", "![closed loop](closed.png)", ""]
+    if "attention" in summary:
+        a = summary["attention"]
+        lines += ["## View attention by direction of motion", "",
+                  f"Mean IMU-guided attention of `{a['variant']}` (mean over heads) on the clean test segments, "
+                  f"rows the dominant body-frame direction of the true motion (frames faster than "
+                  f"{ATTENTION_MIN_SPEED_M_S} m/s), columns the views. A uniform split is 0.167.", "",
+                  "| motion | frames | " + " | ".join(VIEW_NAMES) + " |", "| --- | --- |" + " --- |" * 6]
+        for i, name in enumerate(VIEW_NAMES):
+            vals = " | ".join("-" if math.isnan(x) else f"{x:.3f}" for x in a["mean"][i])
+            lines.append(f"| {name} | {a['frames'][i]} | {vals} |")
+        lines += ["", f"Mean weight on the view facing the motion: {a['diagonal_share']:.3f} (uniform 0.167).", "",
+                  "![attention](attention.png)", ""]
+    run = summary.get("run", {})
+    if run:
+        lines += [f"{run['cells']} cells ({run['resumed']} resumed from an earlier run) on the `{run['backend']}` "
+                  f"backend with {run['workers']} worker(s): {run['wall_s']:.0f} s wall, "
+                  f"{run['cell_s_total']:.0f} s of cell time.", ""]
+    return "\n".join(lines)
+
+
+def _views_verdict(head: dict[str, dict[str, float]], clean: dict[str, float], reference: float | None) -> str:
+    """The paper comparison of the lost-view sweep; `clean` holds each variant's clean ATE [m] and
+    `reference` the zero-motion ATE [m] on the same segments (None when not run)."""
+    ca = [v for v, h in head.items() if h["fusion"] == "cross_attention"]
+    cc = [v for v, h in head.items() if h["fusion"] == "concat"]
+    if not (ca and cc):
+        return "The paper's comparison needs one cross-attention and one concat variant."
+    a, c = head[ca[0]]["mean_rel_ate_pct"], head[cc[0]]["mean_rel_ate_pct"]
+    pa, pc = PAPER_VIEW_LOSS_REL_ATE_PCT["cross_attention"], PAPER_VIEW_LOSS_REL_ATE_PCT["concat"]
+    text = (f"The paper: cross-attention {pa:.0f} % against concatenation {pc:.0f} % (cross-attention degrades "
+            f"{pc - pa:.0f} points less). Here: {a:.1f} % against {c:.1f} % ({c - a:+.1f} points); sizes "
+            f"{a - pa:+.1f} points from the paper's cross-attention figure, {c - pc:+.1f} from its concatenation "
+            "figure. ")
+    learnt = reference is None or clean[ca[0]] < NO_MOTION_LEARNT_FRAC * reference
+    if a >= c:
+        return text + "**The simulation disagrees with the paper's direction**: cross-attention does not degrade less."
+    if not learnt:
+        return text + (f"**This does not reproduce the paper's finding**: the cross-attention model's clean ATE "
+                       f"({clean[ca[0]]:.3f} m) is no better than holding still ({reference:.3f} m), so it has "
+                       "little ToF information to lose; its small increase reflects what it has not learnt, "
+                       "not robustness.")
+    return text + "The direction agrees with the paper."
+
+
+def _pixels_verdict(head: dict[str, dict[str, Any]], clean: dict[str, float], reference: float | None) -> str:
+    """The paper comparison of the missing-pixel sweep (`clean`, `reference` as in _views_verdict)."""
+    aug = [v for v, h in head.items() if h["augment"]]
+    raw = [v for v, h in head.items() if not h["augment"]]
+    if not (aug and raw):
+        return "The paper's comparison needs one augmented and one unaugmented variant."
+    a, r = head[aug[0]], head[raw[0]]
+    top, limit = a["ratio"], PAPER_MAX_AUG_ATE_RATIO_AT_70
+    ok_aug = a["ate_ratio"]["mean"] < limit
+    diverged = r["ate_ratio"]["mean"] >= limit or r["failure_pct"]["mean"] >= 50.0
+    text = (f"The paper: at 70 % missing pixels the augmented model keeps ATE under {limit}x its clean value "
+            f"while the unaugmented one diverges. Here, at {100 * top:.0f} %: augmented {a['ate_ratio']['mean']:.2f}x "
+            f"(failure {a['failure_pct']['mean']:.0f} %), unaugmented {r['ate_ratio']['mean']:.2f}x (failure "
+            f"{r['failure_pct']['mean']:.0f} %). ")
+    text += ("The augmented model stays under the bound" if ok_aug else
+             f"**The augmented model exceeds the paper's bound by {a['ate_ratio']['mean'] - limit:.2f}x**")
+    text += ("; the unaugmented one diverges (as the paper)." if diverged else
+             f"; **the unaugmented one does not diverge here** (ATE under {limit}x clean, failure under 50 %), "
+             "unlike the paper.")
+    weak = [v for v in (aug[0], raw[0]) if reference is not None and clean[v] >= NO_MOTION_LEARNT_FRAC * reference]
+    if weak:
+        text += (" Both figures say little where a model's clean ATE is no better than holding still ("
+                 + ", ".join(f"{v} {clean[v]:.3f} m" for v in weak) + f" against {reference:.3f} m): such a model "
+                 "relies little on the pixels it loses.")
+    return text
+
+
+# ------------------------------------------------------------------------------------------- figures
+
+
+def figures(summary: dict[str, Any], out: Path) -> list[Path]:
+    """Write the sweep's PNG figures into out; their paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    if "views" in summary:
+        modes = sorted({r["mode"] for t in summary["views"].values() for r in t["rows"][1:]},
+                       key=VIEW_LOSS_MODES.index)
+        fig, axes = plt.subplots(2, len(modes), figsize=(4 * len(modes), 6.5), squeeze=False)
+        for j, mode in enumerate(modes):
+            for v, t in summary["views"].items():
+                rows = [r for r in t["rows"][1:] if r["mode"] == mode]
+                k = [r["level"] for r in rows]
+                for i, key in enumerate(("rel_ate_pct", "failure_pct")):
+                    axes[i, j].errorbar(k, [r[key]["mean"] for r in rows], yerr=[r[key]["std"] for r in rows],
+                                        marker="o", capsize=3, label=t["label"])
+            axes[0, j].set(title=f"{mode} view loss", ylabel="relative ATE increase (%)")
+            axes[1, j].set(xlabel="lost views K", ylabel="failure rate (%)")
+        axes[0, 0].legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "views.png", dpi=90)
+        plt.close(fig)
+        paths.append(out / "views.png")
+    if "pixels" in summary:
+        fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+        for v, t in summary["pixels"].items():
+            rho = [r["level"] for r in t["rows"]]
+            for ax, key in zip(axes, ("ate_p", "failure_pct")):
+                ax.errorbar(rho, [r[key]["mean"] for r in t["rows"]], yerr=[r[key]["std"] for r in t["rows"]],
+                            marker="o", capsize=3, label=t["label"])
+        axes[0].set(xlabel="missing-pixel ratio", ylabel="ATE_p (m)")
+        axes[1].set(xlabel="missing-pixel ratio", ylabel="failure rate (%)")
+        axes[0].legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "pixels.png", dpi=90)
+        plt.close(fig)
+        paths.append(out / "pixels.png")
+    if "closed" in summary:
+        rows = summary["closed"]
+        names = [(r["state_source"] if r["state_source"] != "estimator" else r["degradation"] or "estimator, clean")
+                 for r in rows]
+        x = np.arange(len(rows))
+        fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(rows)), 4))
+        for off, key, label in ((-0.2, "success_pct", "success"), (0.2, "crash_pct", "crash")):
+            ax.bar(x + off, [r[key]["mean"] for r in rows], 0.4, yerr=[r[key]["std"] for r in rows], capsize=3,
+                   label=label)
+        ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
+        ax.set(ylabel="% of episodes", ylim=(0, 105), title="waypoint follower, closed loop")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "closed.png", dpi=90)
+        plt.close(fig)
+        paths.append(out / "closed.png")
+    if "attention" in summary:
+        a = summary["attention"]
+        fig, ax = plt.subplots(figsize=(5.5, 4.5))
+        im = ax.imshow(np.array(a["mean"], dtype=float), cmap="magma", vmin=0)
+        ax.set_xticks(range(6), VIEW_NAMES)
+        ax.set_yticks(range(6), [f"{m} ({n})" for m, n in zip(VIEW_NAMES, a["frames"])])
+        ax.set(xlabel="view", ylabel="dominant motion (frames)", title="IMU-guided view attention")
+        fig.colorbar(im, ax=ax)
+        fig.tight_layout()
+        fig.savefig(out / "attention.png", dpi=90)
+        plt.close(fig)
+        paths.append(out / "attention.png")
+    return paths
