@@ -36,7 +36,7 @@ def dataset(tmp_path_factory) -> Path:
 def checkpoints(tmp_path_factory) -> Path:
     """Small untrained models with each needed variant's fusion (plumbing, not accuracy)."""
     folder = tmp_path_factory.mktemp("ckpts")
-    for seed, name in enumerate(("tio_former", "concat", "no_aug")):
+    for seed, name in enumerate(("tio_former", "concat", "no_aug", "concat_no_aug")):
         torch.manual_seed(seed)
         cfg = TIOFormerConfig(fusion=VARIANTS[name].model.fusion, **SMALL)
         save_checkpoint(folder / f"{name}.pt", TIOFormer(cfg).eval())
@@ -178,9 +178,13 @@ def test_paper_verdicts_say_when_the_simulation_agrees_disagrees_or_cannot_tell(
     flipped = {"tio_former": dict(head["tio_former"], mean_rel_ate_pct=70.0), "concat": head["concat"]}
     assert "disagrees with the paper's direction" in _views_verdict(flipped, {"tio_former": 0.5, "concat": 0.6}, 1.0)
     stat = lambda m: {"mean": m, "std": 0.0, "n": 3}  # noqa: E731
-    px = {"tio_former": {"augment": True, "ratio": 0.7, "ate_ratio": stat(1.4), "failure_pct": stat(10.0)},
-          "no_aug": {"augment": False, "ratio": 0.7, "ate_ratio": stat(3.1), "failure_pct": stat(70.0)}}
+    px = {"tio_former": {"augment": True, "fusion": "cross_attention", "ratio": 0.7, "ate_ratio": stat(1.4),
+                         "failure_pct": stat(10.0)},
+          "no_aug": {"augment": False, "fusion": "cross_attention", "ratio": 0.7, "ate_ratio": stat(3.1),
+                     "failure_pct": stat(70.0)},
+          "concat": {"augment": True, "fusion": "concat", "ratio": 0.7, "ate_ratio": stat(2.6), "failure_pct": stat(0.0)}}
     text = _pixels_verdict(px, {"tio_former": 0.5, "no_aug": 0.5}, 1.0)
+    assert "cross_attention fusion: augmented 1.40x" in text and "concat fusion" not in text  # concat has no pair
     assert "stays under the bound" in text and "diverges (as the paper)" in text and "holding still" not in text
     text = _pixels_verdict(px, {"tio_former": 0.97, "no_aug": 0.5}, 1.0)
     assert "no better than holding still (tio_former 0.970 m" in text

@@ -95,7 +95,7 @@ def bench_cmd(args: argparse.Namespace) -> dict[str, Any]:
 def _train_est_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", required=True, help="dataset folder (with manifest.json and train/val splits)")
     p.add_argument("--variant", default="tio_former",
-                   help="tio_former (default), naive, imu_only, tof_only, concat or no_aug")
+                   help="tio_former (default), naive, imu_only, tof_only, concat, no_aug or concat_no_aug")
     p.add_argument("--epochs", type=_positive_int, default=30, help="training epochs (default 30)")
     p.add_argument("--max-steps-per-epoch", type=_positive_int, default=None, help="cap optimiser steps per epoch")
     p.add_argument("--seed", type=int, default=0)

@@ -40,6 +40,8 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("tof_only", "ToF-only", TIOFormerConfig(inputs="tof_only")),
     Variant("concat", "TIO-Former, concat fusion", TIOFormerConfig(fusion="concat")),
     Variant("no_aug", "TIO-Former, no augmentation", TIOFormerConfig(), augment=False),
+    Variant("concat_no_aug", "TIO-Former, concat fusion, no augmentation", TIOFormerConfig(fusion="concat"),
+            augment=False),
 )}
 
 

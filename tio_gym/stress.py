@@ -72,7 +72,7 @@ class StressConfig:
         view_counts: numbers K of lost views (1..6); view_modes: persistent | random | burst.
         view_variants: checkpoints compared under view loss (the paper: cross-attention, concat).
         pixel_ratios: missing-pixel fractions RHO in (0, 1]; pixel_mode: discrete | patch | burst.
-        pixel_variants: checkpoints compared under missing pixels (augmented, not augmented).
+        pixel_variants: checkpoints compared under missing pixels (augmented against not, per fusion).
         max_segments: open loop on at most this many test segments, evenly spaced (None = all).
         scenes: closed-loop scenes.
         closed_degradations: degradation strings flown closed loop ("" = clean).
@@ -91,7 +91,7 @@ class StressConfig:
     view_variants: tuple[str, ...] = ("tio_former", "concat")
     pixel_ratios: tuple[float, ...] = (0.1, 0.3, 0.5, 0.7)
     pixel_mode: str = "discrete"
-    pixel_variants: tuple[str, ...] = ("tio_former", "no_aug")
+    pixel_variants: tuple[str, ...] = ("tio_former", "no_aug", "concat", "concat_no_aug")
     max_segments: int | None = None
     scenes: tuple[str, ...] = ("corridor", "office", "pantry", "meeting_room")
     closed_degradations: tuple[str, ...] = ("", "view_loss=1:persistent", "view_loss=3:random",

@@ -72,7 +72,7 @@ def summarise(config: StressConfig, cells: list[Cell], done: dict[str, dict[str,
     if "pixels" in out:
         top = max(config.pixel_ratios)
         out["pixels_headline"] = {
-            v: {"augment": VARIANTS[v].augment, "ratio": top,
+            v: {"augment": VARIANTS[v].augment, "fusion": VARIANTS[v].model.fusion, "ratio": top,
                 "ate_ratio": next(r["ate_ratio"] for r in t["rows"][1:] if r["level"] == top),
                 "failure_pct": next(r["failure_pct"] for r in t["rows"][1:] if r["level"] == top)}
             for v, t in out["pixels"].items()}
@@ -234,29 +234,36 @@ def _views_verdict(head: dict[str, dict[str, float]], clean: dict[str, float], r
 
 
 def _pixels_verdict(head: dict[str, dict[str, Any]], clean: dict[str, float], reference: float | None) -> str:
-    """The paper comparison of the missing-pixel sweep (`clean`, `reference` as in _views_verdict)."""
-    aug = [v for v, h in head.items() if h["augment"]]
-    raw = [v for v, h in head.items() if not h["augment"]]
-    if not (aug and raw):
-        return "The paper's comparison needs one augmented and one unaugmented variant."
-    a, r = head[aug[0]], head[raw[0]]
-    top, limit = a["ratio"], PAPER_MAX_AUG_ATE_RATIO_AT_70
-    ok_aug = a["ate_ratio"]["mean"] < limit
-    diverged = r["ate_ratio"]["mean"] >= limit or r["failure_pct"]["mean"] >= 50.0
+    """The paper comparison of the missing-pixel sweep, one sentence per fusion with an augmented and an
+    unaugmented variant (`clean`, `reference` as in _views_verdict)."""
+    limit = PAPER_MAX_AUG_ATE_RATIO_AT_70
+    top = next(iter(head.values()))["ratio"]
     text = (f"The paper: at 70 % missing pixels the augmented model keeps ATE under {limit}x its clean value "
-            f"while the unaugmented one diverges. Here, at {100 * top:.0f} %: augmented {a['ate_ratio']['mean']:.2f}x "
-            f"(failure {a['failure_pct']['mean']:.0f} %), unaugmented {r['ate_ratio']['mean']:.2f}x (failure "
-            f"{r['failure_pct']['mean']:.0f} %). ")
-    text += ("The augmented model stays under the bound" if ok_aug else
-             f"**The augmented model exceeds the paper's bound by {a['ate_ratio']['mean'] - limit:.2f}x**")
-    text += ("; the unaugmented one diverges (as the paper)." if diverged else
-             f"; **the unaugmented one does not diverge here** (ATE under {limit}x clean, failure under 50 %), "
-             "unlike the paper.")
-    weak = [v for v in (aug[0], raw[0]) if reference is not None and clean[v] >= NO_MOTION_LEARNT_FRAC * reference]
-    if weak:
-        text += (" Both figures say little where a model's clean ATE is no better than holding still ("
-                 + ", ".join(f"{v} {clean[v]:.3f} m" for v in weak) + f" against {reference:.3f} m): such a model "
-                 "relies little on the pixels it loses.")
+            f"while the unaugmented one diverges. Here, at {100 * top:.0f} %:")
+    pairs = 0
+    for fusion in dict.fromkeys(h["fusion"] for h in head.values()):
+        aug = [v for v, h in head.items() if h["fusion"] == fusion and h["augment"]]
+        raw = [v for v, h in head.items() if h["fusion"] == fusion and not h["augment"]]
+        if not (aug and raw):
+            continue
+        pairs += 1
+        a, r = head[aug[0]], head[raw[0]]
+        ok_aug = a["ate_ratio"]["mean"] < limit
+        diverged = r["ate_ratio"]["mean"] >= limit or r["failure_pct"]["mean"] >= 50.0
+        text += (f" {fusion} fusion: augmented {a['ate_ratio']['mean']:.2f}x (failure {a['failure_pct']['mean']:.0f} %),"
+                 f" unaugmented {r['ate_ratio']['mean']:.2f}x (failure {r['failure_pct']['mean']:.0f} %). ")
+        text += ("The augmented model stays under the bound" if ok_aug else
+                 f"**The augmented model exceeds the paper's bound by {a['ate_ratio']['mean'] - limit:.2f}x**")
+        text += ("; the unaugmented one diverges (as the paper)." if diverged else
+                 f"; **the unaugmented one does not diverge here** (ATE under {limit}x clean, failure under 50 %), "
+                 "unlike the paper.")
+        weak = [v for v in (aug[0], raw[0]) if reference is not None and clean[v] >= NO_MOTION_LEARNT_FRAC * reference]
+        if weak:
+            text += (" These figures say little where a model's clean ATE is no better than holding still ("
+                     + ", ".join(f"{v} {clean[v]:.3f} m" for v in weak) + f" against {reference:.3f} m): such a "
+                     "model relies little on the pixels it loses.")
+    if not pairs:
+        return "The paper's comparison needs an augmented and an unaugmented variant of one fusion."
     return text
 
 
