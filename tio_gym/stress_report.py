@@ -252,6 +252,9 @@ def _pixels_verdict(head: dict[str, dict[str, Any]], clean: dict[str, float], re
         diverged = r["ate_ratio"]["mean"] >= limit or r["failure_pct"]["mean"] >= 50.0
         text += (f" {fusion} fusion: augmented {a['ate_ratio']['mean']:.2f}x (failure {a['failure_pct']['mean']:.0f} %),"
                  f" unaugmented {r['ate_ratio']['mean']:.2f}x (failure {r['failure_pct']['mean']:.0f} %). ")
+        ga, gr = 100 * (a["ate_ratio"]["mean"] - 1), 100 * (r["ate_ratio"]["mean"] - 1)
+        text += (f"Augmentation {'reduces' if ga < gr else 'does not reduce'} the ATE increase ({ga:+.0f} % "
+                 f"against {gr:+.0f} %{', as in the paper' if ga < gr else ''}). ")
         text += ("The augmented model stays under the bound" if ok_aug else
                  f"**The augmented model exceeds the paper's bound by {a['ate_ratio']['mean'] - limit:.2f}x**")
         text += ("; the unaugmented one diverges (as the paper)." if diverged else
