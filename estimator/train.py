@@ -169,6 +169,17 @@ def _forward(model: TIOFormer, batch: dict, device: torch.device) -> dict:
     return model(x, batch["imu"].to(device), preprocess.view_validity(a[:, 1:]))
 
 
+def _load_matching(path, model_config: TIOFormerConfig, device: torch.device, verb: str) -> tuple[TIOFormer, dict]:
+    """(model, extra) of a checkpoint holding `model_config`; ValueError "cannot <verb> <path>: ..." otherwise."""
+    try:
+        model, extra = load_checkpoint(path, map_location=device)
+    except (ValueError, FileNotFoundError) as e:
+        raise ValueError(f"cannot {verb} {path}: {e}") from e
+    if model.config != model_config:
+        raise ValueError(f"cannot {verb} {path}: it holds a different model config ({model.config})")
+    return model, extra
+
+
 def aux_weight(step: int, total_steps: int, config: TrainConfig) -> float:
     """Factor (0..1) on the auxiliary loss weights (L_mh^p, L_mh^R, L_scale, L_res) at optimiser step
     ``step``: 0 before ``aux_start_frac`` of training, then rising linearly to 1 at ``aux_full_frac``."""
@@ -285,23 +296,13 @@ def train(
     if config.imu_normalization == "data":
         model.set_imu_normalization(*_imu_stats(train_seqs))
     if init_checkpoint is not None and not (resume and last_path.exists()):
-        try:
-            start, _ = load_checkpoint(init_checkpoint, map_location=device)
-        except (ValueError, FileNotFoundError) as e:
-            raise ValueError(f"cannot start from {init_checkpoint}: {e}") from e
-        if start.config != model_config:
-            raise ValueError(f"cannot start from {init_checkpoint}: it holds a different model config ({start.config})")
+        start, _ = _load_matching(init_checkpoint, model_config, device, "start from")
         model.load_state_dict(start.state_dict())
     optimizer = torch.optim.AdamW(_param_groups(model, config.weight_decay), lr=config.lr)
     state = {"epoch": 0, "global_step": 0, "best_score": math.inf, "best_epoch": -1, "best_val": {}, "history": []}
 
     if resume and last_path.exists():
-        try:
-            loaded, extra = load_checkpoint(last_path, map_location=device)
-        except (ValueError, FileNotFoundError) as e:
-            raise ValueError(f"cannot resume from {last_path}: {e}") from e
-        if loaded.config != model_config:
-            raise ValueError(f"cannot resume from {last_path}: it holds a different model config ({loaded.config})")
+        loaded, extra = _load_matching(last_path, model_config, device, "resume from")
         ts = extra.get("train_state")
         if not isinstance(ts, dict) or "optimizer" not in ts:
             raise ValueError(f"cannot resume from {last_path}: it has no training state (not written by train)")

@@ -273,6 +273,15 @@ def _pixels_verdict(head: dict[str, dict[str, Any]], clean: dict[str, float], re
 # ------------------------------------------------------------------------------------------- figures
 
 
+def _save(fig: Any, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
 def figures(summary: dict[str, Any], out: Path) -> list[Path]:
     """Write the sweep's PNG figures into out; their paths."""
     import matplotlib
@@ -295,10 +304,7 @@ def figures(summary: dict[str, Any], out: Path) -> list[Path]:
             axes[0, j].set(title=f"{mode} view loss", ylabel="relative ATE increase (%)")
             axes[1, j].set(xlabel="lost views K", ylabel="failure rate (%)")
         axes[0, 0].legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out / "views.png", dpi=90)
-        plt.close(fig)
-        paths.append(out / "views.png")
+        paths.append(_save(fig, out / "views.png"))
     if "pixels" in summary:
         fig, axes = plt.subplots(1, 2, figsize=(10, 4))
         for v, t in summary["pixels"].items():
@@ -309,10 +315,7 @@ def figures(summary: dict[str, Any], out: Path) -> list[Path]:
         axes[0].set(xlabel="missing-pixel ratio", ylabel="ATE_p (m)")
         axes[1].set(xlabel="missing-pixel ratio", ylabel="failure rate (%)")
         axes[0].legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out / "pixels.png", dpi=90)
-        plt.close(fig)
-        paths.append(out / "pixels.png")
+        paths.append(_save(fig, out / "pixels.png"))
     if "closed" in summary:
         rows = summary["closed"]
         names = [(r["state_source"] if r["state_source"] != "estimator" else r["degradation"] or "estimator, clean")
@@ -325,10 +328,7 @@ def figures(summary: dict[str, Any], out: Path) -> list[Path]:
         ax.set_xticks(x, names, rotation=30, ha="right", fontsize=8)
         ax.set(ylabel="% of episodes", ylim=(0, 105), title="waypoint follower, closed loop")
         ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out / "closed.png", dpi=90)
-        plt.close(fig)
-        paths.append(out / "closed.png")
+        paths.append(_save(fig, out / "closed.png"))
     if "attention" in summary:
         a = summary["attention"]
         fig, ax = plt.subplots(figsize=(5.5, 4.5))
@@ -337,8 +337,5 @@ def figures(summary: dict[str, Any], out: Path) -> list[Path]:
         ax.set_yticks(range(6), [f"{m} ({n})" for m, n in zip(VIEW_NAMES, a["frames"])])
         ax.set(xlabel="view", ylabel="dominant motion (frames)", title="IMU-guided view attention")
         fig.colorbar(im, ax=ax)
-        fig.tight_layout()
-        fig.savefig(out / "attention.png", dpi=90)
-        plt.close(fig)
-        paths.append(out / "attention.png")
+        paths.append(_save(fig, out / "attention.png"))
     return paths
