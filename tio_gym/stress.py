@@ -42,7 +42,7 @@ import numpy as np
 from envs.degradation import PIXEL_LOSS_MODES, VIEW_LOSS_MODES, DegradationApplier, parse_degradation
 from envs.scenes import SCENE_NAMES
 from estimator.data import FlightSequence
-from tio_gym.backend import run_items
+from tio_gym.backend import check_backend, run_items
 from tio_gym.estimation import CHECKPOINT_DIR, VARIANTS
 
 VIEW_NAMES = ("front", "right", "back", "down", "left", "up")  # DESIGN section 4 order
@@ -415,8 +415,6 @@ def stress(config: StressConfig, out_dir: str | os.PathLike = "runs/stress", bac
     """Run (or resume) the sweep, then write OUT/report.md, OUT/results.json and the figures; returns
     the summary."""
     from tqdm import tqdm
-
-    from tio_gym.backend import check_backend
 
     check_backend(backend, address)
     if not config.experiments:
