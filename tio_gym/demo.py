@@ -113,26 +113,14 @@ def _plots(runs: dict[str, dict[str, Any]], out: Path) -> list[Path]:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.patches import Rectangle
+
+    from tio_gym.fly import draw_top_view
 
     first = next(iter(runs.values()))
-    scene, wps = first["scene"], first["waypoints"]
-    lo, hi = scene.bounds_lo, scene.bounds_hi
     fig, axes = plt.subplots(1, len(runs), figsize=(5 * len(runs), 5))
     for ax, (name, r) in zip(axes, runs.items()):
-        ax.add_patch(Rectangle(lo[:2], *(hi - lo)[:2], fill=False, ec="k", lw=1.5))
-        for b in scene.boxes:  # furniture and inner walls (floor and ceiling lie outside the room's z)
-            if lo[2] <= b.center[2] <= hi[2]:
-                ax.add_patch(Rectangle(b.center[:2] - b.half_extents[:2], *(2 * b.half_extents[:2]), color="0.85",
-                                       lw=0))
-        ax.plot(r["gt"][:, 0], r["gt"][:, 1], "g-", lw=2, label="true")
-        ax.plot(r["est"][:, 0], r["est"][:, 1], "r--", lw=1, label="estimated")
-        ax.plot(*r["gt"][0, :2], "ko", label="start")
-        ax.plot(wps[:, 0], wps[:, 1], "b^", label="waypoints")
-        for i, w in enumerate(wps):
-            ax.annotate(str(i + 1), w[:2], textcoords="offset points", xytext=(4, 4), fontsize=8)
-        ax.set(title=f"{name}: {r['reached']}/{len(wps)}, {r['end']}", xlabel="x (m)", ylabel="y (m)",
-               aspect="equal", xlim=(lo[0] - 0.2, hi[0] + 0.2), ylim=(lo[1] - 0.2, hi[1] + 0.2))
+        draw_top_view(ax, first["scene"], r["gt"], r["est"], first["waypoints"], r["end"] == "crashed",
+                      f"{name}: {r['reached']}/{len(first['waypoints'])}, {r['end']}")
     axes[0].legend(fontsize=7, loc="best")
     fig.tight_layout()
     fig.savefig(out / "paths.png", dpi=90)

@@ -171,34 +171,40 @@ def markdown_table(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _plot(ep: dict[str, Any], scene: Any, title: str, path: Path) -> Path:
-    """Top view of one episode: obstacles, the true (green) and estimated (red) paths, the targets."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def draw_top_view(ax: Any, scene: Any, gt: np.ndarray, est: np.ndarray, marks: np.ndarray | None, crashed: bool,
+                  title: str) -> None:
+    """Top view of one episode on a matplotlib axis: the room and its obstacles, the true (green) and
+    estimated (red) paths, the start, a crash mark and the targets (numbered when several)."""
     from matplotlib.patches import Rectangle
 
-    fig, ax = plt.subplots(figsize=(5, 5))
     lo, hi = scene.bounds_lo, scene.bounds_hi
     ax.add_patch(Rectangle(lo[:2], *(hi - lo)[:2], fill=False, ec="k", lw=1.5))
     for b in scene.boxes:  # furniture and inner walls; floor and ceiling (centres outside the room's z) skipped
         if lo[2] <= b.center[2] <= hi[2]:
             ax.add_patch(Rectangle(b.center[:2] - b.half_extents[:2], *(2 * b.half_extents[:2]), color="0.8", lw=0))
-    gt, est = ep["gt"], ep["est"]
     ax.plot(gt[:, 0], gt[:, 1], "g-", lw=2, label="true")
     ax.plot(est[:, 0], est[:, 1], "r--", lw=1, label="estimated")
     ax.plot(*gt[0, :2], "ko", label="start")
-    if ep["record"]["crashed"]:
+    if crashed:
         ax.plot(*gt[-1, :2], "kx", ms=10, mew=2, label="crash")
-    if ep["marks"] is not None:
-        m = ep["marks"]
-        ax.plot(m[:, 0], m[:, 1], "b^", label="target" if len(m) == 1 else "waypoints")
-        for i, w in enumerate(m):
-            if len(m) > 1:
+    if marks is not None:
+        ax.plot(marks[:, 0], marks[:, 1], "b^", label="target" if len(marks) == 1 else "waypoints")
+        for i, w in enumerate(marks):
+            if len(marks) > 1:
                 ax.annotate(str(i + 1), w[:2], textcoords="offset points", xytext=(4, 4), fontsize=8)
     ax.set(title=title, xlabel="x (m)", ylabel="y (m)", aspect="equal", xlim=(lo[0] - 0.2, hi[0] + 0.2),
            ylim=(lo[1] - 0.2, hi[1] + 0.2))
+
+
+def _plot(ep: dict[str, Any], scene: Any, title: str, path: Path) -> Path:
+    """Top view of one episode (draw_top_view) written to path."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 5))
+    draw_top_view(ax, scene, ep["gt"], ep["est"], ep["marks"], ep["record"]["crashed"], title)
     ax.legend(fontsize=7, loc="best")
     fig.savefig(path, dpi=90, bbox_inches="tight")
     plt.close(fig)
