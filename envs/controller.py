@@ -226,7 +226,7 @@ class CascadedController:
                     s = min(s, -b / y)
             s = max(s, 0.0)
             w2 = [b + s * y for b, y in zip(base, yaw)]
-        return np.sqrt(np.clip(np.array(w2), 0.0, top))
+        return np.array([math.sqrt(top if w > top else (w if w > 0.0 else 0.0)) for w in w2])
 
 
 def _floats(v: np.ndarray | tuple | list) -> list[float]:
@@ -237,7 +237,8 @@ def _floats(v: np.ndarray | tuple | list) -> list[float]:
 def _integrate(integ: tuple[float, float, float], ki: tuple[float, float, float],
                err: tuple[float, float, float], dt: float, lim: float) -> tuple[float, float, float]:
     """Anti-windup integrator step: each axis integ + ki * err * dt, clipped to +-lim."""
-    return tuple(_clip(i + k * e * dt, lim) for i, k, e in zip(integ, ki, err))  # type: ignore[return-value]
+    (i0, i1, i2), (k0, k1, k2), (e0, e1, e2) = integ, ki, err
+    return _clip(i0 + k0 * e0 * dt, lim), _clip(i1 + k1 * e1 * dt, lim), _clip(i2 + k2 * e2 * dt, lim)
 
 
 def _clip(x: float, lim: float) -> float:

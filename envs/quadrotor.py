@@ -181,6 +181,8 @@ class Quadrotor:
         self._lag_dt = -1.0
         self._lag_keep = 0.0
         self._rpm = [0.0, 0.0, 0.0, 0.0]
+        self._drag_state: QuadState | None = None  # the state whose body velocity _drag_vb holds
+        self._drag_vb = (0.0, 0.0, 0.0)
         self.reset(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
 
     @property
@@ -233,9 +235,12 @@ class Quadrotor:
         if state is None:
             _, q = p.getBasePositionAndOrientation(self.body_id, physicsClientId=self.client_id)
             v, _ = p.getBaseVelocity(self.body_id, physicsClientId=self.client_id)
+            vbx, vby, vbz = rotate_to_body(q, v)  # v_B = R^T v_W
         else:
-            q, v = state.quat.tolist(), state.vel.tolist()
-        vbx, vby, vbz = rotate_to_body(q, v)  # v_B = R^T v_W
+            # One state serves several physics steps (it is read at the IMU rate): rotate it once.
+            if state is not self._drag_state:
+                self._drag_state, self._drag_vb = state, rotate_to_body(state.quat.tolist(), state.vel.tolist())
+            vbx, vby, vbz = self._drag_vb
         w_sum = w[0] + w[1] + w[2] + w[3]
         kxy = -self._drag_xy * w_sum
         # Force and torque in the body (LINK) frame at the centre of mass. pybullet >= 3.2 (bullet3 PR #3950)
@@ -251,6 +256,11 @@ class Quadrotor:
         v, om = p.getBaseVelocity(self.body_id, physicsClientId=self.client_id)
         # omega_B = R^T omega_W (pybullet reports the angular velocity in the world frame).
         return QuadState(np.array(pos), np.array(q), np.array(v), np.array(rotate_to_body(q, om)))
+
+    def velocity(self) -> tuple[float, float, float]:
+        """World velocity [m/s] alone, as Python floats (one pybullet query, for the accelerometer's
+        finite difference)."""
+        return p.getBaseVelocity(self.body_id, physicsClientId=self.client_id)[0]
 
     def contacts(self) -> list[int]:
         """Sorted ids of the other bodies touching the drone after the last ``p.stepSimulation``."""

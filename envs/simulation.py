@@ -126,7 +126,7 @@ class Simulation:
         self.log = StreamLog()
         self._step = 0
         self._frame = 0
-        self._rpm_cmd = np.zeros(4)
+        self._rpm_cmd = [0.0] * 4
         self._imu_buf_t: list[float] = []
         self._imu_buf: list[np.ndarray] = []
         self.crashed = False
@@ -171,12 +171,12 @@ class Simulation:
         self._controller_truth = None if controller_sees_truth else SealedTruth()
         self._imu_buf_t, self._imu_buf = [], []
         self.crashed, self.crash_body = False, None
-        self._rpm_cmd = np.full(4, self.config.quad.hover_rpm)
+        self._rpm_cmd = [self.config.quad.hover_rpm] * 4
         # Start on the IMU grid at or before tau_{-1} = -1/15 s (step -42 for 600/200/15 Hz).
         n_imu = self.config.steps_per_imu
         self._step = (-self.config.steps_per_frame // n_imu) * n_imu
         self._frame = -1
-        self._prev_vel = np.zeros(3)
+        self._prev_vel = (0.0, 0.0, 0.0)
         self._state: QuadState | None = None
         self._sample_imu(controller)
         return self._advance(-self._step, controller)
@@ -198,7 +198,7 @@ class Simulation:
             if self._step % n_imu == n_imu - 1:
                 # The velocity one physics step before the IMU sample: the accelerometer reads the
                 # acceleration of the last physics step.
-                self._prev_vel = self.quad.state().vel
+                self._prev_vel = self.quad.velocity()
             elif self._step % n_imu == 0:
                 self._sample_imu(controller)
             if view_steps is not None and k in view_steps[:-1]:
@@ -233,8 +233,13 @@ class Simulation:
         state = self.quad.state()
         self._state = state
         # At rest on reset; afterwards the acceleration of the last physics step.
-        acc_w = (state.vel - self._prev_vel) * self.config.physics_hz if self._imu_buf_t else np.zeros(3)
-        f_b = np.array(rotate_to_body(state.quat.tolist(), (acc_w - GRAVITY).tolist()))
+        # In Python floats: numpy's per-call overhead on 3-vectors exceeds the arithmetic at 200 Hz.
+        (vx, vy, vz), (px, py, pz), hz = state.vel.tolist(), self._prev_vel, self.config.physics_hz
+        if not self._imu_buf_t:
+            vx = vy = vz = px = py = pz = 0.0
+        gx, gy, gz = GRAVITY.tolist()
+        f_b = np.array(rotate_to_body(state.quat.tolist(),
+                                      ((vx - px) * hz - gx, (vy - py) * hz - gy, (vz - pz) * hz - gz)))
         gyro, acc = self.imu.measure(state.omega_body[None], f_b[None], self.rng)
         gyro, acc = gyro[0], acc[0]
         t = self.time
@@ -251,7 +256,8 @@ class Simulation:
             if touched:
                 self.crashed, self.crash_body = True, touched[0]
         truth = state if self._controller_truth is None else self._controller_truth
-        self._rpm_cmd = np.asarray(controller(t, gyro, acc, truth), dtype=np.float64)
+        # A list: the motors read it at every physics step until the next IMU sample.
+        self._rpm_cmd = np.asarray(controller(t, gyro, acc, truth), dtype=np.float64).tolist()
 
     def _imu_window(self) -> np.ndarray:
         """The 8x6 IMU input of the current frame: the 200 Hz stream linearly interpolated at

@@ -100,6 +100,14 @@ def reliability(range_m: torch.Tensor, status: torch.Tensor) -> torch.Tensor:
     return w * in_window.to(dtype)
 
 
+def _box3(x: torch.Tensor) -> torch.Tensor:
+    """3x3 box sums over the last two axes with zero padding (separable shifted adds: on 8x8 grids this
+    costs a fraction of a conv2d call, and counts stay exact integers)."""
+    xp = F.pad(x, (1, 1, 1, 1))
+    rows = xp[..., :-2, :] + xp[..., 1:-1, :] + xp[..., 2:, :]
+    return rows[..., :-2] + rows[..., 1:-1] + rows[..., 2:]
+
+
 def impute(
     range_m: torch.Tensor,
     A: torch.Tensor,
@@ -121,9 +129,7 @@ def impute(
     donor_f = donor.to(range_m.dtype)
 
     # 3x3 box sums of donor ranges and donor counts; the centre is never a donor for an invalid pixel.
-    kernel = torch.ones(1, 1, 3, 3, dtype=range_m.dtype, device=range_m.device)
-    planes = torch.stack([r_donor, donor_f], dim=2).reshape(b * NUM_VIEWS * 2, 1, GRID, GRID)
-    sums = F.conv2d(planes, kernel, padding=1).reshape(b, NUM_VIEWS, 2, GRID, GRID)
+    sums = _box3(torch.stack([r_donor, donor_f], dim=2))
     nb_sum, nb_cnt = sums[:, :, 0], sums[:, :, 1]
     nb_mean = nb_sum / nb_cnt.clamp_min(1.0)
 

@@ -202,6 +202,9 @@ class StreamingOdometry:
 
     def _clean_imu(self, imu: torch.Tensor) -> torch.Tensor:
         """Zero-order hold of each channel over non-finite samples (see module docstring)."""
+        if bool(torch.isfinite(imu).all()):  # the usual case: nothing to hold
+            self._last_imu = imu[:, -1].clone()
+            return imu
         last = self._last_imu
         rows = []
         for k in range(imu.shape[1]):
