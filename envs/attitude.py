@@ -99,12 +99,13 @@ class AttitudeFilter:
             self.bias[calib] += (gyro[calib] - self.bias[calib]) / self._calib_n[calib, None]
             self._calib_left[calib] -= dt
         ki = np.where(calib, 0.0, c.ki)
+        lo, hi = c.acc_trust_lo * GRAVITY_MPS2, c.acc_trust_hi * GRAVITY_MPS2
         if self.num_envs == 1:  # Python floats: numpy's per-call overhead on one env costs more than the math
-            cols = [float(v) for v in (*self.quat[0], *gyro[0], *acc[0], *self.bias[0], ki[0])]
+            cols = [*self.quat[0].tolist(), *gyro[0].tolist(), *acc[0].tolist(), *self.bias[0].tolist(), float(ki[0])]
+            q, b = _mahony_step(*cols, kp=c.kp, dt=dt, lo=lo, hi=hi, ops=_FLOAT_OPS)
         else:
             cols = [*self.quat.T, *gyro.T, *acc.T, *self.bias.T, ki]
-        q, b = _mahony_step(*cols, kp=c.kp, dt=dt, lo=c.acc_trust_lo * GRAVITY_MPS2,
-                            hi=c.acc_trust_hi * GRAVITY_MPS2)
+            q, b = _mahony_step(*cols, kp=c.kp, dt=dt, lo=lo, hi=hi, ops=_ARRAY_OPS)
         self.quat = np.array(q, dtype=np.float64).T.reshape(self.num_envs, 4)
         self.bias = np.array(b, dtype=np.float64).T.reshape(self.num_envs, 3)
         return self.quat
@@ -119,14 +120,25 @@ class AttitudeFilter:
         self.quat[ids] = q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
+def _where_float(cond: bool, a: float, b: float) -> float:
+    """np.where for one env's Python floats."""
+    return a if cond else b
+
+
+# (maximum, where, sin, cos) for one env's Python floats and for (B,) arrays.
+_FLOAT_OPS = (max, _where_float, math.sin, math.cos)
+_ARRAY_OPS = (np.maximum, np.where, np.sin, np.cos)
+
+
 def _mahony_step(qx, qy, qz, qw, gx, gy, gz, ax, ay, az, bx, by, bz, ki, *, kp: float, dt: float, lo: float,
-                 hi: float):
-    """One Mahony update (module docstring) on per-env columns: Python floats or (B,) arrays alike.
-    Returns ((qx, qy, qz, qw), (bx, by, bz))."""
+                 hi: float, ops: tuple):
+    """One Mahony update (module docstring) on per-env columns: Python floats (``ops=_FLOAT_OPS``) or (B,)
+    arrays (``ops=_ARRAY_OPS``). Returns ((qx, qy, qz, qw), (bx, by, bz))."""
+    maximum, where, sin, cos = ops
     # up = R^T e_z, the third row of R_WB.
     ux, uy, uz = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
     norm = (ax * ax + ay * ay + az * az) ** 0.5
-    trust = ((norm > lo) & (norm < hi)) * 1.0 / np.maximum(norm, 1e-9)  # 0 for untrusted samples
+    trust = ((norm > lo) & (norm < hi)) * 1.0 / maximum(norm, 1e-9)  # 0 for untrusted samples
     ax, ay, az = ax * trust, ay * trust, az * trust
     ex, ey, ez = ay * uz - az * uy, az * ux - ax * uz, ax * uy - ay * ux  # (a / |a|) x up
     bx, by, bz = bx - ki * ex * dt, by - ki * ey * dt, bz - ki * ez * dt
@@ -134,8 +146,8 @@ def _mahony_step(qx, qy, qz, qw, gx, gy, gz, ax, ay, az, bx, by, bz, ki, *, kp: 
     angle = (wx * wx + wy * wy + wz * wz) ** 0.5
     half = 0.5 * angle
     # Exp of the rotation vector w dt; sin(a/2)/a -> 1/2 - a^2/48 as a -> 0.
-    k = np.where(angle > 1e-8, np.sin(half) / np.maximum(angle, 1e-12), 0.5 - angle * angle / 48.0)
-    dx, dy, dz, dw = wx * k, wy * k, wz * k, np.cos(half)
+    k = where(angle > 1e-8, sin(half) / maximum(angle, 1e-12), 0.5 - angle * angle / 48.0)
+    dx, dy, dz, dw = wx * k, wy * k, wz * k, cos(half)
     rx = qw * dx + qx * dw + qy * dz - qz * dy
     ry = qw * dy - qx * dz + qy * dw + qz * dx
     rz = qw * dz + qx * dy - qy * dx + qz * dw
