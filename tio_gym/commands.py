@@ -240,6 +240,8 @@ def _train_policy_args(p: argparse.ArgumentParser) -> None:
                    help="env steps between checkpoints (default 20000)")
     p.add_argument("--estimator-checkpoint", default=None,
                    help="TIO-Former checkpoint for --state-source estimator (default: the shipped one)")
+    p.add_argument("--estimator-runtime", choices=["torch", "onnx"], default="torch",
+                   help="where the estimator's model step runs (default torch; onnx is about 2x faster)")
 
 
 @command("train-policy", "train a policy with stable-baselines3 (PPO or SAC) on batched envs", _train_policy_args)
@@ -249,6 +251,10 @@ def train_policy_cmd(args: argparse.Namespace) -> dict[str, Any]:
     env_kwargs: dict[str, Any] = {"state_source": args.state_source, "scene": args.scene,
                                   "degradation": args.degradation, "tof_obs": args.tof_obs,
                                   "action_mode": args.action_mode, "max_episode_steps": args.max_steps}
+    if args.estimator_runtime != "torch":
+        from envs.flights import FlightConfig
+
+        env_kwargs["flight_config"] = FlightConfig(estimator_runtime=args.estimator_runtime)
     task_params = _task_params(args.task_params)
     if task_params is not None:
         env_kwargs["task_params"] = task_params
