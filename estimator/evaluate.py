@@ -14,8 +14,8 @@ import numpy as np
 import torch
 
 from estimator import preprocess
-from estimator.data import FlightSequence, segment_sequences
-from estimator.metrics import aggregate, integrate, trajectory_metrics
+from estimator.data import FlightSequence, relative_motion, segment_sequences
+from estimator.metrics import aggregate, increment_agreement, integrate, trajectory_metrics
 from estimator.model import TIOFormer
 from estimator.strapdown import strapdown
 
@@ -23,6 +23,7 @@ Degrade = Callable[[np.ndarray, np.ndarray, np.random.Generator], tuple[np.ndarr
 # Non-learned references: IMU strapdown dead reckoning, and "zero_motion" (the pose held at the start:
 # the score of an estimator that has learnt no motion at all).
 ESTIMATORS = ("strapdown", "zero_motion")
+AGREEMENT_HORIZONS = (1, 15)  # frames: one ToF frame and one second (estimator.metrics.increment_agreement)
 
 
 @torch.no_grad()
@@ -94,7 +95,9 @@ def evaluate(
     Returns:
         dict with ``per_sequence`` (metrics dict per segment, with ``name``, ``scene``, ``trajectory``),
         ``aggregate`` (means over segments, failure rate), ``by_trajectory`` and ``by_scene`` (the same
-        per group), ``row`` (the table row: method, ATE_p, RPE_p, RPE_R, EDR, failure rate, count) and,
+        per group), ``row`` (the table row: method, ATE_p, RPE_p, RPE_R, EDR, failure rate, count),
+        ``agreement`` (per horizon in AGREEMENT_HORIZONS, per-axis corr and slope of the predicted against the
+        true body-frame increments: :func:`estimator.metrics.increment_agreement`) and,
         if kept, ``trajectories``: per segment ``name``, ``pos_est`` (T, 3), ``pos_gt`` (T, 3),
         ``quat_gt`` (T, 4) as float64 numpy arrays.
     """
@@ -109,7 +112,7 @@ def evaluate(
     if not segs:
         raise ValueError(f"no evaluation segment of 4-7 m in {len(test_seqs)} test flights")
 
-    per_seq, trajs = [], []
+    per_seq, trajs, pred_dp, true_dp = [], [], [], []
     for k, seg in enumerate(segs):
         if isinstance(estimator, str):
             if estimator == "strapdown":
@@ -119,6 +122,8 @@ def evaluate(
         else:
             dp, dphi = predict_increments(estimator, seg, degrade, np.random.default_rng([seed, k]))
         rot_gt = seg.rot
+        pred_dp.append(dp)
+        true_dp.append(relative_motion(seg.pos, rot_gt)[0])
         pos_est, rot_est = integrate(dp, dphi, seg.pos[0], rot_gt[0])
         m = trajectory_metrics(pos_est, rot_est, seg.pos, rot_gt)
         m.update(name=seg.name, scene=seg.scene, trajectory=seg.trajectory)
@@ -132,7 +137,9 @@ def evaluate(
     agg = aggregate(per_seq)
     method = name or (estimator if isinstance(estimator, str) else "TIO-Former")
     row = {"method": method} | {k: agg[k] for k in ("ate_p", "rpe_p", "rpe_r_deg", "edr_pct", "failure_rate_pct", "num_sequences")}
-    out = {"per_sequence": per_seq, "aggregate": agg, "by_trajectory": groups("trajectory"), "by_scene": groups("scene"), "row": row}
+    agreement = {h: increment_agreement(pred_dp, true_dp, h) for h in AGREEMENT_HORIZONS}
+    out = {"per_sequence": per_seq, "aggregate": agg, "by_trajectory": groups("trajectory"), "by_scene": groups("scene"),
+           "row": row, "agreement": agreement}
     if keep_trajectories:
         out["trajectories"] = trajs
     return out

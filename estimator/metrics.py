@@ -134,3 +134,33 @@ def aggregate(per_sequence: list[dict]) -> dict:
     out["failure_rate_pct"] = 100.0 * float(np.mean([m["failed"] for m in per_sequence]))
     out["path_length_m"] = float(np.sum([m["path_length_m"] for m in per_sequence]))
     return out
+
+
+def increment_agreement(pred: list[np.ndarray], true: list[np.ndarray], horizon: int) -> dict:
+    """Per-axis agreement of predicted and true body-frame translation increments, summed over
+    non-overlapping windows of ``horizon`` frames within each sequence.
+
+    pred, true: per sequence (T-1, 3) increments [m]. Returns ``corr`` (Pearson, per axis x, y, z; NaN for a
+    constant prediction), ``slope`` (least-squares gain of prediction on truth through the origin: 1 is
+    unbiased, below 1 shrinks the motion) and ``num_windows``.
+    """
+    if int(horizon) != horizon or horizon < 1:
+        raise ValueError(f"horizon must be an integer >= 1 frame, got {horizon}")
+    if len(pred) != len(true) or any(np.shape(p) != np.shape(t) for p, t in zip(pred, true)):
+        raise ValueError("pred and true need one (T-1, 3) array per sequence, of equal shapes")
+    sums_p, sums_t = [], []
+    for p, t in zip(pred, true):
+        n = (len(p) // horizon) * horizon
+        if n:
+            sums_p.append(np.asarray(p[:n], dtype=np.float64).reshape(-1, horizon, 3).sum(axis=1))
+            sums_t.append(np.asarray(t[:n], dtype=np.float64).reshape(-1, horizon, 3).sum(axis=1))
+    if not sums_p:
+        raise ValueError(f"no sequence holds a window of {horizon} frames")
+    sp, st = np.concatenate(sums_p), np.concatenate(sums_t)
+    corr, slope = [], []
+    for a in range(3):
+        x, y = sp[:, a], st[:, a]
+        ok = x.std() > 0 and y.std() > 0
+        corr.append(float(np.corrcoef(x, y)[0, 1]) if ok else float("nan"))
+        slope.append(float(x @ y / (y @ y)) if y @ y > 0 else float("nan"))
+    return {"corr": corr, "slope": slope, "num_windows": int(len(sp))}

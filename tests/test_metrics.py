@@ -93,3 +93,28 @@ def test_edr_of_zero_length_path_is_infinite_and_mismatched_shapes_raise():
     assert edr_pct(pos + 1, pos) == float("inf")
     with pytest.raises(ValueError, match="match"):
         trajectory_metrics(pos[:4], np.zeros((4, 3, 3)), pos, np.zeros((5, 3, 3)))
+
+
+def test_increment_agreement_reads_the_gain_and_correlation_of_summed_increments():
+    from estimator.metrics import increment_agreement
+
+    rng = np.random.default_rng(0)
+    true = [rng.normal(0.0, 0.01, (47, 3)), rng.normal(0.0, 0.01, (30, 3))]
+    half = [0.5 * t for t in true]
+    a = increment_agreement(half, true, 4)
+    assert a["num_windows"] == 47 // 4 + 30 // 4
+    np.testing.assert_allclose(a["slope"], 0.5, atol=1e-12)
+    np.testing.assert_allclose(a["corr"], 1.0, atol=1e-12)
+    # Window sums by hand for the x axis: sum of frames 4k..4k+3 in each sequence (the tail dropped).
+    sums_t = np.concatenate([t[: len(t) // 4 * 4, 0].reshape(-1, 4).sum(1) for t in true])
+    noisy = [t + rng.normal(0.0, 0.01, t.shape) for t in true]
+    b = increment_agreement(noisy, true, 4)
+    sums_p = np.concatenate([p[: len(p) // 4 * 4, 0].reshape(-1, 4).sum(1) for p in noisy])
+    assert b["corr"][0] == pytest.approx(np.corrcoef(sums_p, sums_t)[0, 1], abs=1e-12)
+    assert b["slope"][0] == pytest.approx(sums_p @ sums_t / (sums_t @ sums_t), abs=1e-12)
+    zero = increment_agreement([np.zeros_like(t) for t in true], true, 1)
+    assert np.isnan(zero["corr"]).all() and zero["slope"] == [0.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match="horizon"):
+        increment_agreement(half, true, 0)
+    with pytest.raises(ValueError, match="no sequence"):
+        increment_agreement(half, true, 100)

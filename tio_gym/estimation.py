@@ -152,8 +152,9 @@ def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: 
     table = markdown_table(rows)
     by_scene = {k: {s: g["ate_p"] for s, g in r["by_scene"].items()} for k, r in results.items()}
     by_traj = {k: {s: g["ate_p"] for s, g in r["by_trajectory"].items()} for k, r in results.items()}
+    agreement = {r["row"]["method"]: r["agreement"] for r in results.values()}
     report = {"data": str(data), "test_flights": len(test), "rows": rows, "ate_by_scene": by_scene,
-              "ate_by_trajectory": by_traj}
+              "ate_by_trajectory": by_traj, "agreement": agreement}
     (out / "table.md").write_text(table + "\n")
     (out / "results.json").write_text(json.dumps(_plain(report), indent=1))
     report["plots"] = [str(p) for p in _plot_trajectories(results, out, plots)]
@@ -208,6 +209,19 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
               "| --- |" + " --- |" * len(next(iter(report["ate_by_scene"].values())))]
     for method, by in report["ate_by_scene"].items():
         lines.append(f"| {method} | " + " | ".join(f"{by[k]:.3f}" for k in sorted(by)) + " |")
+    if "agreement" in report:
+        lines += ["", "## Increments against the truth, per body axis", "",
+                  "Pearson correlation and least-squares slope (1 = unbiased, below 1 = the motion shrunk) of the "
+                  "predicted against the true body-frame translation, summed over one frame and over one second "
+                  "(15 frames) (`estimator.metrics.increment_agreement`):", "",
+                  "| method | horizon | corr x | corr y | corr z | slope x | slope y | slope z |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for method, by_h in report["agreement"].items():
+            if method.startswith("zero motion"):
+                continue
+            for h, a in sorted(by_h.items(), key=lambda kv: int(kv[0])):
+                lines.append(f"| {method} | {int(h)} frame{'s' if int(h) > 1 else ''} | "
+                             + " | ".join(f"{v:.2f}" for v in a["corr"] + a["slope"]) + " |")
     ref = next((r for r in report["rows"] if r["method"].startswith("zero motion")), None)
     if ref is not None:
         lines += ["", "## Against the zero-motion reference", "",
