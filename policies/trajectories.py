@@ -764,6 +764,7 @@ def _random_waypoints(scene: Scene, rng: np.random.Generator, cfg: RandomFlightC
     wps = [start[0]]
     total = 0.0
     lmin, lmax = cfg.leg_length_range
+    restarts = 0  # fresh start points drawn because the start lay in a pocket with no free leg out
     while total < target_len:
         prev = wps[-1]
         chosen = None
@@ -778,6 +779,11 @@ def _random_waypoints(scene: Scene, rng: np.random.Generator, cfg: RandomFlightC
                 break
         if chosen is None:
             if len(wps) < 2:
+                fresh = _sample_waypoints(scene, rng, m, z_lo, z_hi, 16) if restarts < 20 else np.empty((0, 3))
+                restarts += 1
+                if len(fresh):
+                    wps = [fresh[0]]
+                    continue
                 raise ValueError(f"random: no free leg of {lmin}-{lmax} m from {prev.round(2).tolist()} "
                                  f"in scene {scene.name!r} with margin={cfg.margin} m")
             chosen = wps[-2]  # dead end: fly back along the (free) previous leg

@@ -91,3 +91,24 @@ def test_a_dataset_without_a_test_split_is_refused(small_dataset, tmp_path, caps
     (tmp_path / "manifest.json").write_text(json.dumps(manifest))
     assert main(["eval-estimator", "--data", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     assert "no 'test' split" in capsys.readouterr().err
+
+
+def test_a_fine_tune_on_pooled_folders_records_its_lineage_for_the_model_card(small_dataset, trained, tmp_path):
+    s = train_variant("naive", [small_dataset, small_dataset], tmp_path / "runs", epochs=1, max_steps_per_epoch=1,
+                      progress=False, threads=1, init=trained / "naive.pt")
+    assert s["train_flights"] == 2 * 5 and s["val_flights"] == 2 * 1
+    assert s["data"] == f"{small_dataset} {small_dataset}"
+    assert s["init"] == str(trained / "naive.pt") and s["init_from"]["epochs_run"] == 1
+    assert "history" not in s["init_from"]
+    ckpt = tmp_path / "ckpts"
+    ckpt.mkdir()
+    (ckpt / "naive.pt").write_bytes(Path(s["best_path"]).read_bytes())
+    (ckpt / "naive.train.json").write_text(json.dumps(s, default=str))
+    assert main(["eval-estimator", "--data", str(small_dataset), "--checkpoints", str(ckpt),
+                 "--out", str(tmp_path / "eval"), "--model-card"]) == 0
+    card = (ckpt / "MODEL_CARD.md").read_text()
+    first = card.index(f"--data {small_dataset} --variant naive --epochs 1 --aux-start 0.35 --aux-full 0.65 --ship")
+    second = card.index(f"--init {trained / 'naive.pt'} --ship")
+    assert first < second  # the run that made the init checkpoint comes first
+    assert "| 1 + 1 |" in card  # epochs per run in the training table
+    assert "| method | horizon | corr x |" in card

@@ -240,3 +240,13 @@ def test_nothing_fits_raises_value_error(scenes):
         make_trajectory("circle", tiny, np.random.default_rng(0))
     with pytest.raises(ValueError):
         make_trajectory("random", tiny, np.random.default_rng(0), duration_s=30.0)
+
+
+def test_a_random_flight_starting_in_a_pocket_draws_a_new_start_instead_of_failing(scenes):
+    # Office layout 1503 with draw [1503, 0] (a flight of `collect --preset paper --seed 500`) first samples a
+    # start boxed in by furniture, with no free 0.5-3 m leg out; the flight must start elsewhere instead.
+    scene = scenes("office", 1503)
+    traj = make_trajectory("random", scene, np.random.default_rng([1503, 0]), duration_s=82.0)
+    pts = traj.sample(_dense_t(traj, 0.05)).pos
+    assert traj.duration_s >= 82.0 - 1e-9
+    assert scene.is_free(pts, 0.15).all()

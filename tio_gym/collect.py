@@ -63,7 +63,10 @@ def fly(job: FlightJob, config: SimConfig) -> FlightRecord:
         with Simulation(job.scene, job.seed, config, job.scene_params) as sim:
             rng = np.random.default_rng([job.seed, attempt])
             params = {"duration_s": job.duration_s, **job.trajectory_params}
-            traj = make_trajectory(job.trajectory, sim.scene, rng, **params)
+            try:
+                traj = make_trajectory(job.trajectory, sim.scene, rng, **params)
+            except ValueError as e:  # name the flight: the error alone does not say which of many failed
+                raise ValueError(f"{job.file}: {e}") from None
             rec = record_flight(sim, traj, job, config, attempt, min(job.duration_s, traj.duration_s))
             if rec is not None:
                 return rec

@@ -93,7 +93,8 @@ def bench_cmd(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _train_est_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--data", required=True, help="dataset folder (with manifest.json and train/val splits)")
+    p.add_argument("--data", required=True, nargs="+",
+                   help="dataset folder(s) with manifest.json; several pool their train and val splits")
     p.add_argument("--variant", default="tio_former",
                    help="tio_former (default), naive, imu_only, tof_only, concat, no_aug or concat_no_aug")
     p.add_argument("--epochs", type=_positive_int, default=30, help="training epochs (default 30)")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import shutil
 import time
 from dataclasses import dataclass
@@ -65,13 +66,14 @@ def load_split(folder: str | os.PathLike, split: str) -> list[FlightSequence]:
     return [_read_frames(p) for p in split_files(folder, split)]
 
 
-def train_variant(variant: str, data: str | os.PathLike, out_dir: str | os.PathLike, epochs: int,
+def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike], out_dir: str | os.PathLike, epochs: int,
                   seed: int = 0, resume: bool = False, ship: bool = False, progress: bool = True,
                   max_steps_per_epoch: int | None = None, threads: int = 2, aux_start: float = 0.35,
                   aux_full: float = 0.65, init: str | os.PathLike | None = None) -> dict[str, Any]:
     """Train one named variant on a dataset's train split (validating on val); optionally copy the best
     checkpoint into estimator/checkpoints/<variant>.pt with the training summary beside it.
 
+    data: one dataset folder, or several whose train splits (and val splits) are pooled.
     aux_start / aux_full: the curriculum of the auxiliary loss terms (TrainConfig.aux_start_frac /
     aux_full_frac); 1 and 1 train on L_step alone (the paper's single-step ablation).
     init: a checkpoint of the same architecture to start from (fine-tuning), recorded in the summary."""
@@ -80,15 +82,25 @@ def train_variant(variant: str, data: str | os.PathLike, out_dir: str | os.PathL
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; expected one of {', '.join(VARIANTS)}")
     v = VARIANTS[variant]
-    train_seqs, val_seqs = load_split(data, "train"), load_split(data, "val")
+    folders = [data] if isinstance(data, (str, os.PathLike)) else list(data)
+    if not folders:
+        raise ValueError("train_variant needs at least one dataset folder")
+    train_seqs = [s for f in folders for s in load_split(f, "train")]
+    val_seqs = [s for f in folders for s in load_split(f, "val")]
     cfg = TrainConfig(epochs=epochs, seed=seed, augment=v.augment, num_threads=threads, select_by="ate_p",
                       max_steps_per_epoch=max_steps_per_epoch, aux_start_frac=aux_start, aux_full_frac=aux_full)
     out = Path(out_dir) / variant
+    # The summary of the run that made the init checkpoint, read now (shipping overwrites it), so the model
+    # card can list every run behind a fine-tuned checkpoint.
+    init_info = None if init is None else Path(init).with_suffix(".train.json")
+    init_from = None
+    if init_info is not None and init_info.is_file():
+        init_from = {k: v for k, v in json.loads(init_info.read_text()).items() if k != "history"}
     t0 = time.perf_counter()
     summary = train(v.model, train_seqs, val_seqs, out, cfg, progress=progress, resume=resume, init_checkpoint=init)
-    summary = {"variant": variant, "data": str(data), "train_flights": len(train_seqs),
+    summary = {"variant": variant, "data": " ".join(str(f) for f in folders), "train_flights": len(train_seqs),
                "val_flights": len(val_seqs), "wall_s": time.perf_counter() - t0,
-               "init": None if init is None else str(init), "resumed": bool(resume), **summary}
+               "init": None if init is None else str(init), "init_from": init_from, "resumed": bool(resume), **summary}
     if ship:
         CHECKPOINT_DIR.mkdir(parents=True, exist_ok=True)
         tmp = CHECKPOINT_DIR / f".{variant}.pt.tmp"
@@ -169,27 +181,37 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
              "Made by these commands on a 2-core CPU machine (no GPU):", "", "```bash",
              "tio-gym collect --preset paper --workers 2 --out data/paper"]
     trained = []
+    extra = sorted({f for name in VARIANTS if (ckpt / f"{name}.train.json").is_file()
+                    for f in json.loads((ckpt / f"{name}.train.json").read_text())["data"].split()} - {"data/paper"})
+    for folder in extra:  # further paper-preset collections are named data/paper_s<seed> by their first seed
+        m = re.fullmatch(r"data/paper_s(\d+)", folder)
+        lines.append(f"tio-gym collect --preset paper --seed {m.group(1)} --workers 2 --out {folder}" if m
+                     else f"# {folder}: a further dataset folder, collected separately")
     for name in VARIANTS:
         info = ckpt / f"{name}.train.json"
         if (ckpt / f"{name}.pt").is_file() and info.is_file():
             s = json.loads(info.read_text())
             trained.append((name, s))
-            tc = s["train_config"]
-            lines.append(f"tio-gym train-estimator --data data/paper --variant {name} --epochs {tc['epochs']} "
-                         f"--aux-start {tc['aux_start_frac']:g} --aux-full {tc['aux_full_frac']:g}"
-                         + (f" --init {s['init']}" if s.get("init") else "") + " --ship")
+            for run in _lineage(s):  # oldest first: each fine-tune starts from the checkpoint the run before shipped
+                tc = run["train_config"]
+                lines.append(f"tio-gym train-estimator --data {run['data']} --variant {name} --epochs {tc['epochs']} "
+                             f"--aux-start {tc['aux_start_frac']:g} --aux-full {tc['aux_full_frac']:g}"
+                             + (f" --init {run['init']}" if run.get("init") else "") + " --ship")
     lines += [f"tio-gym eval-estimator --data {report['data']} --model-card", "```", "",
               "## Training", "",
-              "| checkpoint | model | augmentation | parameters | epochs | optimiser steps | best epoch (val ATE) | "
+              "| checkpoint | model | augmentation | parameters | epochs (per run) | optimiser steps (per run) | best epoch of the last run (val ATE) | "
               "train frames/s | wall |",
               "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, s in trained:
         m = s["model_config"]
+        runs = _lineage(s)
+        wall = sum(r.get("wall_s", float("nan")) for r in runs)
         lines.append(f"| `{name}.pt` | fusion {m['fusion']}, memory {m['memory']}, inputs {m['inputs']} | "
                      f"{'yes' if s['train_config'].get('augment', True) else 'no'} | {s['num_parameters']:,} | "
-                     f"{s['epochs_run']} | {s['global_step']} | {s['best_epoch']} "
+                     + " + ".join(str(r["epochs_run"]) for r in runs) + " | "
+                     + " + ".join(str(r["global_step"]) for r in runs) + f" | {s['best_epoch']} "
                      f"({s['best_val'].get('ate_p', float('nan')):.3f} m) | {s['train_frames_per_s']:.0f} | "
-                     f"{s.get('wall_s', float('nan')) / 60:.1f} min{' (after a resume)' if s.get('resumed') else ''} |")
+                     f"{wall / 60:.1f} min{' (after a resume)' if any(r.get('resumed') for r in runs) else ''} |")
     if trained:
         tc = trained[0][1]["train_config"]
         lines += ["", f"Data: `{trained[0][1]['data']}`, {trained[0][1]['train_flights']} training and "
@@ -236,6 +258,14 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
     tmp.write_text("\n".join(lines) + "\n")
     os.replace(tmp, path)
     return path
+
+
+def _lineage(summary: dict[str, Any]) -> list[dict[str, Any]]:
+    """The training runs behind a checkpoint, oldest first (a fine-tune records its init run as init_from)."""
+    runs = [summary]
+    while runs[0].get("init_from"):
+        runs.insert(0, runs[0]["init_from"])
+    return runs
 
 
 def _plot_trajectories(results: dict[str, Any], out: Path, count: int) -> list[Path]:
