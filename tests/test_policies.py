@@ -268,3 +268,19 @@ def test_bad_cli_values_give_one_line_errors_and_exit_2(argv, named, tmp_path, c
     assert main(argv + ["--out", str(tmp_path)]) == 2
     err = [line for line in capsys.readouterr().err.splitlines() if not line.startswith("pybullet build time")]
     assert len(err) == 1 and named in err[0] and err[0].startswith(f"tio-gym {argv[0]}: error:")
+
+
+@pytest.mark.parametrize("name, source", [("ppo_waypoints_estimator", "estimator"),
+                                          ("ppo_waypoints_ground_truth", "ground_truth")])
+def test_the_shipped_ppo_policies_fit_the_waypoints_env_and_act_within_bounds(name, source):
+    path = Path(__file__).resolve().parents[1] / "policies" / "pretrained" / f"{name}.zip"
+    env = WaypointsEnv(scene="office", state_source=source)
+    try:
+        model = load_policy(path, env)  # raises if the spaces do not fit
+        obs, _ = env.reset(seed=0)
+        action, _ = model.predict(obs, deterministic=True)
+        assert action.shape == (4,) and np.all(np.abs(action) <= 1.0)
+        obs, *_ = env.step(action)
+        assert env.observation_space.contains(obs)
+    finally:
+        env.close()

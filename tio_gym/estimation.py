@@ -214,8 +214,9 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
                      f"{wall / 60:.1f} min{' (after a resume)' if any(r.get('resumed') for r in runs) else ''} |")
     if trained:
         tc = trained[0][1]["train_config"]
-        lines += ["", f"Data: `{trained[0][1]['data']}`, {trained[0][1]['train_flights']} training and "
-                  f"{trained[0][1]['val_flights']} validation flights (random flights, 70:15:15 per scene). "
+        sets = sorted({(r["data"], r["train_flights"], r["val_flights"]) for _, s in trained for r in _lineage(s)})
+        lines += ["", "Data: " + "; ".join(f"`{d}`, {n_tr} training and {n_va} validation flights" for d, n_tr, n_va in sets)
+                  + " (each run's folders are in its command above; 70:15:15 per scene). "
                   f"Windows of {tc['window']} frames, batch {tc['batch_size']}, AdamW lr {tc['lr']} "
                   f"(cosine, {tc['warmup_frac']:.0%} warm-up), the paper's degradation augmentation (where the "
                   "table says so), and "
