@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from estimator import preprocess
-from estimator.data import FlightSequence, relative_motion, segment_sequences
+from estimator.data import FlightSequence, segment_sequences
 from estimator.metrics import aggregate, increment_agreement, integrate, trajectory_metrics
 from estimator.model import TIOFormer
 from estimator.strapdown import strapdown
@@ -123,7 +123,7 @@ def evaluate(
             dp, dphi = predict_increments(estimator, seg, degrade, np.random.default_rng([seed, k]))
         rot_gt = seg.rot
         pred_dp.append(dp)
-        true_dp.append(relative_motion(seg.pos, rot_gt)[0])
+        true_dp.append(seg.targets()[0])
         pos_est, rot_est = integrate(dp, dphi, seg.pos[0], rot_gt[0])
         m = trajectory_metrics(pos_est, rot_est, seg.pos, rot_gt)
         m.update(name=seg.name, scene=seg.scene, trajectory=seg.trajectory)
