@@ -15,15 +15,28 @@ import torch
 
 from estimator import preprocess
 from estimator.data import FlightSequence, segment_sequences
-from estimator.metrics import aggregate, increment_agreement, integrate, trajectory_metrics
+from estimator.metrics import aggregate, conditional_agreement, increment_agreement, integrate, trajectory_metrics
 from estimator.model import TIOFormer
-from estimator.strapdown import strapdown
+from estimator.strapdown import FRAME_DT_S, strapdown
 
 Degrade = Callable[[np.ndarray, np.ndarray, np.random.Generator], tuple[np.ndarray, np.ndarray]]
 # Non-learned references: IMU strapdown dead reckoning, and "zero_motion" (the pose held at the start:
 # the score of an estimator that has learnt no motion at all).
 ESTIMATORS = ("strapdown", "zero_motion")
 AGREEMENT_HORIZONS = (1, 15)  # frames: one ToF frame and one second (estimator.metrics.increment_agreement)
+# Views whose boresight lies along body x, y, z (DESIGN section 4: front/back, right/left, down/up).
+AXIS_VIEWS = ((0, 2), (1, 4), (3, 5))
+# Conditions of the one-second agreement (estimator.metrics.conditional_agreement): name -> (per-frame
+# quantity, lo, hi). "views": per axis, the larger valid-zone share (status 0 or 10) of the two views along
+# it; "yaw": the true yaw rate magnitude [rad/s]. Bounds are ours, chosen to split the test flights into
+# clearly seen / barely seen and straight / turning stretches.
+CONDITIONS = {
+    "views < 50 %": ("views", 0.0, 0.5),
+    "views >= 80 %": ("views", 0.8, 1.0 + 1e-9),
+    "yaw < 0.05 rad/s": ("yaw", 0.0, 0.05),
+    "yaw >= 0.2 rad/s": ("yaw", 0.2, np.inf),
+}
+CONDITION_HORIZON = 15  # frames (one second)
 
 
 @torch.no_grad()
@@ -71,6 +84,16 @@ def strapdown_increments(seq: FlightSequence) -> tuple[np.ndarray, np.ndarray]:
     return out["delta_p"], out["delta_phi"]
 
 
+def frame_conditions(seq: FlightSequence) -> dict[str, np.ndarray]:
+    """Per-frame condition quantities of a flight's increments 1..T-1, each (T-1, 3) (one column per body
+    axis): ``views`` (the larger valid-zone share of the two views along the axis) and ``yaw`` (the true
+    yaw rate magnitude [rad/s], the same in every column)."""
+    valid = np.isin(seq.status[1:], (preprocess.STATUS_VALID, preprocess.STATUS_NEW)).mean(axis=(-2, -1))
+    views = np.stack([valid[:, list(pair)].max(axis=1) for pair in AXIS_VIEWS], axis=1)
+    yaw = np.abs(seq.targets()[1][:, 2]) / FRAME_DT_S
+    return {"views": views, "yaw": np.repeat(yaw[:, None], 3, axis=1)}
+
+
 def evaluate(
     estimator: TIOFormer | str,
     test_seqs: list[FlightSequence],
@@ -97,7 +120,9 @@ def evaluate(
         ``aggregate`` (means over segments, failure rate), ``by_trajectory`` and ``by_scene`` (the same
         per group), ``row`` (the table row: method, ATE_p, RPE_p, RPE_R, EDR, failure rate, count),
         ``agreement`` (per horizon in AGREEMENT_HORIZONS, per-axis corr and slope of the predicted against the
-        true body-frame increments: :func:`estimator.metrics.increment_agreement`) and,
+        true body-frame increments: :func:`estimator.metrics.increment_agreement`),
+        ``agreement_by_condition`` (the one-second agreement over only the windows of each CONDITIONS bin:
+        :func:`estimator.metrics.conditional_agreement`) and,
         if kept, ``trajectories``: per segment ``name``, ``pos_est`` (T, 3), ``pos_gt`` (T, 3),
         ``quat_gt`` (T, 4) as float64 numpy arrays.
     """
@@ -112,7 +137,7 @@ def evaluate(
     if not segs:
         raise ValueError(f"no evaluation segment of 4-7 m in {len(test_seqs)} test flights")
 
-    per_seq, trajs, pred_dp, true_dp = [], [], [], []
+    per_seq, trajs, pred_dp, true_dp, conds = [], [], [], [], []
     for k, seg in enumerate(segs):
         if isinstance(estimator, str):
             if estimator == "strapdown":
@@ -124,6 +149,7 @@ def evaluate(
         rot_gt = seg.rot
         pred_dp.append(dp)
         true_dp.append(seg.targets()[0])
+        conds.append(frame_conditions(seg))
         pos_est, rot_est = integrate(dp, dphi, seg.pos[0], rot_gt[0])
         m = trajectory_metrics(pos_est, rot_est, seg.pos, rot_gt)
         m.update(name=seg.name, scene=seg.scene, trajectory=seg.trajectory)
@@ -138,8 +164,10 @@ def evaluate(
     method = name or (estimator if isinstance(estimator, str) else "TIO-Former")
     row = {"method": method} | {k: agg[k] for k in ("ate_p", "rpe_p", "rpe_r_deg", "edr_pct", "failure_rate_pct", "num_sequences")}
     agreement = {h: increment_agreement(pred_dp, true_dp, h) for h in AGREEMENT_HORIZONS}
+    by_condition = {name: conditional_agreement(pred_dp, true_dp, [c[key] for c in conds], lo, hi, CONDITION_HORIZON)
+                    for name, (key, lo, hi) in CONDITIONS.items()}
     out = {"per_sequence": per_seq, "aggregate": agg, "by_trajectory": groups("trajectory"), "by_scene": groups("scene"),
-           "row": row, "agreement": agreement}
+           "row": row, "agreement": agreement, "agreement_by_condition": by_condition}
     if keep_trajectories:
         out["trajectories"] = trajs
     return out

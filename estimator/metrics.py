@@ -136,6 +136,31 @@ def aggregate(per_sequence: list[dict]) -> dict:
     return out
 
 
+def _window_sums(arrays: list[np.ndarray], horizon: int) -> list[np.ndarray]:
+    """Each (T-1, k) array summed over its non-overlapping windows of ``horizon`` frames (the tail dropped)."""
+    out = []
+    for a in arrays:
+        n = (len(a) // horizon) * horizon
+        if n:
+            a = np.asarray(a[:n], dtype=np.float64)
+            out.append(a.reshape(-1, horizon, *a.shape[1:]).sum(axis=1))
+    return out
+
+
+def _axis_agreement(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """(Pearson correlation, slope through the origin) of predicted x on true y; NaN where undefined."""
+    corr = float(np.corrcoef(x, y)[0, 1]) if len(x) > 1 and x.std() > 0 and y.std() > 0 else float("nan")
+    slope = float(x @ y / (y @ y)) if y @ y > 0 else float("nan")
+    return corr, slope
+
+
+def _check_pairs(pred: list[np.ndarray], true: list[np.ndarray], horizon: int) -> None:
+    if int(horizon) != horizon or horizon < 1:
+        raise ValueError(f"horizon must be an integer >= 1 frame, got {horizon}")
+    if len(pred) != len(true) or any(np.shape(p) != np.shape(t) for p, t in zip(pred, true)):
+        raise ValueError("pred and true need one (T-1, 3) array per sequence, of equal shapes")
+
+
 def increment_agreement(pred: list[np.ndarray], true: list[np.ndarray], horizon: int) -> dict:
     """Per-axis agreement of predicted and true body-frame translation increments, summed over
     non-overlapping windows of ``horizon`` frames within each sequence.
@@ -144,23 +169,36 @@ def increment_agreement(pred: list[np.ndarray], true: list[np.ndarray], horizon:
     constant prediction), ``slope`` (least-squares gain of prediction on truth through the origin: 1 is
     unbiased, below 1 shrinks the motion) and ``num_windows``.
     """
-    if int(horizon) != horizon or horizon < 1:
-        raise ValueError(f"horizon must be an integer >= 1 frame, got {horizon}")
-    if len(pred) != len(true) or any(np.shape(p) != np.shape(t) for p, t in zip(pred, true)):
-        raise ValueError("pred and true need one (T-1, 3) array per sequence, of equal shapes")
-    sums_p, sums_t = [], []
-    for p, t in zip(pred, true):
-        n = (len(p) // horizon) * horizon
-        if n:
-            sums_p.append(np.asarray(p[:n], dtype=np.float64).reshape(-1, horizon, 3).sum(axis=1))
-            sums_t.append(np.asarray(t[:n], dtype=np.float64).reshape(-1, horizon, 3).sum(axis=1))
+    _check_pairs(pred, true, horizon)
+    sums_p, sums_t = _window_sums(pred, horizon), _window_sums(true, horizon)
     if not sums_p:
         raise ValueError(f"no sequence holds a window of {horizon} frames")
     sp, st = np.concatenate(sums_p), np.concatenate(sums_t)
-    corr, slope = [], []
+    corr, slope = zip(*(_axis_agreement(sp[:, a], st[:, a]) for a in range(3)))
+    return {"corr": list(corr), "slope": list(slope), "num_windows": int(len(sp))}
+
+
+def conditional_agreement(pred: list[np.ndarray], true: list[np.ndarray], condition: list[np.ndarray],
+                          lo: float, hi: float, horizon: int) -> dict:
+    """:func:`increment_agreement` per axis over only the windows whose mean ``condition`` lies in [lo, hi).
+
+    condition: per sequence (T-1, 3) per-frame values, one per axis (e.g. the valid-zone share of the views
+    that see motion along that axis), averaged over each window. Returns per axis ``corr``, ``slope`` and
+    ``num_windows`` (lists of 3; NaN for an axis with fewer than 2 windows in the bin).
+    """
+    _check_pairs(pred, true, horizon)
+    if len(condition) != len(true) or any(np.shape(c) != np.shape(t) for c, t in zip(condition, true)):
+        raise ValueError("condition needs one (T-1, 3) array per sequence, shaped like the increments")
+    sums_p, sums_t = _window_sums(pred, horizon), _window_sums(true, horizon)
+    if not sums_p:
+        raise ValueError(f"no sequence holds a window of {horizon} frames")
+    sp, st = np.concatenate(sums_p), np.concatenate(sums_t)
+    cond = np.concatenate(_window_sums(condition, horizon)) / horizon
+    corr, slope, count = [], [], []
     for a in range(3):
-        x, y = sp[:, a], st[:, a]
-        ok = x.std() > 0 and y.std() > 0
-        corr.append(float(np.corrcoef(x, y)[0, 1]) if ok else float("nan"))
-        slope.append(float(x @ y / (y @ y)) if y @ y > 0 else float("nan"))
-    return {"corr": corr, "slope": slope, "num_windows": int(len(sp))}
+        m = (cond[:, a] >= lo) & (cond[:, a] < hi)
+        c, s = _axis_agreement(sp[m, a], st[m, a]) if m.sum() >= 2 else (float("nan"), float("nan"))
+        corr.append(c)
+        slope.append(s)
+        count.append(int(m.sum()))
+    return {"corr": corr, "slope": slope, "num_windows": count}

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from envs.simulation import SimConfig
+from estimator.evaluate import CONDITIONS
 from tio_gym.cli import main
 from tio_gym.collect import plan_jobs, collect
 from tio_gym.estimation import VARIANTS, load_split, markdown_table, train_variant
@@ -56,6 +57,10 @@ def test_eval_writes_the_main_table_with_dead_reckoning_and_each_checkpoint(smal
     assert list(out.glob("traj_*.png"))
     card = (trained / "MODEL_CARD.md").read_text()
     assert "--variant naive --epochs 1 --aux-start 0.35 --aux-full 0.65 --ship" in card and "| IMU dead reckoning |" in card
+    by_condition = report["agreement_by_condition"][VARIANTS["naive"].label]
+    assert set(by_condition) == set(CONDITIONS)
+    assert all(len(c["slope"]) == 3 and len(c["num_windows"]) == 3 for c in by_condition.values())
+    assert "| method | " + " | ".join(CONDITIONS) + " |" in card
 
 
 def test_export_onnx_reports_parity_over_test_flights(small_dataset, trained, tmp_path, monkeypatch):

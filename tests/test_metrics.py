@@ -118,3 +118,44 @@ def test_increment_agreement_reads_the_gain_and_correlation_of_summed_increments
         increment_agreement(half, true, 0)
     with pytest.raises(ValueError, match="no sequence"):
         increment_agreement(half, true, 100)
+
+
+def test_conditional_agreement_keeps_only_the_windows_of_its_bin():
+    from estimator.metrics import conditional_agreement
+
+    rng = np.random.default_rng(1)
+    true = [rng.normal(0.0, 0.01, (40, 3))]
+    # Frames 0-19 well seen (condition 0.9): the motion is read in full; frames 20-39 blind (0.1): halved.
+    cond = [np.concatenate([np.full((20, 3), 0.9), np.full((20, 3), 0.1)])]
+    pred = [np.concatenate([true[0][:20], 0.5 * true[0][20:]])]
+    seen = conditional_agreement(pred, true, cond, 0.8, 1.0, 5)
+    blind = conditional_agreement(pred, true, cond, 0.0, 0.5, 5)
+    assert seen["num_windows"] == [4, 4, 4] and blind["num_windows"] == [4, 4, 4]
+    np.testing.assert_allclose(seen["slope"], 1.0, atol=1e-12)
+    np.testing.assert_allclose(blind["slope"], 0.5, atol=1e-12)
+    # A window straddling both halves averages its condition: with horizon 8, window 2 (frames 16-23) has
+    # mean 0.5 and falls in neither bin.
+    assert conditional_agreement(pred, true, cond, 0.8, 1.0, 8)["num_windows"] == [2, 2, 2]
+    empty = conditional_agreement(pred, true, cond, 2.0, 3.0, 5)
+    assert empty["num_windows"] == [0, 0, 0] and np.isnan(empty["slope"]).all()
+    with pytest.raises(ValueError, match="condition"):
+        conditional_agreement(pred, true, [np.zeros((39, 3))], 0.0, 1.0, 5)
+
+
+def test_frame_conditions_read_view_validity_per_axis_and_the_yaw_rate():
+    from estimator.data import FlightSequence
+    from estimator.evaluate import frame_conditions
+
+    n = 4
+    status = np.full((n, 6, 8, 8), 255, dtype=np.uint8)
+    status[:, 0, :4] = 0  # front: half its zones valid
+    status[:, 4, :2] = 10  # left: a quarter valid (newly acquired still counts)
+    status[:, 3] = 0  # down: all valid
+    yaw = 0.1 * np.arange(n)  # rad, 0.1 rad per frame = 1.5 rad/s
+    seq = FlightSequence(range_mm=np.where(status == 255, 0, 1000).astype(np.uint16), status=status,
+                         imu=np.zeros((n, 8, 6), np.float32), pos=np.zeros((n, 3)),
+                         quat=Rotation.from_euler("z", yaw[:, None]).as_quat(), vel=np.zeros((n, 3)), name="c",
+                         scene="empty_room", trajectory="line")
+    c = frame_conditions(seq)
+    np.testing.assert_allclose(c["views"], np.tile([0.5, 0.25, 1.0], (n - 1, 1)))
+    np.testing.assert_allclose(c["yaw"], 1.5, atol=1e-9)

@@ -165,8 +165,9 @@ def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: 
     by_scene = {k: {s: g["ate_p"] for s, g in r["by_scene"].items()} for k, r in results.items()}
     by_traj = {k: {s: g["ate_p"] for s, g in r["by_trajectory"].items()} for k, r in results.items()}
     agreement = {r["row"]["method"]: r["agreement"] for r in results.values()}
+    by_condition = {r["row"]["method"]: r["agreement_by_condition"] for r in results.values()}
     report = {"data": str(data), "test_flights": len(test), "rows": rows, "ate_by_scene": by_scene,
-              "ate_by_trajectory": by_traj, "agreement": agreement}
+              "ate_by_trajectory": by_traj, "agreement": agreement, "agreement_by_condition": by_condition}
     (out / "table.md").write_text(table + "\n")
     (out / "results.json").write_text(json.dumps(_plain(report), indent=1))
     report["plots"] = [str(p) for p in _plot_trajectories(results, out, plots)]
@@ -245,6 +246,18 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
             for h, a in sorted(by_h.items(), key=lambda kv: int(kv[0])):
                 lines.append(f"| {method} | {int(h)} frame{'s' if int(h) > 1 else ''} | "
                              + " | ".join(f"{v:.2f}" for v in a["corr"] + a["slope"]) + " |")
+    if "agreement_by_condition" in report:
+        names = list(next(iter(report["agreement_by_condition"].values())))
+        lines += ["", "Where the horizontal motion is lost: the one-second slope on body x / y over only the windows "
+                  "of each condition (`estimator.evaluate.CONDITIONS`: *views* is the larger valid-zone share of "
+                  "the two views along the axis, *yaw* the true yaw rate; windows per axis in brackets):", "",
+                  "| method | " + " | ".join(names) + " |", "| --- |" + " --- |" * len(names)]
+        for method, by_c in report["agreement_by_condition"].items():
+            if method.startswith(("zero motion", "IMU dead")):
+                continue
+            lines.append(f"| {method} | " + " | ".join(
+                f"{c['slope'][0]:.2f} / {c['slope'][1]:.2f} ({c['num_windows'][0]} / {c['num_windows'][1]})"
+                for c in by_c.values()) + " |")
     ref = next((r for r in report["rows"] if r["method"].startswith("zero motion")), None)
     if ref is not None:
         lines += ["", "## Against the zero-motion reference", "",
