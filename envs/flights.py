@@ -26,7 +26,7 @@ from envs.onboard import ACTION_DIM, ActionConfig, OnboardLoop, check_action
 from envs.rotations import quat_to_yaw
 from envs.scenes import SCENE_NAMES
 from envs.simulation import Frame, SimConfig, Simulation
-from envs.state_source import FrameBatch, make_state_source, STATE_SOURCES
+from envs.state_source import ESTIMATOR_RUNTIMES, FrameBatch, make_state_source, STATE_SOURCES
 from envs.tasks import make_task
 from envs.tof import STATUS_NEW, STATUS_VALID
 
@@ -43,7 +43,7 @@ class FlightConfig:
     failure_penalty: float = 10.0  # reward subtracted on a crash, leaving the room or a diverged estimate
     max_obs_speed_mps: float = 5.0  # m/s, estimated velocities are clipped to this in the observation
     velocity_tau_s: float = 0.0  # s, low-pass on the estimator's frame-difference velocity (0 = none)
-    estimator_runtime: str = "torch"  # torch | onnx: where the estimator's model step runs (estimator.streaming)
+    estimator_runtime: str = "torch"  # torch | onnx | torchscript: where the estimator's model step runs (estimator.streaming)
     action: ActionConfig = field(default_factory=ActionConfig)
 
     def __post_init__(self) -> None:
@@ -55,8 +55,9 @@ class FlightConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"FlightConfig.{name}={v!r}: expected a finite value >= 0")
-        if self.estimator_runtime not in ("torch", "onnx"):
-            raise ValueError(f"FlightConfig.estimator_runtime={self.estimator_runtime!r}: expected 'torch' or 'onnx'")
+        if self.estimator_runtime not in ESTIMATOR_RUNTIMES:
+            raise ValueError(f"FlightConfig.estimator_runtime={self.estimator_runtime!r}: expected one of "
+                             f"{', '.join(ESTIMATOR_RUNTIMES)}")
 
 
 @dataclass

@@ -26,6 +26,8 @@ import numpy as np
 from envs.rotations import matrix_to_quat
 
 STATE_SOURCES = ("estimator", "ground_truth", "imu_only")
+# Where the estimator's model step runs: estimator.streaming.RUNTIMES, named here without importing torch.
+ESTIMATOR_RUNTIMES = ("torch", "onnx", "torchscript")
 FRAME_DT_S = 1.0 / 15.0  # s, ToF frame period (DESIGN section 3)
 
 
@@ -120,7 +122,7 @@ class EstimatorSource(StateSource):
 
     model: a TIOFormer (eval mode); None loads the shipped checkpoint (estimator.load_pretrained).
     velocity_tau_s: time constant [s] of a first-order low-pass on the frame-difference velocity
-    (0 = the raw difference). runtime: ``torch`` or ``onnx`` (estimator.StreamingOdometry).
+    (0 = the raw difference). runtime: ``torch``, ``onnx`` or ``torchscript`` (estimator.StreamingOdometry).
     """
 
     name = "estimator"

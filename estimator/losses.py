@@ -32,6 +32,12 @@ class LossConfig:
         beta_res: SL1 threshold of the step-to-step translation-error change [m] (0.02).
         horizons_p, horizons_r: multi-horizon sets H_p = {4, 8, 16, 32}, H_R = {4, 8, 16} [frames].
         w_mh_p: weight of L_mh^p (0.02); w_mh_r, w_scale, w_res: weights of L_mh^R, L_scale, L_res (0.005).
+        scale_min_path_m: L_scale is averaged over only the windows whose true path is at least this long [m]
+            (a deviation; 0 gives the paper's form over every window, with its max(., 1e-6) guard). On a
+            window of hovering (our flights start at rest: about 2 % of 64-frame training windows move less
+            than 0.1 m) the ratio of a few centimetres of predicted jitter over millimetres of true motion
+            reaches 10-100, its gradient scales with 1 / path, and that one window outweighs L_step of the
+            whole batch by two orders of magnitude. 0.1 m is about ten times the ToF ranging noise.
     """
 
     beta_p: float = 0.05
@@ -44,12 +50,13 @@ class LossConfig:
     w_mh_r: float = 0.005
     w_scale: float = 0.005
     w_res: float = 0.005
+    scale_min_path_m: float = 0.1
 
     def __post_init__(self) -> None:
         for name in ("beta_p", "beta_phi", "beta_scale", "beta_res"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"LossConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("w_mh_p", "w_mh_r", "w_scale", "w_res"):
+        for name in ("w_mh_p", "w_mh_r", "w_scale", "w_res", "scale_min_path_m"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"LossConfig.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("horizons_p", "horizons_r"):
@@ -111,8 +118,10 @@ def tio_loss(
         terms_r.append(so3.log_map(d_hat.transpose(-1, -2) @ d_gt).norm(dim=-1).mean())
     mh_r = torch.stack(terms_r).mean() if terms_r else pred_dp.new_zeros(())
 
-    ratio = pred_dp.norm(dim=-1).sum(-1) / true_dp.norm(dim=-1).sum(-1).clamp_min(1e-6)
-    scale = sl1(ratio - 1.0, config.beta_scale)
+    path_gt = true_dp.norm(dim=-1).sum(-1)
+    ratio = pred_dp.norm(dim=-1).sum(-1) / path_gt.clamp_min(1e-6)
+    moving = path_gt >= config.scale_min_path_m
+    scale = sl1(ratio[moving] - 1.0, config.beta_scale) if bool(moving.any()) else pred_dp.new_zeros(())
     res = sl1(e_p[:, 1:] - e_p[:, :-1], config.beta_res) if n_t >= 2 else pred_dp.new_zeros(())
 
     total = step + config.w_mh_p * mh_p + config.w_mh_r * mh_r + config.w_scale * scale + config.w_res * res

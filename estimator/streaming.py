@@ -10,7 +10,10 @@ pose integration of Eq. 1 in float64: R_t = R_{t-1} Exp(dphi_t), p_t = p_{t-1} +
 The first step after a reset of an env only fills its previous frame and returns the reset pose (zero deltas).
 With ``runtime="onnx"`` the model step runs in ONNX Runtime (the estimator.export graph for this batch
 size, one thread) instead of PyTorch: the same numbers up to float32 rounding, several times faster on
-a CPU, without the view attention (``Estimate.view_attn`` is None).
+a CPU, without the view attention (``Estimate.view_attn`` is None). ``runtime="torchscript"`` runs the
+same traced step graph as a frozen TorchScript module (PyTorch's own JIT, no extra dependency): the
+Python overhead of the eager module goes, the numbers are again those of ``torch`` up to float32
+rounding, and the view attention is again not returned.
 The state has a fixed size whatever the flight's length: preprocessing grids, the model's bounded memory,
 the last IMU sample and the pose.
 
@@ -105,7 +108,39 @@ def _as_tensor(name: str, a, shape: tuple[int, ...]) -> torch.Tensor:
     return t
 
 
-RUNTIMES = ("torch", "onnx")
+RUNTIMES = ("torch", "onnx", "torchscript")
+
+
+class _TorchScriptStep:
+    """The model's streaming step as a frozen TorchScript trace, with the signature of TIOFormer._step.
+
+    The trace is that of the ONNX graph (estimator.export._StepGraph: memory as explicit tensors), for a
+    fixed batch size; freezing folds the weights in as constants."""
+
+    def __init__(self, model: TIOFormer, batch_size: int):
+        import warnings
+
+        from .export import _StepGraph, state_names
+
+        if next(model.parameters()).dtype != torch.float32:
+            raise ValueError("the torchscript runtime needs a float32 model")
+        self.names = state_names(model)
+        self.masked = model.config.fusion == "mean_pool"
+        state = model.init_state(batch_size)
+        p = next(model.parameters())
+        x = torch.zeros(batch_size, 6, 3, 8, 8, device=p.device)
+        imu = torch.zeros(batch_size, 8, 6, device=p.device)
+        extra = (torch.ones(batch_size, 6, dtype=torch.bool, device=p.device),) if self.masked else ()
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # tracer warnings on shape arithmetic, constant for a fixed batch
+            traced = torch.jit.trace(_StepGraph(model.eval(), self.names), (x, imu) + extra
+                                     + tuple(state[n] for n in self.names), check_trace=False)
+            self.graph = torch.jit.optimize_for_inference(torch.jit.freeze(traced.eval()))
+
+    def __call__(self, x: torch.Tensor, imu: torch.Tensor, mem: MemoryState, view_valid: torch.Tensor):
+        extra = (view_valid,) if self.masked else ()
+        out = self.graph(x, imu, *extra, *(mem[n] for n in self.names))
+        return out[0], out[1], None, MemoryState(dict(zip(self.names, out[2:])))
 
 
 class _OnnxStep:
@@ -162,6 +197,8 @@ class StreamingOdometry:
             if self._device.type != "cpu":
                 raise ValueError("the onnx runtime runs on the CPU; move the model there")
             self._step = _OnnxStep(model, b)
+        elif runtime == "torchscript":
+            self._step = _TorchScriptStep(model, b)
         else:
             self._step = model._step
 

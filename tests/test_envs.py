@@ -95,10 +95,12 @@ class _Spy:
         return self.loop(t, gyro, acc, truth)
 
 
-def test_onnx_estimator_runtime_flies_the_episode_the_torch_runtime_flies():
-    pytest.importorskip("onnxruntime")
+@pytest.mark.parametrize("compiled", ["onnx", "torchscript"])
+def test_compiled_estimator_runtimes_fly_the_episode_the_torch_runtime_flies(compiled):
+    if compiled == "onnx":
+        pytest.importorskip("onnxruntime")
     paths = {}
-    for runtime in ("torch", "onnx"):
+    for runtime in ("torch", compiled):
         env = make_env(HoverEnv, "estimator", flight_config=FlightConfig(diverge_m=50.0, estimator_runtime=runtime))
         env.reset(seed=4)
         est = []
@@ -110,7 +112,7 @@ def test_onnx_estimator_runtime_flies_the_episode_the_torch_runtime_flies():
         paths[runtime] = np.array(est)
         env.close()
     assert len(paths["torch"]) > 5 and np.abs(np.diff(paths["torch"], axis=0)).max() > 1e-4  # it moves
-    np.testing.assert_allclose(paths["onnx"], paths["torch"], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(paths[compiled], paths["torch"], rtol=0, atol=1e-4)
 
 
 @pytest.mark.parametrize("source", ["estimator", "imu_only"])

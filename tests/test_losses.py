@@ -56,6 +56,22 @@ def test_scale_term_of_a_twice_as_long_path():
     assert float(out["scale"]) == pytest.approx(1.0 - 0.05, rel=1e-9)  # SL1_0.1(2 - 1)
 
 
+def test_scale_term_leaves_out_windows_that_barely_move():
+    dp, dphi, rot0 = _straight(b=2, t=20)  # 0.4 m of true path per window
+    dp[1] = 1e-4  # window 1 hovers: 3.5 mm of true path
+    pred = dp.clone()
+    pred[0] *= 2.0  # window 0: twice its path, ratio 2
+    pred[1] = 0.01  # window 1: 0.35 m of predicted jitter, ratio 100
+    out = tio_loss(pred, dphi, dp, dphi, rot0)
+    assert float(out["scale"]) == pytest.approx(1.0 - 0.05, rel=1e-9)  # window 0 alone
+    paper = tio_loss(pred, dphi, dp, dphi, rot0, LossConfig(scale_min_path_m=0.0))
+    assert float(paper["scale"]) == pytest.approx(((1.0 - 0.05) + (100.0 - 1.0 - 0.05)) / 2, rel=1e-9)
+    hover = tio_loss(pred[1:], dphi[1:], dp[1:], dphi[1:], rot0[1:])
+    assert float(hover["scale"]) == 0.0 and torch.isfinite(hover["loss"])
+    with pytest.raises(ValueError, match="scale_min_path_m"):
+        LossConfig(scale_min_path_m=-0.1)
+
+
 def test_multi_horizon_terms_equal_a_hand_computed_sum():
     rng = np.random.default_rng(3)
     t_len = 6

@@ -166,16 +166,18 @@ def test_wrong_shapes_raise():
         odo.reset(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]), env_ids=[2])
 
 
+@pytest.mark.parametrize("runtime", ["onnx", "torchscript"])
 @pytest.mark.parametrize("fusion", ["cross_attention", "mean_pool"])
-def test_onnx_runtime_tracks_the_torch_runtime_through_resets(fusion):
-    pytest.importorskip("onnxruntime")
+def test_compiled_runtimes_track_the_torch_runtime_through_resets(fusion, runtime):
+    if runtime == "onnx":
+        pytest.importorskip("onnxruntime")
     model = small_model(fusion=fusion)
     r, s, imu = frames(2, 40, seed=3)
     s[10:, 1, 2] = 255  # a view lost for good in env 1 (the mean-pool mask input)
     r[s == 255] = 0
     runs = {}
-    for runtime in ("torch", "onnx"):
-        odo = StreamingOdometry(model, num_envs=2, runtime=runtime)
+    for rt in ("torch", runtime):
+        odo = StreamingOdometry(model, num_envs=2, runtime=rt)
         odo.reset(np.zeros((2, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (2, 1)))
         pos = []
         for k in range(40):
@@ -183,10 +185,17 @@ def test_onnx_runtime_tracks_the_torch_runtime_through_resets(fusion):
                 odo.reset(np.ones((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]), env_ids=[1])
             est = odo.step(r[k], s[k], imu[k])
             pos.append(est.pos)
-            assert (est.view_attn is None) == (runtime == "onnx" or fusion != "cross_attention")
-        runs[runtime] = np.array(pos)
+            assert (est.view_attn is None) == (rt != "torch" or fusion != "cross_attention")
+        runs[rt] = np.array(pos)
     assert np.abs(runs["torch"]).max() > 1e-3  # the stream moves
-    np.testing.assert_allclose(runs["onnx"], runs["torch"], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(runs[runtime], runs["torch"], rtol=0, atol=1e-5)
+
+
+def test_the_envs_name_the_runtimes_the_estimator_has():
+    from envs.state_source import ESTIMATOR_RUNTIMES
+    from estimator.streaming import RUNTIMES
+
+    assert ESTIMATOR_RUNTIMES == RUNTIMES
 
 
 def test_unknown_runtime_is_refused():

@@ -86,27 +86,39 @@ def _stats(ms: np.ndarray) -> str:
     return f"mean {ms.mean():.3f} / P95 {np.percentile(ms, 95):.3f} / max {ms.max():.3f} ms"
 
 
+def _odometry_step_ms(model: Any, runtime: str, rng_mm: np.ndarray, status: np.ndarray, imu: np.ndarray,
+                      warmup: int = 50) -> np.ndarray:
+    """Wall times [ms] of StreamingOdometry.step (preprocessing, model, integration) over the stream,
+    without the first `warmup` steps."""
+    from estimator import StreamingOdometry
+
+    odo = StreamingOdometry(model, 1, runtime=runtime)
+    odo.reset(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]))
+    times = []
+    for k in range(len(imu)):
+        t0 = time.perf_counter()
+        odo.step(rng_mm[k:k + 1], status[k:k + 1], imu[k:k + 1])
+        times.append(time.perf_counter() - t0)
+    return 1e3 * np.array(times[warmup:])
+
+
 def estimator_step_latency(steps: int = 5000) -> list[Figure]:
     """Streaming step latency on one thread: PyTorch StreamingOdometry.step (preprocessing, model,
-    integration) and the ONNX Runtime model step, over `steps` steps after 50 warm-up steps."""
+    integration), eager and as a frozen TorchScript trace, and the ONNX Runtime model step, over `steps`
+    steps after 50 warm-up steps."""
     import torch
 
-    from estimator import StreamingOdometry
     from estimator.export import export_onnx, onnx_parity, synthetic_inputs
 
     torch.set_num_threads(1)
     model, which = _bench_model()
-    rng_mm, status, imu = _raw_stream(steps + 50)
-    odo = StreamingOdometry(model, 1)
-    odo.reset(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]))
-    times = []
-    for k in range(steps + 50):
-        t0 = time.perf_counter()
-        odo.step(rng_mm[k:k + 1], status[k:k + 1], imu[k:k + 1])
-        times.append(time.perf_counter() - t0)
-    ms = 1e3 * np.array(times[50:])
-    figs = [Figure(f"PyTorch streaming step P95 (1 thread, {which})", float(np.percentile(ms, 95)), "ms",
-                   "<= 3 ms", float(np.percentile(ms, 95)) <= 3.0, f"{steps} steps: {_stats(ms)}")]
+    stream = _raw_stream(steps + 50)
+    figs = []
+    for runtime, label in (("torch", "PyTorch"), ("torchscript", "PyTorch TorchScript (frozen trace)")):
+        ms = _odometry_step_ms(model, runtime, *stream)
+        p95 = float(np.percentile(ms, 95))
+        figs.append(Figure(f"{label} streaming step P95 (1 thread, {which})", p95, "ms", "<= 3 ms", p95 <= 3.0,
+                           f"{steps} steps: {_stats(ms)}; preprocessing and integration included"))
     with tempfile.TemporaryDirectory() as tmp:
         path = export_onnx(model, f"{tmp}/step.onnx")
         res = onnx_parity(model, path, inputs=synthetic_inputs(steps, np.random.default_rng(0)))
@@ -238,7 +250,8 @@ def env_realtime_factor(steps: int = 300) -> list[Figure]:
     torch.set_num_threads(1)
     model, which = _bench_model()
     figs = []
-    for source, runtime in (("ground_truth", None), ("estimator", "torch"), ("estimator", "onnx")):
+    for source, runtime in (("ground_truth", None), ("estimator", "torch"), ("estimator", "torchscript"),
+                            ("estimator", "onnx")):
         kw = {"model": model, "flight_config": FlightConfig(estimator_runtime=runtime)} if runtime else {}
         sps = _env_steps_per_s(lambda: HoverEnv(scene="office", state_source=source, **kw), steps, 1)
         name = source if runtime is None else f"{source} ({runtime})"

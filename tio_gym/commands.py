@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from envs.state_source import ESTIMATOR_RUNTIMES
 from tio_gym.cli import command
 
 
@@ -14,6 +15,16 @@ def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not (value > 0.0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
     return value
 
 
@@ -108,6 +119,7 @@ def _train_est_args(p: argparse.ArgumentParser) -> None:
                    help="fraction of training at which they reach the paper's weights (default 0.65)")
     p.add_argument("--init", default=None,
                    help="start from this checkpoint's weights (same architecture): fine-tuning")
+    p.add_argument("--lr", type=_positive_float, default=1e-3, help="peak AdamW learning rate (default 0.001)")
     p.add_argument("--ship", action="store_true",
                    help="copy the best checkpoint to estimator/checkpoints/<variant>.pt")
 
@@ -119,7 +131,7 @@ def train_estimator_cmd(args: argparse.Namespace) -> dict[str, Any]:
     out = args.out if args.out != "runs/train-estimator" else "runs/train"
     s = train_variant(args.variant, args.data, out, args.epochs, seed=args.seed, resume=args.resume,
                       ship=args.ship, max_steps_per_epoch=args.max_steps_per_epoch, threads=args.threads,
-                      aux_start=args.aux_start, aux_full=args.aux_full, init=args.init)
+                      aux_start=args.aux_start, aux_full=args.aux_full, init=args.init, lr=args.lr)
     best = s.get("best_val", {})
     print(f"{args.variant}: best epoch {s.get('best_epoch')} val loss {best.get('loss', float('nan')):.4f} "
           f"val ATE {best.get('ate_p', float('nan')):.3f} m; {s.get('train_frames_per_s', 0):.0f} frames/s; "
@@ -206,8 +218,8 @@ def _fly_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--estimator-checkpoint", default=None,
                    help="TIO-Former checkpoint for --state-source estimator (default: the shipped one)")
     p.add_argument("--plots", type=int, default=4, help="episodes to plot (default 4)")
-    p.add_argument("--estimator-runtime", choices=["torch", "onnx"], default="torch",
-                   help="where the estimator's model step runs (default torch; onnx is about 2x faster)")
+    p.add_argument("--estimator-runtime", choices=list(ESTIMATOR_RUNTIMES), default="torch",
+                   help="where the estimator's model step runs (default torch; torchscript and onnx are faster)")
 
 
 @command("fly", "closed-loop episodes of a policy in an env: success, crashes, true error, ATE, coverage",
@@ -241,8 +253,8 @@ def _train_policy_args(p: argparse.ArgumentParser) -> None:
                    help="env steps between checkpoints (default 20000)")
     p.add_argument("--estimator-checkpoint", default=None,
                    help="TIO-Former checkpoint for --state-source estimator (default: the shipped one)")
-    p.add_argument("--estimator-runtime", choices=["torch", "onnx"], default="torch",
-                   help="where the estimator's model step runs (default torch; onnx is about 2x faster)")
+    p.add_argument("--estimator-runtime", choices=list(ESTIMATOR_RUNTIMES), default="torch",
+                   help="where the estimator's model step runs (default torch; torchscript and onnx are faster)")
 
 
 @command("train-policy", "train a policy with stable-baselines3 (PPO or SAC) on batched envs", _train_policy_args)

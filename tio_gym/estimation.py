@@ -69,14 +69,15 @@ def load_split(folder: str | os.PathLike, split: str) -> list[FlightSequence]:
 def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike], out_dir: str | os.PathLike, epochs: int,
                   seed: int = 0, resume: bool = False, ship: bool = False, progress: bool = True,
                   max_steps_per_epoch: int | None = None, threads: int = 2, aux_start: float = 0.35,
-                  aux_full: float = 0.65, init: str | os.PathLike | None = None) -> dict[str, Any]:
+                  aux_full: float = 0.65, init: str | os.PathLike | None = None, lr: float = 1e-3) -> dict[str, Any]:
     """Train one named variant on a dataset's train split (validating on val); optionally copy the best
     checkpoint into estimator/checkpoints/<variant>.pt with the training summary beside it.
 
     data: one dataset folder, or several whose train splits (and val splits) are pooled.
     aux_start / aux_full: the curriculum of the auxiliary loss terms (TrainConfig.aux_start_frac /
     aux_full_frac); 1 and 1 train on L_step alone (the paper's single-step ablation).
-    init: a checkpoint of the same architecture to start from (fine-tuning), recorded in the summary."""
+    init: a checkpoint of the same architecture to start from (fine-tuning), recorded in the summary.
+    lr: peak AdamW learning rate (TrainConfig.lr; a fine-tune usually wants less than the default 1e-3)."""
     from estimator.train import TrainConfig, train
 
     if variant not in VARIANTS:
@@ -88,7 +89,7 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
     train_seqs = [s for f in folders for s in load_split(f, "train")]
     val_seqs = [s for f in folders for s in load_split(f, "val")]
     cfg = TrainConfig(epochs=epochs, seed=seed, augment=v.augment, num_threads=threads, select_by="ate_p",
-                      max_steps_per_epoch=max_steps_per_epoch, aux_start_frac=aux_start, aux_full_frac=aux_full)
+                      max_steps_per_epoch=max_steps_per_epoch, aux_start_frac=aux_start, aux_full_frac=aux_full, lr=lr)
     out = Path(out_dir) / variant
     # The summary of the run that made the init checkpoint, read now (shipping overwrites it), so the model
     # card can list every run behind a fine-tuned checkpoint.
@@ -197,6 +198,7 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
                 tc = run["train_config"]
                 lines.append(f"tio-gym train-estimator --data {run['data']} --variant {name} --epochs {tc['epochs']} "
                              f"--aux-start {tc['aux_start_frac']:g} --aux-full {tc['aux_full_frac']:g}"
+                             + (f" --lr {tc['lr']:g}" if tc["lr"] != 1e-3 else "")
                              + (f" --init {run['init']}" if run.get("init") else "") + " --ship")
     lines += [f"tio-gym eval-estimator --data {report['data']} --model-card", "```", "",
               "## Training", "",

@@ -219,8 +219,8 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
     """Fly `episodes` episodes of `policy` in `env_id` and write the report (module docstring); returns it.
 
     model: a TIOFormer for the estimator state source (default: the shipped checkpoint, or the one at
-    estimator_checkpoint); task_params: the task's config fields (envs.tasks); estimator_runtime: torch or
-    onnx (envs.flights.FlightConfig.estimator_runtime).
+    estimator_checkpoint); task_params: the task's config fields (envs.tasks); estimator_runtime: torch, onnx
+    or torchscript (envs.flights.FlightConfig.estimator_runtime).
     """
     from policies.explore import ReactiveExplorer
     from policies.rl import check_spaces
