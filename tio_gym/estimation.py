@@ -217,16 +217,20 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
                      f"{wall / 60:.1f} min{' (after a resume)' if any(r.get('resumed') for r in runs) else ''} |")
     if trained:
         tc = trained[0][1]["train_config"]
+        scale_min = {r["train_config"]["loss"].get("scale_min_path_m", 0.0) for _, s in trained for r in _lineage(s)
+                     if r["train_config"]["aux_start_frac"] < 1} - {0.0}
         sets = sorted({(r["data"], r["train_flights"], r["val_flights"]) for _, s in trained for r in _lineage(s)})
         lines += ["", "Data: " + "; ".join(f"`{d}`, {n_tr} training and {n_va} validation flights" for d, n_tr, n_va in sets)
                   + " (each run's folders are in its command above; 70:15:15 per scene). "
                   f"Windows of {tc['window']} frames, batch {tc['batch_size']}, AdamW lr {tc['lr']} "
-                  f"(cosine, {tc['warmup_frac']:.0%} warm-up), the paper's degradation augmentation (where the "
-                  "table says so), and "
-                  + ("L_step alone (the paper's single-step ablation; why in estimator/train.py, TrainConfig)"
-                     if tc["aux_start_frac"] >= 1 else
-                     f"the paper's loss with its auxiliary terms off for the first {tc['aux_start_frac']:.0%} of "
-                     f"steps, at the paper's weights from {tc['aux_full_frac']:.0%}")
+                  f"(cosine, {tc['warmup_frac']:.0%} warm-up; a run's own --lr where its command gives one), the "
+                  "paper's degradation augmentation (where the table says so), and per run the objective its "
+                  "command names: the paper's auxiliary terms off for the first --aux-start of the steps and at "
+                  "the paper's weights from --aux-full (1 and 1: L_step alone, the paper's single-step ablation; "
+                  "0 and 0: the paper's objective from the first step)"
+                  + ("; L_scale counts only windows with at least "
+                     + " or ".join(sorted({f"{m:g} m" for m in scale_min}))
+                     + " of true path (a deviation, see estimator/losses.py)" if scale_min else "")
                   + ". Best checkpoint by validation ATE. One seed per model (the paper reports three)."]
     lines += ["", "## Test split (open loop from the initial pose, 4-7 m segments)", "",
               f"{report['test_flights']} test flights (held-out random flights and every canonical path).", "",
