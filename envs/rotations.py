@@ -104,6 +104,13 @@ def quat_to_yaw(q: np.ndarray) -> np.ndarray:
     return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
+def quat_to_tilt(q: np.ndarray) -> np.ndarray:
+    """Tilt angle [rad] between body z and world z of (x, y, z, w) quaternions (acos of R_WB[2, 2])."""
+    x, y, z, w = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
+    zz = 1.0 - 2.0 * (x * x + y * y) / (x * x + y * y + z * z + w * w)
+    return np.arccos(np.clip(zz, -1.0, 1.0))
+
+
 def rotate_to_body(q: tuple[float, float, float, float] | list[float],
                    v: tuple[float, float, float] | list[float]) -> tuple[float, float, float]:
     """R^T v for one quaternion (x, y, z, w) and one vector, given as Python floats (tuples or lists).

@@ -1,10 +1,14 @@
 """The onboard Mahony attitude filter: start-up calibration, tilt convergence, and its two code paths."""
 
+import math
+
 import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
 
 from envs.attitude import AttitudeConfig, AttitudeFilter
 from envs.quadrotor import GRAVITY_MPS2
-from envs.rotations import quat_to_matrix
+from envs.rotations import quat_to_matrix, quat_to_tilt
 
 DT = 1.0 / 200.0  # s, the IMU period (DESIGN section 5)
 
@@ -52,3 +56,10 @@ def test_a_wrong_initial_tilt_converges_to_the_accelerometers_gravity_at_rate_kp
     # First-order decay with time constant 1/kp = 1 s (small-angle): after 1 s about e^-1 of the tilt.
     assert abs(errors[int(1.0 / DT) - 1] / tilt - np.exp(-1.0)) < 0.03
     assert errors[-1] < 0.01 * tilt
+
+
+def test_quat_to_tilt_is_the_angle_between_body_and_world_z():
+    q = Rotation.from_euler("ZYX", [[1.2, 0.0, 0.0], [0.3, math.radians(20.0), 0.0],
+                                    [-2.0, 0.0, math.radians(-35.0)], [0.0, math.pi, 0.0]]).as_quat()
+    np.testing.assert_allclose(quat_to_tilt(q), [0.0, math.radians(20.0), math.radians(35.0), math.pi], atol=1e-7)
+    assert float(quat_to_tilt(2.0 * q[1])) == pytest.approx(math.radians(20.0))  # unnormalised input

@@ -150,9 +150,9 @@ def test_explorer_flies_a_corridor_without_crashing():
 # -- fly ------------------------------------------------------------------------------------------
 
 EPISODE_KEYS = {"seed", "steps", "success", "crashed", "out_of_bounds", "diverged", "final_error_m", "ate_m",
-                "final_est_error_m", "path_length_m", "return"}
+                "final_est_error_m", "path_length_m", "return", "max_speed_mps", "max_tilt_deg"}
 SUMMARY_KEYS = {"episodes", "success_rate", "crash_rate", "final_error_m_mean", "ate_m_mean", "episodes_per_s",
-                "env_steps_per_s", "realtime_factor"}
+                "env_steps_per_s", "realtime_factor", "max_speed_mps_mean", "max_tilt_deg_mean"}
 
 
 def test_fly_cli_writes_results_table_and_plots(tmp_path):
@@ -165,6 +165,8 @@ def test_fly_cli_writes_results_table_and_plots(tmp_path):
     assert len(res["episodes"]) == 2 and EPISODE_KEYS | {"waypoints_reached"} <= set(res["episodes"][0])
     assert SUMMARY_KEYS | {"waypoints_reached_mean"} <= set(res["summary"])
     assert res["summary"]["success_rate"] == 1.0 and res["summary"]["ate_m_mean"] == 0.0  # ground truth
+    for ep in res["episodes"]:  # the follower caps 0.8 m/s horizontally and 0.4 m/s vertically (plus overshoot)
+        assert 0.3 < ep["max_speed_mps"] < 1.3 and 1.0 < ep["max_tilt_deg"] < 35.0
     assert (out / "table.md").read_text().count("| yes |") == 2
     assert [Path(p).name for p in res["plots"]] == ["paths_000.png"] and (out / "paths_000.png").stat().st_size > 0
     assert (out / "fly.json").is_file()

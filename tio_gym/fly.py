@@ -17,6 +17,7 @@ top-view plots of the true and estimated paths for the first few episodes.
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import time
@@ -27,6 +28,7 @@ import numpy as np
 
 from envs.flights import FlightConfig
 from envs.registration import ENV_IDS
+from envs.rotations import quat_to_tilt
 from envs.state_source import FRAME_DT_S
 from envs.tasks import REACH_RADIUS_M
 from estimator.metrics import ate_p, path_length
@@ -77,12 +79,15 @@ def fly_episode(env: Any, actor: Any, seed: int, task: str) -> dict[str, Any]:
     t = flights.tasks[0]
     marks = t.waypoints.copy() if task == "waypoints" else (t.goal[None].copy() if task == "hover" else None)
     gt, est, total, steps = [info["gt_pos"]], [info["est_pos"]], 0.0, 0
+    speed, tilt = [float(np.linalg.norm(info["gt_vel"]))], [math.degrees(float(quat_to_tilt(info["gt_quat"])))]
     terminated = truncated = False
     while not (terminated or truncated):
         action, _ = actor.predict(obs, deterministic=True)
         obs, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32).reshape(4))
         gt.append(info["gt_pos"])
         est.append(info["est_pos"])
+        speed.append(float(np.linalg.norm(info["gt_vel"])))
+        tilt.append(math.degrees(float(quat_to_tilt(info["gt_quat"]))))
         total += float(reward)
         steps += 1
     gt, est = np.array(gt), np.array(est)
@@ -99,7 +104,7 @@ def fly_episode(env: Any, actor: Any, seed: int, task: str) -> dict[str, Any]:
         "seed": seed, "steps": steps, "duration_s": steps * FRAME_DT_S, "success": success, "crashed": crashed,
         "out_of_bounds": out, "diverged": diverged, "truncated": bool(truncated and not terminated),
         "final_error_m": final_error, "ate_m": ate_p(est, gt), "final_est_error_m": float(info["est_error_m"]),
-        "path_length_m": path_length(gt), "return": total}
+        "path_length_m": path_length(gt), "return": total, "max_speed_mps": max(speed), "max_tilt_deg": max(tilt)}
     if task == "waypoints":
         rec["waypoints_reached"] = int(info["waypoint_index"])
         rec["waypoints"] = int(len(marks))
@@ -123,6 +128,8 @@ def _summary(records: list[dict[str, Any]], task: str, wall_s: float) -> dict[st
         "diverged_rate": sum(r["diverged"] for r in records) / n,
         "final_error_m_mean": _mean(errors), "final_error_m_median": float(np.median(errors)) if errors else None,
         "ate_m_mean": _mean([r["ate_m"] for r in records]), "ate_m_max": max(r["ate_m"] for r in records),
+        "max_speed_mps_mean": _mean([r["max_speed_mps"] for r in records]),
+        "max_tilt_deg_mean": _mean([r["max_tilt_deg"] for r in records]),
         "env_steps": steps, "wall_s": wall_s, "episodes_per_s": n / wall_s, "env_steps_per_s": steps / wall_s,
         "realtime_factor": steps * FRAME_DT_S / wall_s}
     if task == "waypoints":
@@ -147,13 +154,14 @@ def markdown_table(report: dict[str, Any]) -> str:
     task = report["task"]
     extra = {"waypoints": ("waypoints_reached", "waypoints"), "explore": ("coverage", "coverage"),
              "hover": None}[task]
-    head = ["episode", "seed", "steps", "success", "crash", "final err (m)", "ATE (m)"]
+    head = ["episode", "seed", "steps", "success", "crash", "final err (m)", "ATE (m)", "max speed (m/s)",
+            "max tilt (deg)"]
     if extra:
         head.append(extra[1])
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for k, r in enumerate(report["episodes"]):
         cells = [str(k), str(r["seed"]), str(r["steps"]), _fmt(r["success"]), _fmt(r["crashed"]),
-                 _fmt(r["final_error_m"]), _fmt(r["ate_m"])]
+                 _fmt(r["final_error_m"]), _fmt(r["ate_m"]), _fmt(r["max_speed_mps"], 2), _fmt(r["max_tilt_deg"], 1)]
         if task == "waypoints":
             cells.append(f"{r['waypoints_reached']}/{r['waypoints']}")
         elif task == "explore":
@@ -164,7 +172,9 @@ def markdown_table(report: dict[str, Any]) -> str:
     lines.append(f"{report['policy']} on {report['env_id']} ({report['scene']}, state source {report['state_source']}"
                  f"{', degradation ' + report['degradation'] if report['degradation'] else ''}): "
                  f"success {100 * s['success_rate']:.0f} %, crash {100 * s['crash_rate']:.0f} %, "
-                 f"final error {_fmt(s['final_error_m_mean'])} m mean, ATE {_fmt(s['ate_m_mean'])} m mean"
+                 f"final error {_fmt(s['final_error_m_mean'])} m mean, ATE {_fmt(s['ate_m_mean'])} m mean, "
+                 f"true speed up to {_fmt(s['max_speed_mps_mean'], 2)} m/s and tilt up to "
+                 f"{_fmt(s['max_tilt_deg_mean'], 1)} deg (episode maxima, mean)"
                  + (f", coverage {_fmt(s['coverage_mean'])} mean" if task == "explore" else "")
                  + f" over {s['episodes']} episodes; {s['env_steps_per_s']:.0f} env steps/s "
                    f"({s['realtime_factor']:.1f}x real time).")
