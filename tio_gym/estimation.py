@@ -140,6 +140,23 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def flight_envelope(seqs: list[FlightSequence]) -> dict[str, float]:
+    """Percentiles (50, 99) and maxima of the true speed [m/s], horizontal acceleration [m/s^2] (frame
+    differences of the velocity) and tilt [deg] over every frame of the flights: the envelope an estimator
+    trained on such flights has seen, to hold a closed loop against (`tio-gym fly` reports its maxima)."""
+    from envs.rotations import quat_to_tilt
+    from envs.state_source import FRAME_DT_S
+
+    speed = np.concatenate([np.linalg.norm(s.vel, axis=1) for s in seqs])
+    acc = np.concatenate([np.linalg.norm(np.diff(s.vel[:, :2], axis=0), axis=1) / FRAME_DT_S for s in seqs])
+    tilt = np.degrees(np.concatenate([quat_to_tilt(s.quat) for s in seqs]))
+    out = {}
+    for name, x in (("speed_mps", speed), ("acc_xy_mps2", acc), ("tilt_deg", tilt)):
+        out.update({f"{name}_p50": float(np.percentile(x, 50)), f"{name}_p99": float(np.percentile(x, 99)),
+                    f"{name}_max": float(x.max())})
+    return out
+
+
 def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: list[str] | None = None,
                  checkpoint_dir: str | os.PathLike = CHECKPOINT_DIR, plots: int = 6) -> dict[str, Any]:
     """Evaluate IMU dead reckoning and every available checkpoint on the test split's 4-7 m segments;
@@ -167,7 +184,8 @@ def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: 
     by_traj = {k: {s: g["ate_p"] for s, g in r["by_trajectory"].items()} for k, r in results.items()}
     agreement = {r["row"]["method"]: r["agreement"] for r in results.values()}
     by_condition = {r["row"]["method"]: r["agreement_by_condition"] for r in results.values()}
-    report = {"data": str(data), "test_flights": len(test), "rows": rows, "ate_by_scene": by_scene,
+    report = {"data": str(data), "test_flights": len(test), "envelope": flight_envelope(test), "rows": rows,
+              "ate_by_scene": by_scene,
               "ate_by_trajectory": by_traj, "agreement": agreement, "agreement_by_condition": by_condition}
     (out / "table.md").write_text(table + "\n")
     (out / "results.json").write_text(json.dumps(_plain(report), indent=1))
@@ -234,7 +252,16 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
                   + ". Best checkpoint by validation ATE. One seed per model (the paper reports three)."]
     lines += ["", "## Test split (open loop from the initial pose, 4-7 m segments)", "",
               f"{report['test_flights']} test flights (held-out random flights and every canonical path).", "",
-              markdown_table(report["rows"]), "", "ATE_p by scene (m):", "",
+              markdown_table(report["rows"]), ""]
+    if "envelope" in report:
+        e = report["envelope"]
+        lines += ["The flights' envelope (every test frame; median / 99th percentile / maximum): true speed "
+                  f"{e['speed_mps_p50']:.2f} / {e['speed_mps_p99']:.2f} / {e['speed_mps_max']:.2f} m/s, horizontal "
+                  f"acceleration {e['acc_xy_mps2_p50']:.2f} / {e['acc_xy_mps2_p99']:.2f} / {e['acc_xy_mps2_max']:.2f} "
+                  f"m/s^2, tilt {e['tilt_deg_p50']:.1f} / {e['tilt_deg_p99']:.1f} / {e['tilt_deg_max']:.1f} deg. "
+                  "A closed loop that flies faster or banks harder (`tio-gym fly` reports each episode's maxima) "
+                  "asks the estimator for motion it has not seen.", ""]
+    lines += ["ATE_p by scene (m):", "",
               "| method | " + " | ".join(sorted(next(iter(report["ate_by_scene"].values())))) + " |",
               "| --- |" + " --- |" * len(next(iter(report["ate_by_scene"].values())))]
     for method, by in report["ate_by_scene"].items():
