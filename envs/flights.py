@@ -22,6 +22,7 @@ import numpy as np
 from gymnasium import spaces
 
 from envs.degradation import Degradation, DegradationApplier, parse_degradation
+from envs.controller import ControllerConfig
 from envs.onboard import ACTION_DIM, ActionConfig, OnboardLoop, check_action
 from envs.rotations import quat_to_yaw
 from envs.scenes import SCENE_NAMES
@@ -45,6 +46,10 @@ class FlightConfig:
     velocity_tau_s: float = 0.0  # s, low-pass on the estimator's frame-difference velocity (0 = none)
     estimator_runtime: str = "torch"  # torch | onnx | torchscript: where the estimator's model step runs (estimator.streaming)
     action: ActionConfig = field(default_factory=ActionConfig)
+    # The onboard cascade's gains and limits (envs.controller). Its max_tilt_deg bounds how hard the inner
+    # loop banks: lower it to keep a closed loop inside the envelope the estimator was trained on (the
+    # model card's flight envelope; `tio-gym fly` reports each episode's maximum tilt).
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
 
     def __post_init__(self) -> None:
         for name in ("start_margin_m", "diverge_m", "max_obs_speed_mps"):
@@ -55,6 +60,8 @@ class FlightConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"FlightConfig.{name}={v!r}: expected a finite value >= 0")
+        if not isinstance(self.action, ActionConfig) or not isinstance(self.controller, ControllerConfig):
+            raise ValueError("FlightConfig.action and .controller must be ActionConfig and ControllerConfig instances")
         if self.estimator_runtime not in ESTIMATOR_RUNTIMES:
             raise ValueError(f"FlightConfig.estimator_runtime={self.estimator_runtime!r}: expected one of "
                              f"{', '.join(ESTIMATOR_RUNTIMES)}")
@@ -105,7 +112,7 @@ class FlightBatch:
                 sim = Simulation(scene, scene_seed, self.sim_config, scene_params)
                 self.sims.append(sim)
                 self.degradation.apply_to_scene(sim.scene)
-            self.loops = [OnboardLoop(self.sim_config.quad, action_mode, self.config.action,
+            self.loops = [OnboardLoop(self.sim_config.quad, action_mode, self.config.action, self.config.controller,
                                       imu_rate_hz=self.sim_config.imu.rate_hz) for _ in range(num_envs)]
             tof = self.sim_config.tof
             self.appliers = [DegradationApplier(self.degradation, tof.min_mm, tof.max_mm) for _ in range(num_envs)]

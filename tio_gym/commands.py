@@ -220,6 +220,10 @@ def _fly_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plots", type=int, default=4, help="episodes to plot (default 4)")
     p.add_argument("--estimator-runtime", choices=list(ESTIMATOR_RUNTIMES), default="torch",
                    help="where the estimator's model step runs (default torch; torchscript and onnx are faster)")
+    p.add_argument("--max-tilt-deg", type=_positive_float, default=None,
+                   help="the onboard loop's limit on the commanded tilt in degrees (default 35; the attitude "
+                        "overshoots it by a few): lower keeps the flight nearer the estimator's training envelope "
+                        "(its model card)")
 
 
 @command("fly", "closed-loop episodes of a policy in an env: success, crashes, true error, ATE, coverage",
@@ -230,7 +234,7 @@ def fly_cmd(args: argparse.Namespace) -> dict[str, Any]:
     report = fly(args.env, args.policy, args.state_source, args.episodes, args.scene, args.seed, args.degradation,
                  args.out, max_episode_steps=args.max_steps, task_params=_task_params(args.task_params),
                  estimator_checkpoint=args.estimator_checkpoint, plots=args.plots,
-                 estimator_runtime=args.estimator_runtime)
+                 estimator_runtime=args.estimator_runtime, max_tilt_deg=args.max_tilt_deg)
     print(report.pop("table"))
     print(f"results.json, table.md and {len(report['plots'])} plots in {args.out}")
     return report

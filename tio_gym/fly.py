@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from envs.controller import ControllerConfig
 from envs.flights import FlightConfig
 from envs.registration import ENV_IDS
 from envs.rotations import quat_to_tilt
@@ -225,12 +226,13 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
         seed: int = 0, degradation: str = "", out_dir: str | os.PathLike = "runs/fly", *,
         max_episode_steps: int | None = None, task_params: dict | None = None,
         estimator_checkpoint: str | os.PathLike | None = None, model: Any = None, plots: int = 4,
-        progress: bool = True, estimator_runtime: str = "torch") -> dict[str, Any]:
+        progress: bool = True, estimator_runtime: str = "torch", max_tilt_deg: float | None = None) -> dict[str, Any]:
     """Fly `episodes` episodes of `policy` in `env_id` and write the report (module docstring); returns it.
 
     model: a TIOFormer for the estimator state source (default: the shipped checkpoint, or the one at
     estimator_checkpoint); task_params: the task's config fields (envs.tasks); estimator_runtime: torch, onnx
-    or torchscript (envs.flights.FlightConfig.estimator_runtime).
+    or torchscript (envs.flights.FlightConfig.estimator_runtime); max_tilt_deg: the onboard loop's bank limit
+    [deg] (envs.controller.ControllerConfig.max_tilt_deg; None keeps its default).
     """
     from policies.explore import ReactiveExplorer
     from policies.rl import check_spaces
@@ -241,12 +243,13 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes={episodes!r}: expected an integer >= 1")
     task = task_of(env_id)
+    controller = ControllerConfig() if max_tilt_deg is None else ControllerConfig(max_tilt_deg=max_tilt_deg)
     kind, sb3 = _resolve_policy(policy)
     tof_obs = kind == "explore" or (kind == "sb3" and sb3.observation_space.shape == (TOF_OBS_DIM,))
     env = make_env(env_id, scene=scene, state_source=state_source, degradation=degradation, tof_obs=tof_obs,
                max_episode_steps=max_episode_steps, task_params=task_params,
                model=_estimator_model(state_source, estimator_checkpoint, model),
-               flight_config=FlightConfig(estimator_runtime=estimator_runtime))
+               flight_config=FlightConfig(estimator_runtime=estimator_runtime, controller=controller))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     try:
