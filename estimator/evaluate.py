@@ -84,13 +84,14 @@ def strapdown_increments(seq: FlightSequence) -> tuple[np.ndarray, np.ndarray]:
     return out["delta_p"], out["delta_phi"]
 
 
-def frame_conditions(seq: FlightSequence) -> dict[str, np.ndarray]:
-    """Per-frame condition quantities of a flight's increments 1..T-1, each (T-1, 3) (one column per body
-    axis): ``views`` (the larger valid-zone share of the two views along the axis) and ``yaw`` (the true
-    yaw rate magnitude [rad/s], the same in every column)."""
-    valid = np.isin(seq.status[1:], (preprocess.STATUS_VALID, preprocess.STATUS_NEW)).mean(axis=(-2, -1))
+def frame_conditions(status: np.ndarray, true_dphi: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-frame condition quantities of a flight's increments 1..T-1 from its status codes (T, 6, 8, 8) and
+    true rotation increments (T-1, 3) [rad], each (T-1, 3) (one column per body axis): ``views`` (the larger
+    valid-zone share of the two views along the axis) and ``yaw`` (the true yaw rate magnitude [rad/s], the
+    same in every column)."""
+    valid = np.isin(status[1:], (preprocess.STATUS_VALID, preprocess.STATUS_NEW)).mean(axis=(-2, -1))
     views = np.stack([valid[:, list(pair)].max(axis=1) for pair in AXIS_VIEWS], axis=1)
-    yaw = np.abs(seq.targets()[1][:, 2]) / FRAME_DT_S
+    yaw = np.abs(true_dphi[:, 2]) / FRAME_DT_S
     return {"views": views, "yaw": np.repeat(yaw[:, None], 3, axis=1)}
 
 
@@ -148,8 +149,9 @@ def evaluate(
             dp, dphi = predict_increments(estimator, seg, degrade, np.random.default_rng([seed, k]))
         rot_gt = seg.rot
         pred_dp.append(dp)
-        true_dp.append(seg.targets()[0])
-        conds.append(frame_conditions(seg))
+        target_dp, target_dphi = seg.targets()
+        true_dp.append(target_dp)
+        conds.append(frame_conditions(seg.status, target_dphi))
         pos_est, rot_est = integrate(dp, dphi, seg.pos[0], rot_gt[0])
         m = trajectory_metrics(pos_est, rot_est, seg.pos, rot_gt)
         m.update(name=seg.name, scene=seg.scene, trajectory=seg.trajectory)

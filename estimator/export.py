@@ -24,7 +24,10 @@ from .streaming import integrate_np
 OPSET = 17
 
 
-class _StepGraph(nn.Module):
+class StepGraph(nn.Module):
+    """The streaming step with the memory as explicit tensors: (x, imu, [view_valid], *state) ->
+    (delta_p, delta_phi, *next state), the form ONNX export and the TorchScript runtime trace."""
+
     def __init__(self, model: TIOFormer, names: tuple[str, ...]):
         super().__init__()
         self.model, self.names = model, names
@@ -65,7 +68,7 @@ def export_onnx(model: TIOFormer, path, batch_size: int = 1, dynamic_batch: bool
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
         torch.onnx.export(
-            _StepGraph(model, names), (x, imu) + extra + tuple(state[n] for n in names), str(path),
+            StepGraph(model, names), (x, imu) + extra + tuple(state[n] for n in names), str(path),
             input_names=inputs, output_names=outputs, dynamic_axes=dyn, opset_version=opset, dynamo=False,
         )
     return path

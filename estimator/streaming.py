@@ -114,13 +114,13 @@ RUNTIMES = ("torch", "onnx", "torchscript")
 class _TorchScriptStep:
     """The model's streaming step as a frozen TorchScript trace, with the signature of TIOFormer._step.
 
-    The trace is that of the ONNX graph (estimator.export._StepGraph: memory as explicit tensors), for a
+    The trace is that of the ONNX graph (estimator.export.StepGraph: memory as explicit tensors), for a
     fixed batch size; freezing folds the weights in as constants."""
 
     def __init__(self, model: TIOFormer, batch_size: int):
         import warnings
 
-        from .export import _StepGraph, state_names
+        from .export import StepGraph, state_names
 
         if next(model.parameters()).dtype != torch.float32:
             raise ValueError("the torchscript runtime needs a float32 model")
@@ -133,7 +133,7 @@ class _TorchScriptStep:
         extra = (torch.ones(batch_size, 6, dtype=torch.bool, device=p.device),) if self.masked else ()
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # tracer warnings on shape arithmetic, constant for a fixed batch
-            traced = torch.jit.trace(_StepGraph(model.eval(), self.names), (x, imu) + extra
+            traced = torch.jit.trace(StepGraph(model.eval(), self.names), (x, imu) + extra
                                      + tuple(state[n] for n in self.names), check_trace=False)
             self.graph = torch.jit.optimize_for_inference(torch.jit.freeze(traced.eval()))
 

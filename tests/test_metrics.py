@@ -156,6 +156,6 @@ def test_frame_conditions_read_view_validity_per_axis_and_the_yaw_rate():
                          imu=np.zeros((n, 8, 6), np.float32), pos=np.zeros((n, 3)),
                          quat=Rotation.from_euler("z", yaw[:, None]).as_quat(), vel=np.zeros((n, 3)), name="c",
                          scene="empty_room", trajectory="line")
-    c = frame_conditions(seq)
+    c = frame_conditions(seq.status, seq.targets()[1])
     np.testing.assert_allclose(c["views"], np.tile([0.5, 0.25, 1.0], (n - 1, 1)))
     np.testing.assert_allclose(c["yaw"], 1.5, atol=1e-9)
