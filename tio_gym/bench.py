@@ -130,27 +130,37 @@ def estimator_step_latency(steps: int = 5000) -> list[Figure]:
 
 def estimator_memory_bound(long_steps: int = 10_000) -> list[Figure]:
     """Latency and state size at step 100 and step `long_steps` for kv8_fifo4, beside a causal
-    attention of the same width whose KV cache keeps every past token (unbounded)."""
+    attention of the same width whose KV cache keeps every past token (unbounded).
+
+    The kv8_fifo4 latencies are timed together at the end: a copy of the stream taken at step 100 and the
+    stream at step `long_steps` step the next `window` frames in alternation, so that the machine's drift
+    over the long run (frequency, other load) falls on both alike; the ratio is of their medians."""
+    import copy
+
     import torch
 
     from estimator import StreamingOdometry
 
     torch.set_num_threads(1)
     model, _ = _bench_model()
-    rng_mm, status, imu = _raw_stream(long_steps + 1)
+    window = 100
+    rng_mm, status, imu = _raw_stream(long_steps + window + 1)
     odo = StreamingOdometry(model, 1)
     odo.reset(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]))
-    lat, size = {}, {}
-    window = 100
+    size, early = {}, None
     for k in range(long_steps + 1):
-        t0 = time.perf_counter()
         odo.step(rng_mm[k:k + 1], status[k:k + 1], imu[k:k + 1])
-        dt = time.perf_counter() - t0
-        for mark in (100, long_steps):
-            if mark - window < k <= mark:
-                lat.setdefault(mark, []).append(dt)
-            if k == mark:
-                size[mark] = odo.state_nbytes()
+        if k in (100, long_steps):
+            size[k] = odo.state_nbytes()
+        if k == 100:
+            early = copy.deepcopy(odo)
+    lat: dict[int, list[float]] = {100: [], long_steps: []}
+    for j in range(1, window + 1):
+        for stream, mark in ((early, 100), (odo, long_steps)):
+            k = mark + j
+            t0 = time.perf_counter()
+            stream.step(rng_mm[k:k + 1], status[k:k + 1], imu[k:k + 1])
+            lat[mark].append(time.perf_counter() - t0)
     d = model.config.d_model
     layers = model.config.temporal_layers
     attn = torch.nn.MultiheadAttention(d, model.config.temporal_heads, batch_first=True).eval()
@@ -172,7 +182,7 @@ def estimator_memory_bound(long_steps: int = 10_000) -> list[Figure]:
                     usize[mark] = 2 * layers * ctx.numel() * ctx.element_size()
             if len(keys) > 64:  # keep the cat cost honest: one growing tensor, not a list of pieces
                 keys = [torch.cat(keys, dim=1)]
-    m = {k: 1e3 * float(np.mean(v)) for k, v in lat.items()}
+    m = {k: 1e3 * float(np.median(v)) for k, v in lat.items()}
     um = {k: 1e3 * float(np.mean(v)) for k, v in ulat.items()}
     ratio = m[long_steps] / m[100]
     return [
@@ -180,7 +190,8 @@ def estimator_memory_bound(long_steps: int = 10_000) -> list[Figure]:
                "equal at both", size[100] == size[long_steps],
                f"{size[100] / 1024:.1f} KiB at step 100, {size[long_steps] / 1024:.1f} KiB at step {long_steps:,}"),
         Figure(f"kv8_fifo4 step latency ratio, step {long_steps:,} / step 100", ratio, "x", "~1x (bounded)",
-               0.8 <= ratio <= 1.25, f"{m[100]:.3f} ms vs {m[long_steps]:.3f} ms (mean of {window} steps)"),
+               0.8 <= ratio <= 1.25, f"{m[100]:.3f} ms vs {m[long_steps]:.3f} ms (median of {window} steps each, "
+               "timed in alternation)"),
         Figure(f"unbounded KV cache, KV bytes at step {long_steps:,}", usize[long_steps] / 1024, "KiB",
                "grows (reference)", usize[long_steps] > usize[100],
                f"{usize[100] / 1024:.0f} KiB at step 100; attention-only latency {um[100]:.3f} -> "
