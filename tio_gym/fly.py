@@ -17,7 +17,6 @@ top-view plots of the true and estimated paths for the first few episodes.
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import time
@@ -80,15 +79,15 @@ def fly_episode(env: Any, actor: Any, seed: int, task: str) -> dict[str, Any]:
     t = flights.tasks[0]
     marks = t.waypoints.copy() if task == "waypoints" else (t.goal[None].copy() if task == "hover" else None)
     gt, est, total, steps = [info["gt_pos"]], [info["est_pos"]], 0.0, 0
-    speed, tilt = [float(np.linalg.norm(info["gt_vel"]))], [math.degrees(float(quat_to_tilt(info["gt_quat"])))]
+    vel, quat = [info["gt_vel"]], [info["gt_quat"]]
     terminated = truncated = False
     while not (terminated or truncated):
         action, _ = actor.predict(obs, deterministic=True)
         obs, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32).reshape(4))
         gt.append(info["gt_pos"])
         est.append(info["est_pos"])
-        speed.append(float(np.linalg.norm(info["gt_vel"])))
-        tilt.append(math.degrees(float(quat_to_tilt(info["gt_quat"]))))
+        vel.append(info["gt_vel"])
+        quat.append(info["gt_quat"])
         total += float(reward)
         steps += 1
     gt, est = np.array(gt), np.array(est)
@@ -105,7 +104,9 @@ def fly_episode(env: Any, actor: Any, seed: int, task: str) -> dict[str, Any]:
         "seed": seed, "steps": steps, "duration_s": steps * FRAME_DT_S, "success": success, "crashed": crashed,
         "out_of_bounds": out, "diverged": diverged, "truncated": bool(truncated and not terminated),
         "final_error_m": final_error, "ate_m": ate_p(est, gt), "final_est_error_m": float(info["est_error_m"]),
-        "path_length_m": path_length(gt), "return": total, "max_speed_mps": max(speed), "max_tilt_deg": max(tilt)}
+        "path_length_m": path_length(gt), "return": total,
+        "max_speed_mps": float(np.linalg.norm(np.array(vel), axis=1).max()),
+        "max_tilt_deg": float(np.degrees(quat_to_tilt(np.array(quat))).max())}
     if task == "waypoints":
         rec["waypoints_reached"] = int(info["waypoint_index"])
         rec["waypoints"] = int(len(marks))
