@@ -64,6 +64,8 @@ def test_eval_writes_the_main_table_with_dead_reckoning_and_each_checkpoint(smal
     env = report["envelope"]  # 30 s random flights at the paper's pace: under the generator's 1 m/s limit
     assert 0.0 < env["speed_mps_p50"] <= env["speed_mps_p99"] <= env["speed_mps_max"] < 1.2
     assert 0.0 < env["tilt_deg_max"] < 35.0 and "The flights' envelope" in card
+    assert set(report["ate_by_trajectory"]["naive"]) == {"random", "circle"}
+    assert "ATE_p by trajectory kind" in card and "| method | circle | random |" in card
 
 
 def test_export_onnx_reports_parity_over_test_flights(small_dataset, trained, tmp_path, monkeypatch):
