@@ -347,24 +347,3 @@ class TIOFormer(nn.Module):
         y, state = self.temporal.step(z, state)
         dp, dphi = self._head(y)
         return dp, dphi, alpha, state
-
-
-def with_diff_gain(model: TIOFormer, gain: float) -> TIOFormer:
-    """A copy of `model` (same mode, same device) that computes the same function with ``config.diff_gain = gain``.
-
-    The gain multiplies the Eq. 3 difference channel before the first convolution of f_D, so that
-    convolution's weights on the channel are scaled by old / new gain. Only the optimisation changes: with
-    Adam each weight moves by about the learning rate per step, so the channel's effect on the output moves
-    ``gain`` times faster. A model without the difference channel (range input single or pair) only gets the
-    new config.
-    """
-    new_cfg = TIOFormerConfig.from_dict({**model.config.to_dict(), "diff_gain": gain})
-    new = TIOFormer(new_cfg).to(model.out_scale.device)
-    state = {k: v.clone() for k, v in model.state_dict().items()}
-    state["range_gain"] = new.range_gain.clone()
-    channels = RANGE_CHANNELS[new_cfg.range_input]
-    if model.use_tof and 2 in channels:
-        key = "view_encoder.net.0.weight"
-        state[key][:, channels.index(2)] *= model.config.diff_gain / new_cfg.diff_gain
-    new.load_state_dict(state)
-    return new.train(model.training)

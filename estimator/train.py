@@ -17,7 +17,6 @@ import json
 import math
 import os
 import time
-import dataclasses
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -30,7 +29,7 @@ from estimator.checkpoint import load_checkpoint, save_checkpoint
 from estimator.data import FlightSequence, WindowDataset
 from estimator.losses import LossConfig, tio_loss
 from estimator.metrics import integrate_torch
-from estimator.model import TIOFormer, TIOFormerConfig, with_diff_gain
+from estimator.model import TIOFormer, TIOFormerConfig
 
 SCHEDULES = ("cosine", "constant")
 SELECT_BY = ("loss", "ate_p")
@@ -170,19 +169,12 @@ def _forward(model: TIOFormer, batch: dict, device: torch.device) -> dict:
     return model(x, batch["imu"].to(device), preprocess.view_validity(a[:, 1:]))
 
 
-def _load_matching(path, model_config: TIOFormerConfig, device: torch.device, verb: str,
-                   regain: bool = False) -> tuple[TIOFormer, dict]:
-    """(model, extra) of a checkpoint holding `model_config`; ValueError "cannot <verb> <path>: ..." otherwise.
-
-    With ``regain`` a checkpoint whose config differs only in ``diff_gain`` is converted to the wanted gain
-    (`estimator.model.with_diff_gain`: the same function, reparametrised)."""
+def _load_matching(path, model_config: TIOFormerConfig, device: torch.device, verb: str) -> tuple[TIOFormer, dict]:
+    """(model, extra) of a checkpoint holding `model_config`; ValueError "cannot <verb> <path>: ..." otherwise."""
     try:
         model, extra = load_checkpoint(path, map_location=device)
     except (ValueError, FileNotFoundError) as e:
         raise ValueError(f"cannot {verb} {path}: {e}") from e
-    if regain and model.config != model_config and \
-            dataclasses.replace(model.config, diff_gain=model_config.diff_gain) == model_config:
-        model = with_diff_gain(model, model_config.diff_gain)
     if model.config != model_config:
         raise ValueError(f"cannot {verb} {path}: it holds a different model config ({model.config})")
     return model, extra
@@ -257,9 +249,8 @@ def train(
         progress: show a tqdm bar per epoch.
         resume: continue from ``out_dir/last.pt`` when it exists (weights, optimiser, counters, history,
             RNG); a fresh run otherwise. ``config.epochs`` may be raised to extend a finished run.
-        init_checkpoint: start a fresh run from this checkpoint's weights (same model config, up to
-            ``diff_gain``, which is converted by reparametrisation; its IMU normalisation is kept):
-            fine-tuning with another objective or schedule. Ignored on resume.
+        init_checkpoint: start a fresh run from this checkpoint's weights (same model config; its IMU
+            normalisation is kept): fine-tuning with another objective or schedule. Ignored on resume.
 
     Returns:
         dict: ``best_path``, ``last_path``, ``best_epoch``, ``best_val`` (the validation figures of
@@ -305,7 +296,7 @@ def train(
     if config.imu_normalization == "data":
         model.set_imu_normalization(*_imu_stats(train_seqs))
     if init_checkpoint is not None and not (resume and last_path.exists()):
-        start, _ = _load_matching(init_checkpoint, model_config, device, "start from", regain=True)
+        start, _ = _load_matching(init_checkpoint, model_config, device, "start from")
         model.load_state_dict(start.state_dict())
     optimizer = torch.optim.AdamW(_param_groups(model, config.weight_decay), lr=config.lr)
     state = {"epoch": 0, "global_step": 0, "best_score": math.inf, "best_epoch": -1, "best_val": {}, "history": []}

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from estimator.memory import MEMORY_VARIANTS, MemorySpec, context_index
-from estimator.model import TIOFormer, TIOFormerConfig, with_diff_gain
+from estimator.model import TIOFormer, TIOFormerConfig
 
 torch.set_num_threads(1)
 
@@ -179,18 +179,3 @@ def test_invalid_config_raises_naming_the_field(kw, field):
 def test_config_round_trips_through_a_plain_dict():
     cfg = TIOFormerConfig(memory="kv12", views=[0, 3])
     assert TIOFormerConfig.from_dict(cfg.to_dict()) == cfg and cfg.views == (0, 3)
-
-
-@pytest.mark.parametrize("range_input", ["pair_gated", "pair"])
-def test_with_diff_gain_reparametrises_without_changing_the_function(range_input):
-    m = small(range_input=range_input)
-    x, imu = inputs(2, 12)
-    m2 = with_diff_gain(m, 100.0)
-    assert m2.config.diff_gain == 100.0 and m.config.diff_gain == 10.0 and not m2.training
-    torch.testing.assert_close(m2(x, imu)["delta_p"], m(x, imu)["delta_p"], rtol=0, atol=1e-6)
-    w, w2 = m.view_encoder.net[0].weight, m2.view_encoder.net[0].weight
-    if range_input == "pair_gated":  # the difference channel's weights shrink by 10 / 100, the others stay
-        torch.testing.assert_close(w2[:, 2], w[:, 2] * 0.1)
-        torch.testing.assert_close(w2[:, :2], w[:, :2], rtol=0, atol=0)
-    else:
-        torch.testing.assert_close(w2, w, rtol=0, atol=0)

@@ -165,13 +165,6 @@ def test_fine_tuning_starts_from_the_given_weights_and_checks_the_config(flights
     w = "head.0.weight" if "head.0.weight" in b.state_dict() else next(iter(b.state_dict()))
     torch.testing.assert_close(b.state_dict()[w], start.state_dict()[w], rtol=0, atol=1e-6)
     assert not torch.allclose(c.state_dict()[w], start.state_dict()[w])
-    # A checkpoint of another diff_gain is converted to the wanted one, keeping its function.
-    regained = dataclasses.replace(TINY, diff_gain=TINY.diff_gain * 10)
-    tuned = train(regained, train_seqs, val_seqs, tmp_path / "e", _cfg(epochs=1, samples_per_epoch=4, lr=1e-12),
-                  progress=False, init_checkpoint=first["last_path"])
-    e, _ = load_checkpoint(tuned["last_path"])
-    assert e.config == regained
-    torch.testing.assert_close(e.state_dict()[w], start.state_dict()[w], rtol=0, atol=1e-6)
     other = dataclasses.replace(TINY, d_model=TINY.d_model * 2)
     with pytest.raises(ValueError, match="cannot start from .*different model config"):
         train(other, train_seqs, val_seqs, tmp_path / "d", _cfg(epochs=1), progress=False,
