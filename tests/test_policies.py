@@ -184,6 +184,19 @@ def test_fly_max_tilt_bounds_how_hard_the_onboard_loop_banks(tmp_path):
         fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "c", max_tilt_deg=95.0, **kw)
 
 
+def test_fly_max_speed_caps_the_follower_and_a_negative_velocity_tau_is_refused(tmp_path):
+    kw = dict(max_episode_steps=150, task_params=SHORT_COURSE, plots=0, progress=False, seed=3)
+    slow = fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "a", max_speed_mps=0.3,
+               **kw)["episodes"][0]
+    free = fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "b", **kw)["episodes"][0]
+    # 0.3 m/s horizontal and the follower's 0.4 m/s vertical cap: at most 0.5 m/s, plus the loop's overshoot.
+    assert slow["max_speed_mps"] < 0.6 and free["max_speed_mps"] > slow["max_speed_mps"] + 0.2, (slow, free)
+    with pytest.raises(ValueError, match="max_speed_mps.*speed cap"):
+        fly("tio_gym/Explore-v0", "explore", "ground_truth", 1, out_dir=tmp_path / "c", max_speed_mps=0.3, **kw)
+    with pytest.raises(ValueError, match="velocity_tau_s"):
+        fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "d", velocity_tau_s=-1.0, **kw)
+
+
 def test_fly_explore_on_the_estimator_reports_coverage_and_a_nonzero_ate(tmp_path):
     torch.manual_seed(0)
     small = TIOFormer(TIOFormerConfig(d_model=32, cnn_channels=(8, 8, 16), imu_channels=(8, 16, 16), view_ff=32,

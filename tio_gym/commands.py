@@ -28,6 +28,16 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _nonnegative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not (value >= 0.0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return value
+
+
 def _collect_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=["paper"], help="paper: the paper-sized dataset (10,260 s, 5 scenes)")
     p.add_argument("--scene", help="scene name (empty_room, corridor, office, pantry, meeting_room, random)")
@@ -224,6 +234,11 @@ def _fly_args(p: argparse.ArgumentParser) -> None:
                    help="the onboard loop's limit on the commanded tilt in degrees (default 35; the attitude "
                         "overshoots it by a few): lower keeps the flight nearer the estimator's training envelope "
                         "(its model card)")
+    p.add_argument("--max-speed", type=_positive_float, default=None,
+                   help="the waypoint follower's horizontal speed cap in m/s (default 0.8)")
+    p.add_argument("--velocity-tau-s", type=_nonnegative_float, default=0.0,
+                   help="time constant in s of a low-pass on the estimator's frame-difference velocity "
+                        "(default 0: none)")
 
 
 @command("fly", "closed-loop episodes of a policy in an env: success, crashes, true error, ATE, coverage",
@@ -234,7 +249,8 @@ def fly_cmd(args: argparse.Namespace) -> dict[str, Any]:
     report = fly(args.env, args.policy, args.state_source, args.episodes, args.scene, args.seed, args.degradation,
                  args.out, max_episode_steps=args.max_steps, task_params=_task_params(args.task_params),
                  estimator_checkpoint=args.estimator_checkpoint, plots=args.plots,
-                 estimator_runtime=args.estimator_runtime, max_tilt_deg=args.max_tilt_deg)
+                 estimator_runtime=args.estimator_runtime, max_tilt_deg=args.max_tilt_deg,
+                 max_speed_mps=args.max_speed, velocity_tau_s=args.velocity_tau_s)
     print(report.pop("table"))
     print(f"results.json, table.md and {len(report['plots'])} plots in {args.out}")
     return report

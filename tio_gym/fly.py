@@ -227,17 +227,21 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
         seed: int = 0, degradation: str = "", out_dir: str | os.PathLike = "runs/fly", *,
         max_episode_steps: int | None = None, task_params: dict | None = None,
         estimator_checkpoint: str | os.PathLike | None = None, model: Any = None, plots: int = 4,
-        progress: bool = True, estimator_runtime: str = "torch", max_tilt_deg: float | None = None) -> dict[str, Any]:
+        progress: bool = True, estimator_runtime: str = "torch", max_tilt_deg: float | None = None,
+        max_speed_mps: float | None = None, velocity_tau_s: float = 0.0) -> dict[str, Any]:
     """Fly `episodes` episodes of `policy` in `env_id` and write the report (module docstring); returns it.
 
     model: a TIOFormer for the estimator state source (default: the shipped checkpoint, or the one at
     estimator_checkpoint); task_params: the task's config fields (envs.tasks); estimator_runtime: torch, onnx
     or torchscript (envs.flights.FlightConfig.estimator_runtime); max_tilt_deg: the onboard loop's bank limit
-    [deg] (envs.controller.ControllerConfig.max_tilt_deg; None keeps its default).
+    [deg] (envs.controller.ControllerConfig.max_tilt_deg; None keeps its default); max_speed_mps: the waypoint
+    follower's horizontal speed cap [m/s] (policies.waypoint.WaypointFollowerConfig.max_speed_xy_mps; None keeps
+    its default; only for policy "waypoint"); velocity_tau_s: the time constant [s] of the low-pass on the
+    estimator's frame-difference velocity (envs.flights.FlightConfig.velocity_tau_s; 0 = none).
     """
     from policies.explore import ReactiveExplorer
     from policies.rl import check_spaces
-    from policies.waypoint import WaypointFollower
+    from policies.waypoint import WaypointFollower, WaypointFollowerConfig
 
     if env_id not in ENV_IDS:
         raise ValueError(f"unknown env id {env_id!r}; expected one of {', '.join(ENV_IDS)}")
@@ -246,16 +250,21 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
     task = task_of(env_id)
     controller = ControllerConfig() if max_tilt_deg is None else ControllerConfig(max_tilt_deg=max_tilt_deg)
     kind, sb3 = _resolve_policy(policy)
+    if max_speed_mps is not None and kind != "waypoint":
+        raise ValueError(f"max_speed_mps={max_speed_mps!r} is the waypoint follower's speed cap; policy {policy!r} "
+                         "has none")
+    follower = None if max_speed_mps is None else WaypointFollowerConfig(max_speed_xy_mps=max_speed_mps)
     tof_obs = kind == "explore" or (kind == "sb3" and sb3.observation_space.shape == (TOF_OBS_DIM,))
     env = make_env(env_id, scene=scene, state_source=state_source, degradation=degradation, tof_obs=tof_obs,
                max_episode_steps=max_episode_steps, task_params=task_params,
                model=_estimator_model(state_source, estimator_checkpoint, model),
-               flight_config=FlightConfig(estimator_runtime=estimator_runtime, controller=controller))
+               flight_config=FlightConfig(estimator_runtime=estimator_runtime, controller=controller,
+                                          velocity_tau_s=velocity_tau_s))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     try:
         if kind == "waypoint":
-            actor = WaypointFollower.from_env(env)
+            actor = WaypointFollower.from_env(env, follower)
         elif kind == "explore":
             actor = ReactiveExplorer.from_env(env)
         else:
