@@ -261,14 +261,12 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
                   f"m/s^2, tilt {e['tilt_deg_p50']:.1f} / {e['tilt_deg_p99']:.1f} / {e['tilt_deg_max']:.1f} deg. "
                   "A closed loop that flies faster or banks harder (`tio-gym fly` reports each episode's maxima) "
                   "asks the estimator for motion it has not seen.", ""]
-    for key, title in (("ate_by_scene", "ATE_p by scene (m):"),
-                       ("ate_by_trajectory", "ATE_p by trajectory kind (m; the canonical paths are test-only, as in "
-                                             "the paper, and none is in the training flights):")):
-        if key not in report:
-            continue
+    tables = (("ate_by_scene", "ATE_p by scene (m):"),
+              ("ate_by_trajectory", "ATE_p by trajectory kind (m; the canonical paths are test-only, as in "
+                                    "the paper, and none is in the training flights):"))
+    for i, (key, title) in enumerate(tables):
         cols = sorted(next(iter(report[key].values())))
-        lines += ([""] if key != "ate_by_scene" else []) + [
-            title, "", "| method | " + " | ".join(cols) + " |", "| --- |" + " --- |" * len(cols)]
+        lines += [""] * (i > 0) + [title, "", "| method | " + " | ".join(cols) + " |", "| --- |" + " --- |" * len(cols)]
         lines += [f"| {method} | " + " | ".join(f"{by[k]:.3f}" for k in cols) + " |"
                   for method, by in report[key].items()]
     if "agreement" in report:
