@@ -189,6 +189,8 @@ class Simulation:
         cfg = self.config
         n_imu, dt = cfg.steps_per_imu, 1.0 / cfg.physics_hz
         view_steps = self._view_steps
+        # A set of Python ints: numpy membership on the array costs ~3 us at each of the 600 Hz steps.
+        early_views = frozenset() if view_steps is None else frozenset(view_steps[:-1].tolist())
         view_poses: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for k in range(cfg.steps_per_frame - n_steps + 1, cfg.steps_per_frame + 1):
             # Rotor drag uses the attitude and velocity of the last IMU sample (at most 2 steps old).
@@ -201,7 +203,7 @@ class Simulation:
                 self._prev_vel = self.quad.velocity()
             elif self._step % n_imu == 0:
                 self._sample_imu(controller)
-            if view_steps is not None and k in view_steps[:-1]:
+            if k in early_views:
                 s = self.quad.state()
                 view_poses[k] = (s.pos, s.quat)
         self._frame += 1

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
 import pybullet as p
@@ -257,11 +258,13 @@ class ToFArray:
         end = start + dirs * length[:, None]
         res = p.rayTestBatch(start, end, numThreads=self.num_threads, collisionFilterMask=mask,
                              physicsClientId=client_id)
-        # One transpose of pybullet's tuples in C (zip) beats three generator passes over them.
+        # One transpose of pybullet's tuples in C (zip), then np.fromiter: half the time of np.array on
+        # nested tuples (measured, 384 rays).
+        n = len(res)
         uid_t, _, frac_t, _, normal_t = zip(*res)
-        uid = np.array(uid_t, dtype=np.int64)
-        frac = np.array(frac_t, dtype=np.float64)
-        normal = np.array(normal_t, dtype=np.float64)
+        uid = np.fromiter(uid_t, dtype=np.int64, count=n)
+        frac = np.fromiter(frac_t, dtype=np.float64, count=n)
+        normal = np.fromiter(chain.from_iterable(normal_t), dtype=np.float64, count=3 * n).reshape(n, 3)
         dist = frac * length
         if ignore_body is not None:
             # Fallback when the drone's filter group includes the static bit: re-cast past its hull.
