@@ -16,7 +16,7 @@ import torch
 from estimator import preprocess
 from estimator.data import FlightSequence, segment_sequences
 from estimator.metrics import aggregate, conditional_agreement, increment_agreement, integrate, trajectory_metrics
-from estimator.model import TIOFormer
+from estimator.model import GRAVITY_M_S2, TIOFormer
 from estimator.strapdown import FRAME_DT_S, strapdown
 
 Degrade = Callable[[np.ndarray, np.ndarray, np.random.Generator], tuple[np.ndarray, np.ndarray]]
@@ -37,17 +37,40 @@ CONDITIONS = {
     "yaw >= 0.2 rad/s": ("yaw", 0.2, np.inf),
 }
 CONDITION_HORIZON = 15  # frames (one second)
+# Inference-time probes of what a trained model draws on (ablate_inputs): one modality's information removed.
+INPUT_ABLATIONS = ("imu_at_rest", "tof_static")
+
+
+def ablate_inputs(x: torch.Tensor, imu: torch.Tensor, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """The model inputs with one modality's information removed; x (..., 6, 3, 8, 8) (Eq. 3), imu (..., 8, 6).
+
+    ``imu_at_rest``: every IMU sample reads rest (gyro 0, specific force +g on body z), the ToF unchanged.
+    ``tof_static``: the scene is still seen but never moves (D_{t-1} := D_t, the gated difference 0), the
+    IMU unchanged. Returns new tensors (the inputs are not modified)."""
+    if mode == "imu_at_rest":
+        rest = torch.zeros_like(imu)
+        rest[..., 5] = GRAVITY_M_S2
+        return x, rest
+    if mode == "tof_static":
+        still = x.clone()
+        still[..., 0, :, :] = x[..., 1, :, :]
+        still[..., 2, :, :] = 0.0
+        return still, imu
+    raise ValueError(f"input ablation {mode!r}; expected one of {INPUT_ABLATIONS}")
 
 
 @torch.no_grad()
 def model_outputs(
-    model: TIOFormer, seq: FlightSequence, degrade: Degrade | None = None, rng: np.random.Generator | None = None
+    model: TIOFormer, seq: FlightSequence, degrade: Degrade | None = None, rng: np.random.Generator | None = None,
+    ablate: str | None = None,
 ) -> dict[str, np.ndarray | None]:
     """The model's whole-flight outputs as float64 numpy: ``delta_p`` (T-1, 3) [m], ``delta_phi`` (T-1, 3)
     [rad] and ``view_attn`` (T-1, heads, V) of the IMU-guided fusion (None for the other fusions).
 
     ``degrade(range_m, A, rng) -> (range_m, A)`` (e.g. ``estimator.augment.pixel_loss`` bound to a
     ratio and mode) is applied to the (T, 6, 8, 8) arrays after the reliability mask, before imputation.
+    ``ablate`` (one of INPUT_ABLATIONS) removes one modality's information from the model inputs
+    (:func:`ablate_inputs`).
     """
     range_m, a = preprocess.raw_to_metric(seq.range_mm, seq.status)
     if degrade is not None:
@@ -60,6 +83,8 @@ def model_outputs(
     range_m, a = range_m[None].to(device, dtype), a[None].to(device, dtype)
     x = preprocess.preprocess_sequence(range_m, a)
     imu = torch.as_tensor(seq.imu[1:], dtype=dtype, device=device)[None]
+    if ablate is not None:
+        x, imu = ablate_inputs(x, imu, ablate)
     was_training = model.training
     model.eval()
     out = model(x, imu, preprocess.view_validity(a[:, 1:]))
@@ -70,11 +95,12 @@ def model_outputs(
 
 
 def predict_increments(
-    model: TIOFormer, seq: FlightSequence, degrade: Degrade | None = None, rng: np.random.Generator | None = None
+    model: TIOFormer, seq: FlightSequence, degrade: Degrade | None = None, rng: np.random.Generator | None = None,
+    ablate: str | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Model increments (delta_p (T-1, 3) [m], delta_phi (T-1, 3) [rad]) float64 of a whole flight
     (:func:`model_outputs` without the attention)."""
-    out = model_outputs(model, seq, degrade, rng)
+    out = model_outputs(model, seq, degrade, rng, ablate)
     return out["delta_p"], out["delta_phi"]
 
 
@@ -103,6 +129,7 @@ def evaluate(
     seed: int = 0,
     name: str | None = None,
     keep_trajectories: bool = True,
+    ablate: str | None = None,
 ) -> dict:
     """Open-loop metrics of an estimator on test flights.
 
@@ -115,6 +142,7 @@ def evaluate(
         seed: seed of the degradation draws.
         name: the method's name in the table row (default: ``"TIO-Former"`` or the estimator string).
         keep_trajectories: include the estimated and true positions of each segment.
+        ablate: optional input ablation of the model (one of INPUT_ABLATIONS, :func:`ablate_inputs`).
 
     Returns:
         dict with ``per_sequence`` (metrics dict per segment, with ``name``, ``scene``, ``trajectory``),
@@ -130,10 +158,12 @@ def evaluate(
     if isinstance(estimator, str):
         if estimator not in ESTIMATORS:
             raise ValueError(f"estimator must be a TIOFormer or one of {ESTIMATORS}, got {estimator!r}")
-        if degrade is not None:
-            raise ValueError("ToF degradations do not apply to the IMU-only strapdown baseline")
+        if degrade is not None or ablate is not None:
+            raise ValueError("ToF degradations and input ablations apply to a model, not to the references")
     elif not isinstance(estimator, TIOFormer):
         raise ValueError(f"estimator must be a TIOFormer or one of {ESTIMATORS}, got {type(estimator).__name__}")
+    if ablate is not None and ablate not in INPUT_ABLATIONS:
+        raise ValueError(f"input ablation {ablate!r}; expected one of {INPUT_ABLATIONS}")
     segs = segment_sequences(test_seqs) if segment else list(test_seqs)
     if not segs:
         raise ValueError(f"no evaluation segment of 4-7 m in {len(test_seqs)} test flights")
@@ -146,7 +176,7 @@ def evaluate(
             else:
                 dp = dphi = np.zeros((seg.num_frames - 1, 3))
         else:
-            dp, dphi = predict_increments(estimator, seg, degrade, np.random.default_rng([seed, k]))
+            dp, dphi = predict_increments(estimator, seg, degrade, np.random.default_rng([seed, k]), ablate)
         rot_gt = seg.rot
         pred_dp.append(dp)
         target_dp, target_dphi = seg.targets()

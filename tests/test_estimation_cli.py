@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from envs.simulation import SimConfig
-from estimator.evaluate import CONDITIONS
+from estimator.evaluate import CONDITIONS, INPUT_ABLATIONS
 from tio_gym.cli import main
 from tio_gym.collect import plan_jobs, collect
-from tio_gym.estimation import VARIANTS, load_split, markdown_table, train_variant
+from tio_gym.estimation import ABLATION_LABELS, VARIANTS, load_split, markdown_table, train_variant
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +66,13 @@ def test_eval_writes_the_main_table_with_dead_reckoning_and_each_checkpoint(smal
     assert 0.0 < env["tilt_deg_max"] < 35.0 and "The flights' envelope" in card
     assert set(report["ate_by_trajectory"]["naive"]) == {"random", "circle"}
     assert "ATE_p by trajectory kind" in card and "| method | circle | random |" in card
+    ablation = report["input_ablation"]  # the only fused checkpoint here is naive: probed with each ablation
+    label = VARIANTS["naive"].label
+    assert ablation["variant"] == "naive"
+    assert [r["method"] for r in ablation["rows"]] == [label] + [f"{label}, {ABLATION_LABELS[m]}" for m in INPUT_ABLATIONS]
+    assert ablation["rows"][0] == report["rows"][-1]
+    assert all(len(ablation["slope_1s"][r["method"]]) == 3 for r in ablation["rows"])
+    assert "## What the fused model draws on" in card and f"| {label}, {ABLATION_LABELS['tof_static']} |" in card
 
 
 def test_export_onnx_reports_parity_over_test_flights(small_dataset, trained, tmp_path, monkeypatch):

@@ -159,3 +159,33 @@ def test_frame_conditions_read_view_validity_per_axis_and_the_yaw_rate():
     c = frame_conditions(seq.status, seq.targets()[1])
     np.testing.assert_allclose(c["views"], np.tile([0.5, 0.25, 1.0], (n - 1, 1)))
     np.testing.assert_allclose(c["yaw"], 1.5, atol=1e-9)
+
+
+def test_input_ablations_remove_one_modality_and_leave_the_other():
+    import torch
+
+    from estimator.evaluate import ablate_inputs
+    from estimator.model import GRAVITY_M_S2
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(2, 5, 6, 3, 8, 8, generator=g)  # (B, T, views, [D_{t-1}, D_t, gated difference], 8, 8)
+    imu = torch.randn(2, 5, 8, 6, generator=g)
+    x0, imu0 = x.clone(), imu.clone()
+    still, same_imu = ablate_inputs(x, imu, "tof_static")
+    assert torch.equal(still[:, :, :, 0], x[:, :, :, 1]) and torch.equal(still[:, :, :, 1], x[:, :, :, 1])
+    assert not still[:, :, :, 2].any() and same_imu is imu
+    same_x, rest = ablate_inputs(x, imu, "imu_at_rest")
+    assert same_x is x and not rest[..., :5].any() and torch.all(rest[..., 5] == GRAVITY_M_S2)
+    assert torch.equal(x, x0) and torch.equal(imu, imu0)  # the inputs are left as they were
+    with pytest.raises(ValueError, match="input ablation 'bogus'"):
+        ablate_inputs(x, imu, "bogus")
+
+
+def test_evaluate_refuses_an_ablation_of_a_reference_or_an_unknown_one():
+    from estimator.evaluate import evaluate
+    from estimator.model import TIOFormer, TIOFormerConfig
+
+    with pytest.raises(ValueError, match="apply to a model"):
+        evaluate("strapdown", [], ablate="imu_at_rest")
+    with pytest.raises(ValueError, match="input ablation 'imu_off'"):
+        evaluate(TIOFormer(TIOFormerConfig()), [], ablate="imu_off")

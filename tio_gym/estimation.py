@@ -33,6 +33,8 @@ class Variant:
     augment: bool = True
 
 
+# Table labels of the input ablations (estimator.evaluate.INPUT_ABLATIONS).
+ABLATION_LABELS = {"imu_at_rest": "IMU held at rest (inference)", "tof_static": "ToF without motion (inference)"}
 # The paper's method, its baselines (Table I) and the ablations the stress sweeps need.
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("tio_former", "TIO-Former", TIOFormerConfig()),
@@ -159,10 +161,12 @@ def flight_envelope(seqs: list[FlightSequence]) -> dict[str, float]:
 
 def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: list[str] | None = None,
                  checkpoint_dir: str | os.PathLike = CHECKPOINT_DIR, plots: int = 6) -> dict[str, Any]:
-    """Evaluate IMU dead reckoning and every available checkpoint on the test split's 4-7 m segments;
-    write table.md, results.json and trajectory plots into out_dir."""
+    """Evaluate IMU dead reckoning and every available checkpoint on the test split's 4-7 m segments, and
+    the fused checkpoint (tio_former, else the first with both inputs) with each input ablation
+    (``input_ablation`` of the report, None without such a checkpoint); write table.md, results.json and
+    trajectory plots into out_dir."""
     from estimator.checkpoint import load_checkpoint
-    from estimator.evaluate import evaluate
+    from estimator.evaluate import AGREEMENT_HORIZONS, INPUT_ABLATIONS, evaluate
 
     test = load_split(data, "test")
     out = Path(out_dir)
@@ -170,14 +174,27 @@ def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: 
     names = variants or [n for n in VARIANTS if (Path(checkpoint_dir) / f"{n}.pt").is_file()]
     results = {"strapdown": evaluate("strapdown", test, name="IMU dead reckoning"),
                "zero_motion": evaluate("zero_motion", test, name="zero motion (reference)")}
+    models = {}
     for n in names:
         if n not in VARIANTS:
             raise ValueError(f"unknown variant {n!r}; expected one of {', '.join(VARIANTS)}")
         path = Path(checkpoint_dir) / f"{n}.pt"
         if not path.is_file():
             raise FileNotFoundError(f"no checkpoint {path}; train it with `tio-gym train-estimator --variant {n}`")
-        model, _ = load_checkpoint(path)
-        results[n] = evaluate(model, test, name=VARIANTS[n].label)
+        models[n], _ = load_checkpoint(path)
+        results[n] = evaluate(models[n], test, name=VARIANTS[n].label)
+    probe = next((n for n in sorted(names, key=lambda n: n != "tio_former")
+                  if VARIANTS[n].model.inputs == "tof_imu"), None)
+    ablation = None
+    if probe is not None:  # what the fused model draws on: each modality's information removed at inference
+        label = VARIANTS[probe].label
+        runs = [(label, results[probe])] + [
+            (f"{label}, {ABLATION_LABELS[mode]}", evaluate(models[probe], test, name=f"{label}, {ABLATION_LABELS[mode]}",
+                                                          keep_trajectories=False, ablate=mode))
+            for mode in INPUT_ABLATIONS]
+        ablation = {"variant": probe, "rows": [r["row"] for _, r in runs],
+                    "slope_1s": {name: r["agreement"][max(AGREEMENT_HORIZONS)]["slope"] for name, r in runs},
+                    "corr_1s": {name: r["agreement"][max(AGREEMENT_HORIZONS)]["corr"] for name, r in runs}}
     rows = [r["row"] for r in results.values()]
     table = markdown_table(rows)
     by_scene = {k: {s: g["ate_p"] for s, g in r["by_scene"].items()} for k, r in results.items()}
@@ -186,7 +203,8 @@ def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: 
     by_condition = {r["row"]["method"]: r["agreement_by_condition"] for r in results.values()}
     report = {"data": str(data), "test_flights": len(test), "envelope": flight_envelope(test), "rows": rows,
               "ate_by_scene": by_scene,
-              "ate_by_trajectory": by_traj, "agreement": agreement, "agreement_by_condition": by_condition}
+              "ate_by_trajectory": by_traj, "agreement": agreement, "agreement_by_condition": by_condition,
+              "input_ablation": ablation}
     (out / "table.md").write_text(table + "\n")
     (out / "results.json").write_text(json.dumps(_plain(report), indent=1))
     report["plots"] = [str(p) for p in _plot_trajectories(results, out, plots)]
@@ -294,6 +312,18 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
             lines.append(f"| {method} | " + " | ".join(
                 f"{c['slope'][0]:.2f} / {c['slope'][1]:.2f} ({c['num_windows'][0]} / {c['num_windows'][1]})"
                 for c in by_c.values()) + " |")
+    ablation = report["input_ablation"]
+    if ablation is not None:
+        lines += ["", "## What the fused model draws on", "",
+                  f"`{ablation['variant']}.pt` evaluated with one modality's information removed at inference "
+                  "(`estimator.evaluate.ablate_inputs`: every IMU sample at rest, or the ToF scene seen but never "
+                  "moving), with its one-second slope and correlation per body axis:", "",
+                  "| method | ATE_p (m) | EDR (%) | slope x | slope y | slope z | corr x | corr y | corr z |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for r in ablation["rows"]:
+            lines.append(f"| {r['method']} | {r['ate_p']:.3f} | {r['edr_pct']:.2f} | "
+                         + " | ".join(f"{v:.2f}" for v in ablation["slope_1s"][r["method"]] + ablation["corr_1s"][r["method"]])
+                         + " |")
     ref = next((r for r in report["rows"] if r["method"].startswith("zero motion")), None)
     if ref is not None:
         lines += ["", "## Against the zero-motion reference", "",
