@@ -317,7 +317,9 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
         lines += ["", "## What the fused model draws on", "",
                   f"`{ablation['variant']}.pt` evaluated with one modality's information removed at inference "
                   "(`estimator.evaluate.ablate_inputs`: every IMU sample at rest, or the ToF scene seen but never "
-                  "moving), with its one-second slope and correlation per body axis:", "",
+                  "moving), with its one-second slope and correlation per body axis. A slope that collapses "
+                  "names the modality the translation comes from; an ATE that rises while the slopes hold "
+                  "points at the rotation (a heading error turns the whole path):", "",
                   "| method | ATE_p (m) | EDR (%) | slope x | slope y | slope z | corr x | corr y | corr z |",
                   "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for r in ablation["rows"]:
