@@ -254,7 +254,8 @@ def train(
 
     Returns:
         dict: ``best_path``, ``last_path``, ``best_epoch``, ``best_val`` (the validation figures of
-        best.pt), ``epochs_run`` (total epochs completed, resumed ones included), ``global_step``,
+        best.pt), ``epochs_run`` (total epochs completed, resumed ones included), ``train_wall_s`` (seconds
+        spent in those epochs, training and validation, resumed ones included), ``global_step``,
         ``history`` (per-epoch train/val figures), ``train_frames_per_s`` (training throughput of the
         last epoch: predicted frames per second, data and preprocessing included), ``num_parameters``.
 
@@ -299,7 +300,9 @@ def train(
         start, _ = _load_matching(init_checkpoint, model_config, device, "start from")
         model.load_state_dict(start.state_dict())
     optimizer = torch.optim.AdamW(_param_groups(model, config.weight_decay), lr=config.lr)
-    state = {"epoch": 0, "global_step": 0, "best_score": math.inf, "best_epoch": -1, "best_val": {}, "history": []}
+    # train_wall_s: seconds spent in epochs (training and validation), summed over every resume.
+    state = {"epoch": 0, "global_step": 0, "best_score": math.inf, "best_epoch": -1, "best_val": {}, "history": [],
+             "train_wall_s": 0.0}
 
     if resume and last_path.exists():
         loaded, extra = _load_matching(last_path, model_config, device, "resume from")
@@ -310,7 +313,7 @@ def train(
         optimizer.load_state_dict(ts["optimizer"])
         torch.set_rng_state(ts["torch_rng"])
         for k in state:
-            state[k] = ts[k]
+            state[k] = ts.get(k, state[k])  # runs saved before train_wall_s existed resume with 0 s of it
     model.train()
 
     writer = SummaryWriter(str(out_dir / "tb"), purge_step=state["global_step"] or None)
@@ -363,6 +366,7 @@ def train(
             writer.flush()
 
             state["epoch"] = epoch + 1
+            state["train_wall_s"] += time.perf_counter() - t_start
             score = val["loss"] if config.select_by == "loss" else val["ate_p"]
             meta = {"train_config": config.to_dict(), "epoch": epoch + 1, "val": val,
                     "train_flights": [s.name for s in train_seqs], "val_flights": [s.name for s in val_seqs]}
@@ -386,6 +390,7 @@ def train(
         "best_val": state["best_val"],
         "epochs_run": state["epoch"],
         "global_step": state["global_step"],
+        "train_wall_s": state["train_wall_s"],
         "history": state["history"],
         "train_frames_per_s": fps if not math.isnan(fps) else (state["history"][-1]["frames_per_s"] if state["history"] else fps),
         "num_parameters": model.num_parameters(),

@@ -143,8 +143,10 @@ def test_interrupted_run_resumed_matches_an_uninterrupted_one(flights, tmp_path,
     monkeypatch.setattr(train_mod, "validate", real_validate)
     _, extra = load_checkpoint(tmp_path / "cut" / "last.pt")
     assert extra["epoch"] == 1
+    first_epoch_s = extra["train_state"]["train_wall_s"]
     resumed = train(TINY, train_seqs, val_seqs, tmp_path / "cut", cfg, progress=False, resume=True)
     assert resumed["epochs_run"] == 2
+    assert resumed["train_wall_s"] > first_epoch_s > 0.0  # the epoch before the interruption still counts
     a, _ = load_checkpoint(full["last_path"])
     b, _ = load_checkpoint(resumed["last_path"])
     for (k, va), vb in zip(a.state_dict().items(), b.state_dict().values()):

@@ -244,13 +244,16 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
     for name, s in trained:
         m = s["model_config"]
         runs = _lineage(s)
-        wall = sum(r.get("wall_s", float("nan")) for r in runs)
+        # train_wall_s counts every epoch of a resumed run; summaries from before it have only wall_s, the
+        # time of the process that finished the run.
+        wall = sum(r.get("train_wall_s", r.get("wall_s", float("nan"))) for r in runs)
+        partial = any(r.get("resumed") and "train_wall_s" not in r for r in runs)
         lines.append(f"| `{name}.pt` | fusion {m['fusion']}, memory {m['memory']}, inputs {m['inputs']} | "
                      f"{'yes' if s['train_config'].get('augment', True) else 'no'} | {s['num_parameters']:,} | "
                      + " + ".join(str(r["epochs_run"]) for r in runs) + " | "
                      + " + ".join(str(r["global_step"]) for r in runs) + f" | {s['best_epoch']} "
                      f"({s['best_val'].get('ate_p', float('nan')):.3f} m) | {s['train_frames_per_s']:.0f} | "
-                     f"{wall / 60:.1f} min{' (after a resume)' if any(r.get('resumed') for r in runs) else ''} |")
+                     f"{wall / 60:.1f} min{' (after a resume)' if partial else ''} |")
     if trained:
         tc = trained[0][1]["train_config"]
         scale_min = {r["train_config"]["loss"].get("scale_min_path_m", 0.0) for _, s in trained for r in _lineage(s)
