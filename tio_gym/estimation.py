@@ -188,10 +188,10 @@ def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: 
     ablation = None
     if probe is not None:  # what the fused model draws on: each modality's information removed at inference
         label = VARIANTS[probe].label
+        names_by_mode = {mode: f"{label}, {ABLATION_LABELS[mode]}" for mode in INPUT_ABLATIONS}
         runs = [(label, results[probe])] + [
-            (f"{label}, {ABLATION_LABELS[mode]}", evaluate(models[probe], test, name=f"{label}, {ABLATION_LABELS[mode]}",
-                                                          keep_trajectories=False, ablate=mode))
-            for mode in INPUT_ABLATIONS]
+            (name, evaluate(models[probe], test, name=name, keep_trajectories=False, ablate=mode))
+            for mode, name in names_by_mode.items()]
         ablation = {"variant": probe, "rows": [r["row"] for _, r in runs],
                     "slope_1s": {name: r["agreement"][max(AGREEMENT_HORIZONS)]["slope"] for name, r in runs},
                     "corr_1s": {name: r["agreement"][max(AGREEMENT_HORIZONS)]["corr"] for name, r in runs}}
