@@ -165,7 +165,7 @@ class EstimatorSource(StateSource):
 
 def _snapshot(odo) -> tuple:
     """The per-env streaming state of a StreamingOdometry (references: its step replaces, never mutates)."""
-    return (odo._pos.copy(), odo._quat.copy(), odo._pre, odo._mem, odo._last_imu)
+    return (odo._pos.copy(), odo._quat.copy(), odo._pre, odo._mem, odo._last_imu, odo._imu_offset, odo._calibrated)
 
 
 def _restore(odo, held: tuple, keep_new: np.ndarray) -> None:
@@ -178,7 +178,7 @@ def _restore(odo, held: tuple, keep_new: np.ndarray) -> None:
 
     from estimator.preprocess import ImputeState
 
-    pos, quat, pre, mem, last_imu = held
+    pos, quat, pre, mem, last_imu, imu_offset, calibrated = held
     k = torch.as_tensor(keep_new)
     odo._pos = np.where(keep_new[:, None], odo._pos, pos)
     odo._quat = np.where(keep_new[:, None], odo._quat, quat)
@@ -188,6 +188,8 @@ def _restore(odo, held: tuple, keep_new: np.ndarray) -> None:
                            torch.where(k, new.has_prev, pre.has_prev))
     odo._mem = odo._mem.where(k, mem)
     odo._last_imu = torch.where(k[:, None], odo._last_imu, last_imu)
+    odo._imu_offset = torch.where(k[:, None], odo._imu_offset, imu_offset)
+    odo._calibrated = torch.where(k, odo._calibrated, calibrated)
 
 
 def make_state_source(name: str, num_envs: int, model=None, velocity_tau_s: float = 0.0,

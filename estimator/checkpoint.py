@@ -18,6 +18,8 @@ from .model import TIOFormer, TIOFormerConfig
 FORMAT = "tio-gym/tio_former"
 VERSION = 1
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
+# The shipped tio_former.pt: the paper's model, fed IMU windows calibrated at rest (estimator.imu_calibration).
+PRETRAINED_CONFIG = TIOFormerConfig(imu_calibration="at_rest")
 _PLAIN = (str, int, float, bool, type(None))
 
 
@@ -110,8 +112,8 @@ def load_checkpoint(path, map_location="cpu") -> tuple[TIOFormer, dict]:
 def load_pretrained(name: str = "tio_former", expected_config: TIOFormerConfig | None = None) -> TIOFormer:
     """The checkpoint shipped in the repo, estimator/checkpoints/<name>.pt, in eval mode on the CPU.
 
-    Its architecture is checked against `expected_config` (default: the default TIOFormerConfig for
-    the shipped ``tio_former``, no check for other names); a mismatch raises ValueError.
+    Its architecture is checked against `expected_config` (default: PRETRAINED_CONFIG for the shipped
+    ``tio_former``, no check for other names); a mismatch raises ValueError.
     """
     path = CHECKPOINT_DIR / f"{name}.pt"
     if not path.is_file():
@@ -121,7 +123,7 @@ def load_pretrained(name: str = "tio_former", expected_config: TIOFormerConfig |
         )
     model = load_checkpoint(path)[0]
     if expected_config is None and name == "tio_former":
-        expected_config = TIOFormerConfig()
+        expected_config = PRETRAINED_CONFIG
     if expected_config is not None and model.config != expected_config:
         diff = {k: v for k, v in model.config.to_dict().items() if expected_config.to_dict().get(k) != v}
         raise ValueError(f"pretrained estimator {name!r} ({path}) has config {diff}, expected "

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from estimator import preprocess, so3
+from estimator.imu_calibration import imu_rest_offset
 
 NUM_VIEWS = 6  # DESIGN section 4: front, right, back, down, left, up
 GRID = 8  # zones per side of each ToF array
@@ -82,6 +83,8 @@ class FlightSequence:
         quat: float64 (T, 4) true orientation R_WB, (x, y, z, w), unit norm.
         vel: float64 (T, 3) true velocity in W [m/s].
         name, scene, trajectory: identifiers (file stem, scene name, trajectory kind).
+        imu_offset: float64 (6,) the flight's at-rest IMU offsets (estimator.imu_calibration), read from
+            frame 0's window when not given; a slice keeps its flight's.
     """
 
     range_mm: np.ndarray
@@ -93,6 +96,7 @@ class FlightSequence:
     name: str = ""
     scene: str = ""
     trajectory: str = ""
+    imu_offset: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         _check_array("range_mm", self.range_mm, np.uint16, (None, NUM_VIEWS, GRID, GRID))
@@ -107,6 +111,12 @@ class FlightSequence:
         for name in ("imu", "pos", "quat", "vel"):
             if not np.isfinite(getattr(self, name)).all():
                 raise ValueError(f"FlightSequence.{name} of {self.name!r} holds non-finite values")
+        if self.imu_offset is None:
+            self.imu_offset = imu_rest_offset(self.imu[0])
+        self.imu_offset = np.asarray(self.imu_offset, dtype=np.float64)
+        if self.imu_offset.shape != (IMU_CHANNELS,) or not np.isfinite(self.imu_offset).all():
+            raise ValueError(f"FlightSequence.imu_offset of {self.name!r} must be {IMU_CHANNELS} finite values, "
+                             f"got {self.imu_offset.tolist()}")
         norm_err = float(np.abs(np.linalg.norm(self.quat, axis=-1) - 1.0).max())
         if norm_err > 1e-6:
             raise ValueError(f"FlightSequence.quat of {self.name!r} must be unit quaternions, |q|-1 up to {norm_err:.2e}")
@@ -139,6 +149,7 @@ class FlightSequence:
             range_mm=self.range_mm[sl].copy(), status=self.status[sl].copy(), imu=self.imu[sl].copy(),
             pos=self.pos[sl].copy(), quat=self.quat[sl].copy(), vel=self.vel[sl].copy(),
             name=self.name if name is None else name, scene=self.scene, trajectory=self.trajectory,
+            imu_offset=self.imu_offset.copy(),
         )
 
 
@@ -203,7 +214,8 @@ class WindowDataset(torch.utils.data.Dataset):
     ``estimator.augment``) is applied to each window after the reliability mask is computed and before
     imputation. Items are dicts of float32 tensors:
     ``range_m`` (L+1, 6, 8, 8) [m], ``A`` (L+1, 6, 8, 8), ``imu`` (L, 8, 6), ``delta_p`` (L, 3) [m],
-    ``delta_phi`` (L, 3) [rad], ``pos`` (L+1, 3) [m], ``rot`` (L+1, 3, 3), plus ``seq`` and ``start``.
+    ``delta_phi`` (L, 3) [rad], ``pos`` (L+1, 3) [m], ``rot`` (L+1, 3, 3), ``imu_offset`` (6,) (the flight's
+    at-rest IMU offsets, estimator.imu_calibration), plus ``seq`` and ``start``.
     """
 
     def __init__(
@@ -274,6 +286,7 @@ class WindowDataset(torch.utils.data.Dataset):
             "range_m": torch.from_numpy(np.ascontiguousarray(r, dtype=np.float32)),
             "A": torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)),
             "imu": torch.from_numpy(s.imu[start + 1 : start + self.window + 1].copy()),
+            "imu_offset": torch.from_numpy(s.imu_offset.astype(np.float32)),
             "delta_p": torch.from_numpy(self._dp[i][inc].astype(np.float32)),
             "delta_phi": torch.from_numpy(self._dphi[i][inc].astype(np.float32)),
             "pos": torch.from_numpy(s.pos[sl].astype(np.float32)),

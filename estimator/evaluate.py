@@ -16,6 +16,7 @@ import torch
 from estimator import preprocess
 from estimator.data import FlightSequence, segment_sequences
 from estimator.metrics import aggregate, conditional_agreement, increment_agreement, integrate, trajectory_metrics
+from estimator.imu_calibration import model_imu
 from estimator.model import GRAVITY_M_S2, TIOFormer
 from estimator.strapdown import FRAME_DT_S, strapdown
 
@@ -70,7 +71,8 @@ def model_outputs(
     ``degrade(range_m, A, rng) -> (range_m, A)`` (e.g. ``estimator.augment.pixel_loss`` bound to a
     ratio and mode) is applied to the (T, 6, 8, 8) arrays after the reliability mask, before imputation.
     ``ablate`` (one of INPUT_ABLATIONS) removes one modality's information from the model inputs
-    (:func:`ablate_inputs`).
+    (:func:`ablate_inputs`). A model with ``imu_calibration="at_rest"`` takes the IMU windows less the
+    flight's ``seq.imu_offset``.
     """
     range_m, a = preprocess.raw_to_metric(seq.range_mm, seq.status)
     if degrade is not None:
@@ -83,6 +85,7 @@ def model_outputs(
     range_m, a = range_m[None].to(device, dtype), a[None].to(device, dtype)
     x = preprocess.preprocess_sequence(range_m, a)
     imu = torch.as_tensor(seq.imu[1:], dtype=dtype, device=device)[None]
+    imu = model_imu(imu, torch.as_tensor(seq.imu_offset, dtype=dtype, device=device)[None], model.config.imu_calibration)
     if ablate is not None:
         x, imu = ablate_inputs(x, imu, ablate)
     was_training = model.training

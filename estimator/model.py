@@ -26,6 +26,9 @@ from .memory import FeedForward, GRUMemory, MemorySpec, MemoryState, StreamingCa
 FUSIONS = ("cross_attention", "concat", "mean_pool")
 INPUTS = ("tof_imu", "imu_only", "tof_only")
 RANGE_INPUTS = ("single", "pair", "pair_gated")
+# How the IMU window reaches f_I: as measured, or with the offsets of the flight's first window (taken at
+# rest, DESIGN section 7) removed, estimator.preprocess.imu_rest_offset.
+IMU_CALIBRATIONS = ("none", "at_rest")
 # Channels of X_t = [D~_{t-1}, D~_t, gated diff] (Eq. 3) each range representation feeds f_D (paper Table:
 # "Single frame D_t", "Metric pair [D_{t-1}, D_t]", and the full 3-channel input).
 RANGE_CHANNELS = {"single": (1,), "pair": (0, 1), "pair_gated": (0, 1, 2)}
@@ -40,6 +43,7 @@ class TIOFormerConfig:
     memory: str = "kv8_fifo4"  # see estimator.memory: kv{C}_fifo{S}[_avg], fifo_avg, kv{W}, gru, none
     inputs: str = "tof_imu"  # tof_imu | imu_only | tof_only
     range_input: str = "pair_gated"  # single | pair | pair_gated (Eq. 3)
+    imu_calibration: str = "none"  # none | at_rest: subtract the IMU offsets read at rest at the flight's start
     views: tuple[int, ...] = (0, 1, 2, 3, 4, 5)  # view indices used (DESIGN section 4 order), for ablations
     view_transformer: bool = True  # the cross-view Transformer layer of Eq. 4
     d_model: int = 128  # token width d_f
@@ -73,6 +77,7 @@ class TIOFormerConfig:
         choice("fusion", FUSIONS)
         choice("inputs", INPUTS)
         choice("range_input", RANGE_INPUTS)
+        choice("imu_calibration", IMU_CALIBRATIONS)
         for name in ("views", "cnn_channels", "imu_channels"):
             object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
         if not self.views or len(set(self.views)) != len(self.views) or not all(0 <= v < 6 for v in self.views):

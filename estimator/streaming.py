@@ -1,13 +1,16 @@
 """StreamingOdometry: the online TIO-Former estimator of DESIGN section 7, batched over environments.
 
     odo = StreamingOdometry(model, num_envs=B)
-    odo.reset(pos, quat, env_ids=None)     # known pose at the first frame
+    odo.reset(pos, quat, env_ids=None)     # known pose at the first frame (at rest)
     est = odo.step(range_mm, status, imu)  # (B,6,8,8), (B,6,8,8), (B,8,6); numpy or torch
     est.pos, est.quat, est.delta_p, est.delta_phi   # float64 numpy, (B,3), (B,4) xyzw, body increments
 
 Each step runs the causal preprocessing (estimator.preprocess), one batched model step for all envs and the
 pose integration of Eq. 1 in float64: R_t = R_{t-1} Exp(dphi_t), p_t = p_{t-1} + R_{t-1} dp_t.
 The first step after a reset of an env only fills its previous frame and returns the reset pose (zero deltas).
+For a model with ``imu_calibration="at_rest"`` that first frame's IMU window, taken at rest, also gives the
+env's IMU offsets (estimator.imu_calibration), removed from every later window until the next reset;
+``reset(..., imu_offset=...)`` gives them instead, for a stream that starts mid-flight.
 With ``runtime="onnx"`` the model step runs in ONNX Runtime (the estimator.export graph for this batch
 size, one thread) instead of PyTorch: the same numbers up to float32 rounding, several times faster on
 a CPU, without the view attention (``Estimate.view_attn`` is None). ``runtime="torchscript"`` runs the
@@ -15,7 +18,7 @@ same traced step graph as a frozen TorchScript module (PyTorch's own JIT, no ext
 Python overhead of the eager module goes, the numbers are again those of ``torch`` up to float32
 rounding, and the view attention is again not returned.
 The state has a fixed size whatever the flight's length: preprocessing grids, the model's bounded memory,
-the last IMU sample and the pose.
+the last IMU sample, the IMU offsets and the pose.
 
 Invalid readings (no NaN or inf ever enters the state):
 - a non-finite range reads as no target (status 255, range 0), so it is imputed like any invalid zone;
@@ -35,9 +38,8 @@ import torch
 
 from . import preprocess
 from .memory import MemoryState
-from .model import GRAVITY_M_S2, TIOFormer
-
-IMU_AT_REST = np.array([0.0, 0.0, 0.0, 0.0, 0.0, GRAVITY_M_S2])  # (gx, gy, gz) rad/s, (ax, ay, az) m/s^2
+from .imu_calibration import IMU_AT_REST, model_imu
+from .model import TIOFormer
 
 
 @dataclass
@@ -193,6 +195,8 @@ class StreamingOdometry:
         self._pre = preprocess.init_state(b, dtype=self._dtype, device=self._device)
         self._mem: MemoryState = model.init_state(b)
         self._last_imu = torch.tensor(IMU_AT_REST, dtype=self._dtype, device=self._device).repeat(b, 1)
+        self._imu_offset = torch.zeros(b, IMU_AT_REST.size, dtype=self._dtype, device=self._device)
+        self._calibrated = torch.zeros(b, dtype=torch.bool, device=self._device)
         if runtime == "onnx":
             if self._device.type != "cpu":
                 raise ValueError("the onnx runtime runs on the CPU; move the model there")
@@ -215,14 +219,23 @@ class StreamingOdometry:
             raise ValueError(f"env_ids {ids.tolist()} out of range [0, {self.num_envs})")
         return ids
 
-    def reset(self, pos, quat, env_ids=None) -> None:
-        """Set the pose of env_ids (all when None) and empty their memory; pos (n, 3) m, quat (n, 4) xyzw."""
+    def reset(self, pos, quat, env_ids=None, imu_offset=None) -> None:
+        """Set the pose of env_ids (all when None) and empty their memory; pos (n, 3) m, quat (n, 4) xyzw.
+
+        imu_offset (n, 6): the envs' at-rest IMU offsets (estimator.imu_calibration) when known; by default
+        they are read from the next frame's IMU window (taken at rest). Unused by models without
+        ``imu_calibration="at_rest"``."""
         ids = self._ids(env_ids)
         n = ids.size
         pos = np.asarray(pos.cpu() if isinstance(pos, torch.Tensor) else pos, dtype=np.float64).reshape(-1, 3)
         quat = np.asarray(quat.cpu() if isinstance(quat, torch.Tensor) else quat, dtype=np.float64).reshape(-1, 4)
         if pos.shape != (n, 3) or quat.shape != (n, 4):
             raise ValueError(f"reset needs pos ({n}, 3) and quat ({n}, 4) for {n} envs, got {pos.shape}, {quat.shape}")
+        if imu_offset is not None:
+            off = np.asarray(imu_offset.cpu() if isinstance(imu_offset, torch.Tensor) else imu_offset, dtype=np.float64)
+            if off.size != n * IMU_AT_REST.size or not np.isfinite(off).all():
+                raise ValueError(f"reset imu_offset must be ({n}, {IMU_AT_REST.size}) finite values, got shape {off.shape}")
+            imu_offset = off.reshape(n, IMU_AT_REST.size)
         norm = np.linalg.norm(quat, axis=-1, keepdims=True)
         if not (np.isfinite(pos).all() and np.isfinite(quat).all() and (norm > 1e-9).all()):
             raise ValueError("reset pose must be finite with non-zero quaternions")
@@ -236,6 +249,10 @@ class StreamingOdometry:
             self._pre = preprocess.ImputeState(self._pre.prev_filled, self._pre.prev_A, has_prev)
             self._mem = self._mem.reset(idx)
             self._last_imu[idx] = torch.tensor(IMU_AT_REST, dtype=self._dtype, device=self._device)
+            known = imu_offset is not None
+            self._imu_offset[idx] = (torch.as_tensor(imu_offset, dtype=self._dtype, device=self._device) if known
+                                     else torch.zeros(n, IMU_AT_REST.size, dtype=self._dtype, device=self._device))
+            self._calibrated[idx] = known
 
     def _clean_imu(self, imu: torch.Tensor) -> torch.Tensor:
         """Zero-order hold of each channel over non-finite samples (see module docstring)."""
@@ -262,6 +279,12 @@ class StreamingOdometry:
         range_m, a = preprocess.raw_to_metric(r, s.to(torch.int64))
         range_m, a = range_m.to(self._device, self._dtype), a.to(self._device, self._dtype)
         imu_t = self._clean_imu(imu_t)
+        new = ~self._calibrated
+        if bool(new.any()):  # the first window after a reset, at rest: the env's IMU offsets
+            rest = torch.as_tensor(IMU_AT_REST, dtype=self._dtype, device=self._device)
+            self._imu_offset = torch.where(new[:, None], imu_t.mean(1) - rest, self._imu_offset)
+            self._calibrated = torch.ones_like(self._calibrated)
+        imu_t = model_imu(imu_t, self._imu_offset, self.model.config.imu_calibration)
 
         active = self._pre.has_prev.clone()  # envs with a previous frame produce an increment
         x, self._pre = preprocess.preprocess_step(range_m, a, self._pre)
@@ -279,6 +302,6 @@ class StreamingOdometry:
     def state_nbytes(self) -> int:
         """Bytes held by the streaming state (constant over a flight)."""
         pre = self._pre
-        tensors = (pre.prev_filled, pre.prev_A, pre.has_prev, self._last_imu)
+        tensors = (pre.prev_filled, pre.prev_A, pre.has_prev, self._last_imu, self._imu_offset, self._calibrated)
         return (self._mem.nbytes() + sum(t.numel() * t.element_size() for t in tensors)
                 + self._pos.nbytes + self._quat.nbytes)

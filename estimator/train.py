@@ -17,7 +17,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +27,7 @@ from estimator import preprocess
 from estimator.augment import AugmentConfig, WindowAugmenter
 from estimator.checkpoint import load_checkpoint, save_checkpoint
 from estimator.data import FlightSequence, WindowDataset
+from estimator.imu_calibration import model_imu
 from estimator.losses import LossConfig, tio_loss
 from estimator.metrics import integrate_torch
 from estimator.model import TIOFormer, TIOFormerConfig
@@ -154,9 +155,11 @@ def _param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict]:
     return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
 
 
-def _imu_stats(seqs: list[FlightSequence]) -> tuple[np.ndarray, np.ndarray]:
-    """Per-channel mean and std (floored) of the IMU windows of the training flights."""
-    x = np.concatenate([s.imu.reshape(-1, 6) for s in seqs]).astype(np.float64)
+def _imu_stats(seqs: list[FlightSequence], calibration: str) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel mean and std (floored) of the IMU windows of the training flights, as the model takes
+    them (calibrated or not, TIOFormerConfig.imu_calibration)."""
+    x = np.concatenate([(s.imu.astype(np.float64) - (s.imu_offset if calibration == "at_rest" else 0.0)).reshape(-1, 6)
+                        for s in seqs])
     # Floors keep near-constant channels (a hovering flight's gyro) from being blown up:
     # 0.05 rad/s and 0.2 m/s^2, a few times the BMI088 white noise at 200 Hz (DESIGN section 5).
     floor = np.array([0.05, 0.05, 0.05, 0.2, 0.2, 0.2])
@@ -166,16 +169,19 @@ def _imu_stats(seqs: list[FlightSequence]) -> tuple[np.ndarray, np.ndarray]:
 def _forward(model: TIOFormer, batch: dict, device: torch.device) -> dict:
     range_m, a = batch["range_m"].to(device), batch["A"].to(device)
     x = preprocess.preprocess_sequence(range_m, a)
-    return model(x, batch["imu"].to(device), preprocess.view_validity(a[:, 1:]))
+    imu = model_imu(batch["imu"].to(device), batch["imu_offset"].to(device), model.config.imu_calibration)
+    return model(x, imu, preprocess.view_validity(a[:, 1:]))
 
 
-def _load_matching(path, model_config: TIOFormerConfig, device: torch.device, verb: str) -> tuple[TIOFormer, dict]:
-    """(model, extra) of a checkpoint holding `model_config`; ValueError "cannot <verb> <path>: ..." otherwise."""
+def _load_matching(path, model_config: TIOFormerConfig, device: torch.device, verb: str,
+                   free: tuple[str, ...] = ()) -> tuple[TIOFormer, dict]:
+    """(model, extra) of a checkpoint holding `model_config` (up to the config fields named in `free`, which
+    leave the weights' shapes alone); ValueError "cannot <verb> <path>: ..." otherwise."""
     try:
         model, extra = load_checkpoint(path, map_location=device)
     except (ValueError, FileNotFoundError) as e:
         raise ValueError(f"cannot {verb} {path}: {e}") from e
-    if model.config != model_config:
+    if replace(model.config, **{k: getattr(model_config, k) for k in free}) != model_config:
         raise ValueError(f"cannot {verb} {path}: it holds a different model config ({model.config})")
     return model, extra
 
@@ -249,8 +255,9 @@ def train(
         progress: show a tqdm bar per epoch.
         resume: continue from ``out_dir/last.pt`` when it exists (weights, optimiser, counters, history,
             RNG); a fresh run otherwise. ``config.epochs`` may be raised to extend a finished run.
-        init_checkpoint: start a fresh run from this checkpoint's weights (same model config; its IMU
-            normalisation is kept): fine-tuning with another objective or schedule. Ignored on resume.
+        init_checkpoint: start a fresh run from this checkpoint's weights (same model config, except that
+            its imu_calibration may differ; its IMU normalisation is kept): fine-tuning with another
+            objective, schedule or IMU calibration. Ignored on resume.
 
     Returns:
         dict: ``best_path``, ``last_path``, ``best_epoch``, ``best_val`` (the validation figures of
@@ -295,9 +302,9 @@ def train(
     torch.manual_seed(config.seed)
     model = TIOFormer(model_config).to(device)
     if config.imu_normalization == "data":
-        model.set_imu_normalization(*_imu_stats(train_seqs))
+        model.set_imu_normalization(*_imu_stats(train_seqs, model_config.imu_calibration))
     if init_checkpoint is not None and not (resume and last_path.exists()):
-        start, _ = _load_matching(init_checkpoint, model_config, device, "start from")
+        start, _ = _load_matching(init_checkpoint, model_config, device, "start from", free=("imu_calibration",))
         model.load_state_dict(start.state_dict())
     optimizer = torch.optim.AdamW(_param_groups(model, config.weight_decay), lr=config.lr)
     # train_wall_s: seconds spent in epochs (training and validation), summed over every resume.

@@ -5,12 +5,13 @@ import pytest
 import torch
 
 from estimator import StreamingOdometry, TIOFormerConfig, load_pretrained
-from estimator.checkpoint import CHECKPOINT_DIR
+from estimator.checkpoint import CHECKPOINT_DIR, PRETRAINED_CONFIG
 
 
-def test_shipped_checkpoint_loads_with_the_default_architecture():
+def test_shipped_checkpoint_loads_with_the_default_architecture_on_calibrated_imu():
     model = load_pretrained()
-    assert model.config == TIOFormerConfig()
+    assert model.config == PRETRAINED_CONFIG
+    assert PRETRAINED_CONFIG == TIOFormerConfig(imu_calibration="at_rest")
     assert not model.training
     assert abs(model.num_parameters() - 1.117e6) / 1.117e6 < 0.1
 

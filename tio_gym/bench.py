@@ -59,13 +59,14 @@ def paper_collection_wall_time(workers: int = 2) -> Figure:
 
 
 def _bench_model():
-    """The shipped estimator if present, else the default configuration untrained (same cost)."""
-    from estimator import TIOFormer, TIOFormerConfig, load_pretrained
+    """The shipped estimator if present, else its configuration untrained (same cost)."""
+    from estimator import TIOFormer, load_pretrained
+    from estimator.checkpoint import PRETRAINED_CONFIG
 
     try:
         return load_pretrained(), "shipped"
     except FileNotFoundError:
-        return TIOFormer(TIOFormerConfig()).eval(), "untrained default config"
+        return TIOFormer(PRETRAINED_CONFIG).eval(), "untrained shipped config"
 
 
 def _raw_stream(steps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

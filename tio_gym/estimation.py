@@ -16,6 +16,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from estimator.checkpoint import PRETRAINED_CONFIG
 from estimator.data import FlightSequence
 from estimator.model import TIOFormerConfig
 from tio_gym.dataset import DatasetError, read_attrs, split_files
@@ -36,14 +37,16 @@ class Variant:
 # Table labels of the input ablations (estimator.evaluate.INPUT_ABLATIONS).
 ABLATION_LABELS = {"imu_at_rest": "IMU held at rest (inference)", "tof_static": "ToF without motion (inference)"}
 # The paper's method, its baselines (Table I) and the ablations the stress sweeps need.
+# Every variant that reads the IMU takes it calibrated at rest (estimator.imu_calibration).
+_CAL = dict(imu_calibration="at_rest")
 VARIANTS: dict[str, Variant] = {v.name: v for v in (
-    Variant("tio_former", "TIO-Former", TIOFormerConfig()),
-    Variant("naive", "Naive ToF+IMU", TIOFormerConfig(fusion="concat", memory="none")),
-    Variant("imu_only", "IMU-only (learned)", TIOFormerConfig(inputs="imu_only")),
+    Variant("tio_former", "TIO-Former", PRETRAINED_CONFIG),
+    Variant("naive", "Naive ToF+IMU", TIOFormerConfig(fusion="concat", memory="none", **_CAL)),
+    Variant("imu_only", "IMU-only (learned)", TIOFormerConfig(inputs="imu_only", **_CAL)),
     Variant("tof_only", "ToF-only", TIOFormerConfig(inputs="tof_only")),
-    Variant("concat", "TIO-Former, concat fusion", TIOFormerConfig(fusion="concat")),
-    Variant("no_aug", "TIO-Former, no augmentation", TIOFormerConfig(), augment=False),
-    Variant("concat_no_aug", "TIO-Former, concat fusion, no augmentation", TIOFormerConfig(fusion="concat"),
+    Variant("concat", "TIO-Former, concat fusion", TIOFormerConfig(fusion="concat", **_CAL)),
+    Variant("no_aug", "TIO-Former, no augmentation", PRETRAINED_CONFIG, augment=False),
+    Variant("concat_no_aug", "TIO-Former, concat fusion, no augmentation", TIOFormerConfig(fusion="concat", **_CAL),
             augment=False),
 )}
 
@@ -71,7 +74,8 @@ def load_split(folder: str | os.PathLike, split: str) -> list[FlightSequence]:
 def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike], out_dir: str | os.PathLike, epochs: int,
                   seed: int = 0, resume: bool = False, ship: bool = False, progress: bool = True,
                   max_steps_per_epoch: int | None = None, threads: int = 2, aux_start: float = 0.35,
-                  aux_full: float = 0.65, init: str | os.PathLike | None = None, lr: float = 1e-3) -> dict[str, Any]:
+                  aux_full: float = 0.65, init: str | os.PathLike | None = None, lr: float = 1e-3,
+                  imu_calibration: str | None = None) -> dict[str, Any]:
     """Train one named variant on a dataset's train split (validating on val); optionally copy the best
     checkpoint into estimator/checkpoints/<variant>.pt with the training summary beside it.
 
@@ -79,7 +83,9 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
     aux_start / aux_full: the curriculum of the auxiliary loss terms (TrainConfig.aux_start_frac /
     aux_full_frac); 1 and 1 train on L_step alone (the paper's single-step ablation).
     init: a checkpoint of the same architecture to start from (fine-tuning), recorded in the summary.
-    lr: peak AdamW learning rate (TrainConfig.lr; a fine-tune usually wants less than the default 1e-3)."""
+    lr: peak AdamW learning rate (TrainConfig.lr; a fine-tune usually wants less than the default 1e-3).
+    imu_calibration: TIOFormerConfig.imu_calibration for this run (default: the variant's own); an init
+    checkpoint may differ in it."""
     from estimator.train import TrainConfig, train
 
     if variant not in VARIANTS:
@@ -99,8 +105,9 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
     init_from = None
     if init_info is not None and init_info.is_file():
         init_from = {k: v for k, v in json.loads(init_info.read_text()).items() if k != "history"}
+    model_config = v.model if imu_calibration is None else dataclasses.replace(v.model, imu_calibration=imu_calibration)
     t0 = time.perf_counter()
-    summary = train(v.model, train_seqs, val_seqs, out, cfg, progress=progress, resume=resume, init_checkpoint=init)
+    summary = train(model_config, train_seqs, val_seqs, out, cfg, progress=progress, resume=resume, init_checkpoint=init)
     summary = {"variant": variant, "data": " ".join(str(f) for f in folders), "train_flights": len(train_seqs),
                "val_flights": len(val_seqs), "wall_s": time.perf_counter() - t0,
                "init": None if init is None else str(init), "init_from": init_from, "resumed": bool(resume), **summary}
@@ -211,6 +218,11 @@ def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: 
     return report
 
 
+def _imu_calibration(summary: dict[str, Any]) -> str:
+    """The imu_calibration of a training summary's model (summaries from before the option: 'none')."""
+    return summary["model_config"].get("imu_calibration", "none")
+
+
 def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike = CHECKPOINT_DIR) -> Path:
     """Write checkpoint_dir/MODEL_CARD.md: data, commands, training figures and the test-split table from
     `evaluate_all`'s report (re-made by `tio-gym eval-estimator --data DIR --model-card`)."""
@@ -235,7 +247,9 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
                 lines.append(f"tio-gym train-estimator --data {run['data']} --variant {name} --epochs {tc['epochs']} "
                              f"--aux-start {tc['aux_start_frac']:g} --aux-full {tc['aux_full_frac']:g}"
                              + (f" --lr {tc['lr']:g}" if tc["lr"] != 1e-3 else "")
-                             + (f" --init {run['init']}" if run.get("init") else "") + " --ship")
+                             + (f" --init {run['init']}" if run.get("init") else "")
+                             + (f" --imu-calibration {cal}" if (cal := _imu_calibration(run)) != VARIANTS[name].model.imu_calibration
+                                else "") + " --ship")
     lines += [f"tio-gym eval-estimator --data {report['data']} --model-card", "```", "",
               "## Training", "",
               "| checkpoint | model | augmentation | parameters | epochs (per run) | optimiser steps (per run) | best epoch of the last run (val ATE) | "
@@ -248,7 +262,8 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
         # time of the process that finished the run.
         wall = sum(r.get("train_wall_s", r.get("wall_s", float("nan"))) for r in runs)
         partial = any(r.get("resumed") and "train_wall_s" not in r for r in runs)
-        lines.append(f"| `{name}.pt` | fusion {m['fusion']}, memory {m['memory']}, inputs {m['inputs']} | "
+        lines.append(f"| `{name}.pt` | fusion {m['fusion']}, memory {m['memory']}, inputs {m['inputs']}, IMU "
+                     f"{'calibrated at rest' if _imu_calibration(s) == 'at_rest' else 'as measured'} | "
                      f"{'yes' if s['train_config'].get('augment', True) else 'no'} | {s['num_parameters']:,} | "
                      + " + ".join(str(r["epochs_run"]) for r in runs) + " | "
                      + " + ".join(str(r["global_step"]) for r in runs) + f" | {s['best_epoch']} "
