@@ -28,7 +28,7 @@ from envs.rotations import quat_to_yaw
 from envs.scenes import SCENE_NAMES
 from envs.simulation import Frame, SimConfig, Simulation
 from envs.state_source import ESTIMATOR_RUNTIMES, FrameBatch, make_state_source, STATE_SOURCES
-from envs.tasks import make_task
+from envs.tasks import FLIGHT_BAND_M, check_band, make_task
 from envs.tof import STATUS_NEW, STATUS_VALID
 
 STATE_DIM = 13  # est pos (3), est vel (3), est quat (4), target relative to the estimated pose (3)
@@ -40,6 +40,7 @@ class FlightConfig:
     """Episode settings shared by the tasks (units per field)."""
 
     start_margin_m: float = 0.5  # m, clearance of the start point from every surface
+    start_z_range_m: tuple[float, float] = FLIGHT_BAND_M  # m, heights the start point is drawn in
     diverge_m: float = 1.0  # m, true estimate error |p_est - p_true| that ends an episode
     failure_penalty: float = 10.0  # reward subtracted on a crash, leaving the room or a diverged estimate
     max_obs_speed_mps: float = 5.0  # m/s, estimated velocities are clipped to this in the observation
@@ -52,6 +53,7 @@ class FlightConfig:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "start_z_range_m", check_band("FlightConfig.start_z_range_m", self.start_z_range_m))
         for name in ("start_margin_m", "diverge_m", "max_obs_speed_mps"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
@@ -147,7 +149,7 @@ class FlightBatch:
         """Start slot i's next flight from rng (its start pose, task and noise seeds)."""
         sim_seed, degradation_seed = (int(x) for x in rng.integers(0, 2**63 - 1, size=2))
         sim = self.sims[i]
-        start = sim.scene.sample_free(rng, self.config.start_margin_m)[0]
+        start = sim.scene.sample_free(rng, self.config.start_margin_m, z_range=self.config.start_z_range_m)[0]
         yaw = float(rng.uniform(-math.pi, math.pi))
         self.loops[i].reset(start, yaw, t=-1.0 / self.sim_config.tof_hz)
         frame = sim.reset(start, yaw, self.loops[i], seed=sim_seed, controller_sees_truth=False)

@@ -11,7 +11,12 @@ Actions are four numbers in [-1, 1]:
 
 - ``velocity`` mode (default): (vx, vy, vz, yaw rate) in the heading frame of the estimated pose
   (x forward, y left, z up, level), scaled by ActionConfig's limits; the yaw setpoint integrates the
-  yaw-rate command.
+  yaw-rate command. The commanded velocity reaches the controller through a reference shaper: a critically
+  damped second-order filter (ActionConfig.reference_omega_rad_s) whose acceleration and jerk are bounded
+  (max_accel_mps2, max_jerk_mps3), its velocity and acceleration fed to the controller as setpoint and
+  feed-forward. A step in the command would otherwise bank the drone at up to 2 rad/s within a frame, far
+  outside the flights the estimator learnt from (the collector's trajectories: acceleration under 1.5 m/s^2,
+  body rates under 0.4 rad/s); with the shaper a full-scale step banks at about 0.3 rad/s.
 - ``position`` mode: (dx, dy, dz, dyaw), a setpoint offset from the estimated pose in its heading
   frame, scaled by pos_step_m and yaw_step_rad, fixed over the frame.
 """
@@ -43,6 +48,13 @@ class ActionConfig:
     pos_step_m: float = 1.0  # m, largest setpoint offset per axis in position mode
     yaw_step_rad: float = math.pi / 4.0  # rad, largest heading offset in position mode
     max_yaw_lead_rad: float = 0.5  # rad, velocity mode: the yaw setpoint stays this close to the estimated yaw
+    # Velocity mode's reference shaper (module docstring). 1.5 m/s^2 is the collector's acceleration bound
+    # (policies.trajectories.RandomFlightConfig.a_max); 3 m/s^3 of jerk tilts the thrust at 3 / 9.81 = 0.3 rad/s,
+    # within the body rates of the collected flights (under 0.39 rad/s, the model card's data). 2 rad/s
+    # settles a velocity step in about 2.4 s (95 %).
+    reference_omega_rad_s: float = 2.0  # rad/s, natural frequency of the critically damped shaper
+    max_accel_mps2: float = 1.5  # m/s^2, bound on the reference's acceleration (norm)
+    max_jerk_mps3: float = 3.0  # m/s^3, bound on the reference's jerk (norm)
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -94,6 +106,7 @@ class OnboardLoop:
         self._t = float(t)
         self._pos_sp: np.ndarray | None = self._pos.copy()
         self._vel_sp = np.zeros(3)
+        self._vel_ref, self._acc_ref = np.zeros(3), np.zeros(3)  # the shaper's state, world [m/s], [m/s^2]
         self._yaw_sp0, self._yaw_rate = float(yaw), 0.0
 
     def set_state(self, pos: np.ndarray, vel: np.ndarray, quat: np.ndarray, t: float) -> None:
@@ -119,6 +132,16 @@ class OnboardLoop:
             self._yaw_sp0 = self._yaw + float(action[3]) * cfg.yaw_step_rad
             self._yaw_rate = 0.0
 
+    def _shape_reference(self) -> None:
+        """Advance the velocity reference one tick towards the command (critically damped, bounded)."""
+        cfg, dt = self.action_config, self.dt
+        w = cfg.reference_omega_rad_s
+        jerk = w * w * (self._vel_sp - self._vel_ref) - 2.0 * w * self._acc_ref
+        jerk *= min(1.0, cfg.max_jerk_mps3 / max(float(np.linalg.norm(jerk)), 1e-12))
+        self._acc_ref += jerk * dt
+        self._acc_ref *= min(1.0, cfg.max_accel_mps2 / max(float(np.linalg.norm(self._acc_ref)), 1e-12))
+        self._vel_ref += self._acc_ref * dt
+
     def _yaw_setpoint(self, t: float) -> float:
         return self._yaw_sp0 + self._yaw_rate * (t - self._t)
 
@@ -128,5 +151,10 @@ class OnboardLoop:
         if calibrating:  # keep still for the gyro-bias calibration: torque-free hover, no feedback
             return self._hover_rpm
         pos = self._pos + self._vel * (t - self._t)
-        target = Setpoint(pos=self._pos_sp, vel=self._vel_sp, yaw=self._yaw_setpoint(t), yaw_rate=self._yaw_rate)
+        if self._pos_sp is None:
+            self._shape_reference()
+            target = Setpoint(vel=self._vel_ref.copy(), acc=self._acc_ref.copy(), yaw=self._yaw_setpoint(t),
+                              yaw_rate=self._yaw_rate)
+        else:
+            target = Setpoint(pos=self._pos_sp, vel=self._vel_sp, yaw=self._yaw_setpoint(t), yaw_rate=self._yaw_rate)
         return self.controller.compute(pos, self._vel, quat, gyro, target, self.dt)

@@ -141,15 +141,20 @@ class Scene:
         leave = np.minimum(tmax.min(axis=1), 1.0)
         return not bool(np.any(enter < leave))
 
-    def sample_free(self, rng: np.random.Generator, margin: float = 0.0, n: int = 1) -> np.ndarray:
+    def sample_free(self, rng: np.random.Generator, margin: float = 0.0, n: int = 1,
+                    z_range: tuple[float, float] | None = None) -> np.ndarray:
         """n points (n, 3) [m] drawn uniformly from the free space with `margin` [m] (rejection
-        sampling); ValueError if the free space with that margin is (nearly) empty."""
+        sampling), at heights within z_range (z_min, z_max) [m] when given; ValueError if that free space
+        is (nearly) empty."""
         if n < 1:
             raise ValueError(f"sample_free: n={n} must be >= 1")
         lo = self.bounds_lo + margin
         hi = self.bounds_hi - margin
+        if z_range is not None:
+            lo[2], hi[2] = max(lo[2], float(z_range[0])), min(hi[2], float(z_range[1]))
         if np.any(hi <= lo):
-            raise ValueError(f"sample_free: margin={margin} m leaves no interior in scene {self.name!r}")
+            raise ValueError(f"sample_free: margin={margin} m and z_range={z_range} leave no interior in scene "
+                             f"{self.name!r}")
         out: list[np.ndarray] = []
         count = 0
         batch = max(256, 4 * n)

@@ -15,11 +15,29 @@ from envs.scenes import Scene
 
 TASK_NAMES = ("hover", "waypoints", "explore")
 REACH_RADIUS_M = 0.25  # m, a target counts as reached within this true distance (issue 4)
+# m, heights of the starts, targets and waypoints: the band of the collector's random flights
+# (policies.trajectories.RandomFlightConfig.z_range), so that the envs fly where the estimator was trained (its
+# training flights lie between 0.56 and 1.95 m, 1st to 99th percentile). A room's full height would
+# put half the targets of a 2.6-3 m room above that, where the views see other things (the ceiling within
+# reach, the floor's far zones lost).
+FLIGHT_BAND_M = (0.5, 2.0)
+
+
+def check_band(owner: str, band: object) -> tuple[float, float]:
+    """band as (z_min, z_max) floats [m]; ValueError unless 0 <= z_min < z_max, both finite."""
+    ok = isinstance(band, (tuple, list)) and len(band) == 2 and all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in band)
+    if not ok or not 0.0 <= band[0] < band[1]:
+        raise ValueError(f"{owner}={band!r}: expected (z_min, z_max) in m with 0 <= z_min < z_max")
+    return float(band[0]), float(band[1])
 
 
 def _positive(obj: object) -> None:
     for f in fields(obj):
         v = getattr(obj, f.name)
+        if f.name == "z_range_m":
+            object.__setattr__(obj, f.name, check_band(f"{type(obj).__name__}.z_range_m", v))
+            continue
         if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise ValueError(f"{type(obj).__name__}.{f.name}={v!r}: expected a finite value > 0")
 
@@ -31,6 +49,7 @@ class HoverConfig:
     target_radius_m: float = 1.0  # m, the target is a free point at most this far from the start
     error_scale_m: float = 1.0  # m, reward per step is max(0, 1 - |true error| / error_scale_m)
     margin_m: float = 0.4  # m, clearance of the target from every surface
+    z_range_m: tuple[float, float] = FLIGHT_BAND_M  # m, heights the target is drawn in
 
     def __post_init__(self) -> None:
         _positive(self)
@@ -44,6 +63,7 @@ class WaypointsConfig:
     min_leg_m: float = 1.0  # m, shortest distance between consecutive waypoints
     max_leg_m: float = 2.5  # m, longest
     margin_m: float = 0.4  # m, clearance of every waypoint and of each straight leg from every surface
+    z_range_m: tuple[float, float] = FLIGHT_BAND_M  # m, heights the waypoints are drawn in
     reach_bonus: float = 10.0  # reward when a waypoint is reached
     progress_gain: float = 1.0  # reward per metre of true distance gained towards the current waypoint
 
@@ -91,7 +111,8 @@ class HoverTask(Task):
     def reset(self, rng: np.random.Generator, scene: Scene, start: np.ndarray, est_start: np.ndarray) -> None:
         c = self.config
         cand = start + rng.uniform(-c.target_radius_m, c.target_radius_m, size=(256, 3))
-        ok = scene.is_free(cand, c.margin_m) & (np.linalg.norm(cand - start, axis=1) <= c.target_radius_m)
+        in_band = (cand[:, 2] >= c.z_range_m[0]) & (cand[:, 2] <= c.z_range_m[1])
+        ok = scene.is_free(cand, c.margin_m) & in_band & (np.linalg.norm(cand - start, axis=1) <= c.target_radius_m)
         reachable = (i for i in np.flatnonzero(ok) if scene.segment_free(start, cand[i], c.margin_m))
         i = next(reachable, None)
         self.goal = np.array(start, dtype=np.float64) if i is None else cand[i]
@@ -116,7 +137,7 @@ class WaypointsTask(Task):
         points, last = [], np.array(start, dtype=np.float64)
         for _ in range(c.count):
             for _attempt in range(20):
-                cand = scene.sample_free(rng, c.margin_m, n=64)
+                cand = scene.sample_free(rng, c.margin_m, n=64, z_range=c.z_range_m)
                 d = np.linalg.norm(cand - last, axis=1)
                 idx = np.flatnonzero((d >= c.min_leg_m) & (d <= c.max_leg_m))
                 idx = [i for i in idx if scene.segment_free(last, cand[i], c.margin_m)]

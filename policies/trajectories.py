@@ -32,6 +32,8 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from envs.tasks import FLIGHT_BAND_M
+
 if TYPE_CHECKING:
     from envs.scenes import Scene
 
@@ -207,7 +209,7 @@ class RandomFlightConfig:
     a_max: float = 1.5  # m/s^2, acceleration limit (exact: B-spline hull bound)
     mean_speed: float = 0.25  # m/s, target mean speed over the flight (paper: 0.231 m/s)
     margin: float = 0.3  # m, clearance from every box
-    z_range: tuple[float, float] = (0.5, 2.0)  # m, altitude band of the waypoints (clipped to the room)
+    z_range: tuple[float, float] = FLIGHT_BAND_M  # m, altitude band of the waypoints (clipped to the room); the envs' band
     leg_length_range: tuple[float, float] = (0.5, 3.0)  # m, distance between consecutive waypoints
     stop_prob: float = 0.4  # probability that a waypoint is a hover stop (turns over 120 deg always are)
     cruise_frac_min: float = 0.15  # fraction of v_max: slowest cruise speed of a leg

@@ -179,6 +179,58 @@ def test_waypoints_are_free_space_chains_reached_on_true_error():
     assert info["waypoint_index"] == 1 and r1 > 10 and not done
 
 
+def test_starts_targets_and_waypoints_lie_in_the_collectors_altitude_band():
+    from envs.tasks import FLIGHT_BAND_M, HoverTask
+
+    lo, hi = FLIGHT_BAND_M
+    for cls in (HoverEnv, WaypointsEnv):
+        env = make_env(cls, "ground_truth", scene="office")
+        for seed in range(6):
+            env.reset(seed=seed)
+            task = env.flights.tasks[0]
+            pts = [env.flights.frames[0].truth.pos] + (list(task.waypoints) if isinstance(task, WaypointsTask)
+                                                        else [task.goal] if isinstance(task, HoverTask) else [])
+            assert all(lo <= p[2] <= hi for p in pts), (cls.__name__, seed, [round(float(p[2]), 2) for p in pts])
+        env.close()
+    with pytest.raises(ValueError, match="start_z_range_m"):
+        FlightConfig(start_z_range_m=(2.0, 1.0))
+    with pytest.raises(ValueError, match="no interior"):
+        env.flights.scene.sample_free(np.random.default_rng(0), 0.4, z_range=(5.0, 6.0))
+
+
+def test_velocity_commands_reach_the_controller_through_a_bounded_smooth_reference():
+    from envs.onboard import ActionConfig, OnboardLoop
+    from envs.quadrotor import QuadrotorParams
+
+    cfg = ActionConfig()
+    loop = OnboardLoop(QuadrotorParams(), action=cfg)
+    loop.reset(np.zeros(3), 0.0)
+    loop.set_action(np.array([1.0, -1.0, 1.0, 0.0]))  # full-scale step: (1, -1, 0.5) m/s
+    vel, acc = [], []
+    for _ in range(int(6.0 / loop.dt)):
+        loop._shape_reference()
+        vel.append(loop._vel_ref.copy())
+        acc.append(loop._acc_ref.copy())
+    vel, acc = np.array(vel), np.array(acc)
+    jerk = np.diff(acc, axis=0) / loop.dt
+    assert np.linalg.norm(acc, axis=1).max() <= cfg.max_accel_mps2 + 1e-9
+    assert np.linalg.norm(jerk, axis=1).max() <= cfg.max_jerk_mps3 + 1e-6
+    np.testing.assert_allclose(vel[-1], [1.0, -1.0, 0.5], atol=0.01)  # settled after 6 s
+    assert np.all(np.abs(vel).max(axis=0) <= np.array([1.0, 1.0, 0.5]) * 1.01)  # no overshoot to speak of
+    # On the truth, a full-scale forward step banks the drone gently: body rates within the collected flights'.
+    env = make_env(HoverEnv, "ground_truth", scene="empty_room")
+    env.reset(seed=0)
+    sim = env.flights.sims[0]
+    rates = []
+    for _ in range(20):
+        *_, term, trunc, _info = env.step(np.array([1.0, 0.0, 0.0, 0.0], dtype=np.float32))
+        if term or trunc:  # the wall ahead ends the episode, with the impact's rates
+            break
+        rates.append(np.abs(sim.quad.state().omega_body[:2]).max())
+    assert len(rates) >= 10 and max(rates) < 0.5  # an unshaped step banks at about 2 rad/s
+    env.close()
+
+
 def test_explore_rewards_new_voxels_once():
     env = make_env(ExploreEnv, "ground_truth")
     env.reset(seed=0)
