@@ -11,12 +11,14 @@ Actions are four numbers in [-1, 1]:
 
 - ``velocity`` mode (default): (vx, vy, vz, yaw rate) in the heading frame of the estimated pose
   (x forward, y left, z up, level), scaled by ActionConfig's limits; the yaw setpoint integrates the
-  yaw-rate command. The commanded velocity reaches the controller through a reference shaper: a critically
-  damped second-order filter (ActionConfig.reference_omega_rad_s) whose acceleration and jerk are bounded
-  (max_accel_mps2, max_jerk_mps3), its velocity and acceleration fed to the controller as setpoint and
-  feed-forward. A step in the command would otherwise bank the drone at up to 2 rad/s within a frame, far
-  outside the flights the estimator learnt from (the collector's trajectories: acceleration under 1.5 m/s^2,
-  body rates under 0.4 rad/s); with the shaper a full-scale step banks at about 0.3 rad/s.
+  yaw-rate command. With ActionConfig.reference_shaping the commanded velocity reaches the controller
+  through a reference shaper: a critically damped second-order filter (reference_omega_rad_s) whose
+  acceleration and jerk are bounded (max_accel_mps2, max_jerk_mps3), its velocity and acceleration fed to
+  the controller as setpoint and feed-forward. Unshaped, a step in the command banks the drone at up to
+  2 rad/s within a frame, far outside the flights the estimator learnt from (the collector's trajectories:
+  acceleration under 1.5 m/s^2, body rates under 0.4 rad/s); shaped, a full-scale step banks at about
+  0.3 rad/s. It is off by default: the shipped PPO policies and the reactive explorer were tuned on the
+  unshaped loop and crash more often through its lag (`policies/pretrained/POLICY_CARD.md`).
 - ``position`` mode: (dx, dy, dz, dyaw), a setpoint offset from the estimated pose in its heading
   frame, scaled by pos_step_m and yaw_step_rad, fixed over the frame.
 """
@@ -52,6 +54,7 @@ class ActionConfig:
     # (policies.trajectories.RandomFlightConfig.a_max); 3 m/s^3 of jerk tilts the thrust at 3 / 9.81 = 0.3 rad/s,
     # within the body rates of the collected flights (under 0.39 rad/s, the model card's data). 2 rad/s
     # settles a velocity step in about 2.4 s (95 %).
+    reference_shaping: bool = False  # velocity mode: pass the command through the shaper below
     reference_omega_rad_s: float = 2.0  # rad/s, natural frequency of the critically damped shaper
     max_accel_mps2: float = 1.5  # m/s^2, bound on the reference's acceleration (norm)
     max_jerk_mps3: float = 3.0  # m/s^3, bound on the reference's jerk (norm)
@@ -59,7 +62,11 @@ class ActionConfig:
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
+            if f.name == "reference_shaping":
+                if not isinstance(v, bool):
+                    raise ValueError(f"ActionConfig.reference_shaping={v!r}: expected True or False")
+                continue
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
                 raise ValueError(f"ActionConfig.{f.name}={v!r}: expected a finite value > 0")
 
 
@@ -151,7 +158,7 @@ class OnboardLoop:
         if calibrating:  # keep still for the gyro-bias calibration: torque-free hover, no feedback
             return self._hover_rpm
         pos = self._pos + self._vel * (t - self._t)
-        if self._pos_sp is None:
+        if self._pos_sp is None and self.action_config.reference_shaping:
             self._shape_reference()
             target = Setpoint(vel=self._vel_ref.copy(), acc=self._acc_ref.copy(), yaw=self._yaw_setpoint(t),
                               yaw_rate=self._yaw_rate)

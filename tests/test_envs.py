@@ -202,7 +202,7 @@ def test_velocity_commands_reach_the_controller_through_a_bounded_smooth_referen
     from envs.onboard import ActionConfig, OnboardLoop
     from envs.quadrotor import QuadrotorParams
 
-    cfg = ActionConfig()
+    cfg = ActionConfig(reference_shaping=True)
     loop = OnboardLoop(QuadrotorParams(), action=cfg)
     loop.reset(np.zeros(3), 0.0)
     loop.set_action(np.array([1.0, -1.0, 1.0, 0.0]))  # full-scale step: (1, -1, 0.5) m/s
@@ -217,17 +217,26 @@ def test_velocity_commands_reach_the_controller_through_a_bounded_smooth_referen
     assert np.linalg.norm(jerk, axis=1).max() <= cfg.max_jerk_mps3 + 1e-6
     np.testing.assert_allclose(vel[-1], [1.0, -1.0, 0.5], atol=0.01)  # settled after 6 s
     assert np.all(np.abs(vel).max(axis=0) <= np.array([1.0, 1.0, 0.5]) * 1.01)  # no overshoot to speak of
-    # On the truth, a full-scale forward step banks the drone gently: body rates within the collected flights'.
-    env = make_env(HoverEnv, "ground_truth", scene="empty_room")
-    env.reset(seed=0)
-    sim = env.flights.sims[0]
-    rates = []
-    for _ in range(20):
-        *_, term, trunc, _info = env.step(np.array([1.0, 0.0, 0.0, 0.0], dtype=np.float32))
-        if term or trunc:  # the wall ahead ends the episode, with the impact's rates
-            break
-        rates.append(np.abs(sim.quad.state().omega_body[:2]).max())
-    assert len(rates) >= 10 and max(rates) < 0.5  # an unshaped step banks at about 2 rad/s
+    # On the truth, a full-scale forward step banks the drone gently when shaped: body rates within the
+    # collected flights' (under 0.4 rad/s), against about 2 rad/s unshaped (the default).
+    peaks = []
+    for shaped in (True, False):
+        env = make_env(HoverEnv, "ground_truth", scene="empty_room",
+                       flight_config=FlightConfig(action=ActionConfig(reference_shaping=shaped)))
+        env.reset(seed=0)
+        sim = env.flights.sims[0]
+        rates = []
+        for _ in range(12):
+            *_, term, trunc, _info = env.step(np.array([1.0, 0.0, 0.0, 0.0], dtype=np.float32))
+            if term or trunc:  # a wall ahead ends the episode, with the impact's rates
+                break
+            rates.append(np.abs(sim.quad.state().omega_body[:2]).max())
+        assert len(rates) >= 8
+        peaks.append(max(rates))
+        env.close()
+    assert peaks[0] < 0.5 < 1.0 < peaks[1]
+    with pytest.raises(ValueError, match="reference_shaping"):
+        ActionConfig(reference_shaping=1)
     env.close()
 
 

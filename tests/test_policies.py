@@ -175,12 +175,14 @@ def test_fly_cli_writes_results_table_and_plots(tmp_path):
 def test_fly_max_tilt_bounds_how_hard_the_onboard_loop_banks(tmp_path):
     kw = dict(max_episode_steps=150, task_params=SHORT_COURSE, plots=0, progress=False, seed=3)
     free = fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "a", **kw)["episodes"][0]
-    held = fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "b", max_tilt_deg=4.0,
+    held = fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "b", max_tilt_deg=6.0,
                **kw)["episodes"][0]
-    # The reference shaper keeps the default flight under about 10 deg; the 35 deg limit does not bind.
-    assert 5.0 < free["max_tilt_deg"] < 12.0
-    # The limit bounds the commanded thrust direction; the attitude loop overshoots it by 2-3 deg.
-    assert held["max_tilt_deg"] < min(6.5, free["max_tilt_deg"] - 0.8) and held["success"]  # still reaches the course
+    shaped = fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "d",
+                 reference_shaping=True, **kw)["episodes"][0]
+    assert free["max_tilt_deg"] > 15.0  # the default 35 deg limit lets the cascade bank hard
+    # The limit bounds the commanded thrust direction; the attitude loop overshoots it by a few degrees.
+    assert held["max_tilt_deg"] < 12.0 and held["success"]  # a gentler flight still reaches the course
+    assert shaped["max_tilt_deg"] < 12.0 and shaped["success"]  # so does a shaped one
     with pytest.raises(ValueError, match="max_tilt_deg"):
         fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "c", max_tilt_deg=95.0, **kw)
 

@@ -241,6 +241,9 @@ def _fly_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--velocity-tau-s", type=_nonnegative_float, default=0.0,
                    help="time constant in s of a low-pass on the estimator's frame-difference velocity "
                         "(default 0: none)")
+    p.add_argument("--reference-shaping", action="store_true",
+                   help="pass velocity commands through the onboard loop's bounded reference shaper "
+                        "(1.5 m/s^2, 3 m/s^3): flights within the estimator's training envelope")
 
 
 @command("fly", "closed-loop episodes of a policy in an env: success, crashes, true error, ATE, coverage",
@@ -252,7 +255,8 @@ def fly_cmd(args: argparse.Namespace) -> dict[str, Any]:
                  args.out, max_episode_steps=args.max_steps, task_params=_task_params(args.task_params),
                  estimator_checkpoint=args.estimator_checkpoint, plots=args.plots,
                  estimator_runtime=args.estimator_runtime, max_tilt_deg=args.max_tilt_deg,
-                 max_speed_mps=args.max_speed, velocity_tau_s=args.velocity_tau_s)
+                 max_speed_mps=args.max_speed, velocity_tau_s=args.velocity_tau_s,
+                 reference_shaping=args.reference_shaping)
     print(report.pop("table"))
     print(f"results.json, table.md and {len(report['plots'])} plots in {args.out}")
     return report
