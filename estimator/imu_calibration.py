@@ -5,7 +5,7 @@ is reset at a known pose and consumes frame 0 as its previous frame; the env hol
 that frame for the attitude filter's gyro calibration, envs/attitude.py). At rest the IMU should read
 IMU_AT_REST = (0, 0, 0) rad/s and (0, 0, +g) m/s^2, so the mean of frame 0's 8x6 window minus IMU_AT_REST
 is the flight's turn-on bias (BMI088: +-1 deg/s gyro, +-20 mg accelerometer, envs/imu.py) up to the
-window's white noise (about 0.007 m/s^2 and 0.02 deg/s per axis over 1/15 s at 200 Hz).
+window's white noise (about 0.007 m/s^2 and 0.001 rad/s per axis over 1/15 s at 200 Hz).
 
 Why it matters: a quadrotor's accelerometer reads thrust and rotor drag only, and the horizontal rotor
 drag, 0.17 m/s^2 per m/s of body velocity here (envs/quadrotor.py, Forster 2015), lies under the 0.20 m/s^2

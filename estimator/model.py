@@ -27,7 +27,7 @@ FUSIONS = ("cross_attention", "concat", "mean_pool")
 INPUTS = ("tof_imu", "imu_only", "tof_only")
 RANGE_INPUTS = ("single", "pair", "pair_gated")
 # How the IMU window reaches f_I: as measured, or with the offsets of the flight's first window (taken at
-# rest, DESIGN section 7) removed, estimator.preprocess.imu_rest_offset.
+# rest, DESIGN section 7) removed, estimator.imu_calibration.imu_rest_offset.
 IMU_CALIBRATIONS = ("none", "at_rest")
 # Channels of X_t = [D~_{t-1}, D~_t, gated diff] (Eq. 3) each range representation feeds f_D (paper Table:
 # "Single frame D_t", "Metric pair [D_{t-1}, D_t]", and the full 3-channel input).
