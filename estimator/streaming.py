@@ -38,7 +38,7 @@ import torch
 
 from . import preprocess
 from .memory import MemoryState
-from .imu_calibration import IMU_AT_REST, model_imu
+from .imu_calibration import IMU_AT_REST, imu_rest_offset, model_imu
 from .model import TIOFormer
 
 
@@ -281,8 +281,8 @@ class StreamingOdometry:
         imu_t = self._clean_imu(imu_t)
         new = ~self._calibrated
         if bool(new.any()):  # the first window after a reset, at rest: the env's IMU offsets
-            rest = torch.as_tensor(IMU_AT_REST, dtype=self._dtype, device=self._device)
-            self._imu_offset = torch.where(new[:, None], imu_t.mean(1) - rest, self._imu_offset)
+            read = torch.as_tensor(imu_rest_offset(imu_t.cpu().numpy()), dtype=self._dtype, device=self._device)
+            self._imu_offset = torch.where(new[:, None], read, self._imu_offset)
             self._calibrated = torch.ones_like(self._calibrated)
         imu_t = model_imu(imu_t, self._imu_offset, self.model.config.imu_calibration)
 

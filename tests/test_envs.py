@@ -237,7 +237,6 @@ def test_velocity_commands_reach_the_controller_through_a_bounded_smooth_referen
     assert peaks[0] < 0.5 < 1.0 < peaks[1]
     with pytest.raises(ValueError, match="reference_shaping"):
         ActionConfig(reference_shaping=1)
-    env.close()
 
 
 def test_explore_rewards_new_voxels_once():
