@@ -23,13 +23,23 @@ from gymnasium import spaces
 
 from envs.degradation import Degradation, DegradationApplier, parse_degradation
 from envs.controller import ControllerConfig
-from envs.onboard import ACTION_DIM, ActionConfig, OnboardLoop, check_action
+from envs.onboard import ACTION_DIM, ActionConfig, OnboardLoop, VelocityFilterConfig, check_action
 from envs.rotations import quat_to_yaw
 from envs.scenes import SCENE_NAMES
 from envs.simulation import Frame, SimConfig, Simulation
 from envs.state_source import ESTIMATOR_RUNTIMES, FrameBatch, make_state_source, STATE_SOURCES
 from envs.tasks import FLIGHT_BAND_M, check_band, make_task
 from envs.tof import STATUS_NEW, STATUS_VALID
+
+# The onboard velocity filter each state source flies with unless FlightConfig.velocity_filter names one.
+# Ground truth (a motion-capture lab) gives the exact velocity: the loop holds it over the frame, as before
+# the filter existed, so the ceiling's figures are unchanged. The estimators' velocities are noisy and short
+# (envs.onboard module docstring): the IMU-propagated filter with its default gains.
+SOURCE_VELOCITY_FILTERS = {
+    "ground_truth": VelocityFilterConfig(imu_propagation=False),
+    "imu_only": VelocityFilterConfig(),
+    "estimator": VelocityFilterConfig(),
+}
 
 STATE_DIM = 13  # est pos (3), est vel (3), est quat (4), target relative to the estimated pose (3)
 TOF_DIM = 6 * 8 * 8
@@ -51,6 +61,8 @@ class FlightConfig:
     # loop banks: lower it to keep a closed loop inside the envelope the estimator was trained on (the
     # model card's flight envelope; `tio-gym fly` reports each episode's maximum tilt).
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    # The onboard loop's velocity filter (envs.onboard): None takes the state source's own (SOURCE_VELOCITY_FILTERS).
+    velocity_filter: VelocityFilterConfig | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "start_z_range_m", check_band("FlightConfig.start_z_range_m", self.start_z_range_m))
@@ -64,6 +76,8 @@ class FlightConfig:
                 raise ValueError(f"FlightConfig.{name}={v!r}: expected a finite value >= 0")
         if not isinstance(self.action, ActionConfig) or not isinstance(self.controller, ControllerConfig):
             raise ValueError("FlightConfig.action and .controller must be ActionConfig and ControllerConfig instances")
+        if self.velocity_filter is not None and not isinstance(self.velocity_filter, VelocityFilterConfig):
+            raise ValueError("FlightConfig.velocity_filter must be a VelocityFilterConfig instance or None")
         if self.estimator_runtime not in ESTIMATOR_RUNTIMES:
             raise ValueError(f"FlightConfig.estimator_runtime={self.estimator_runtime!r}: expected one of "
                              f"{', '.join(ESTIMATOR_RUNTIMES)}")
@@ -103,6 +117,7 @@ class FlightBatch:
         self.state_source_name = state_source
         self.degradation = parse_degradation(degradation)
         self.config = flight_config if flight_config is not None else FlightConfig()
+        self.velocity_filter = self.config.velocity_filter or SOURCE_VELOCITY_FILTERS[state_source]
         self.tof_obs = tof_obs
         self.max_episode_steps = int(max_episode_steps)
         base = sim_config if sim_config is not None else SimConfig()
@@ -115,7 +130,8 @@ class FlightBatch:
                 self.sims.append(sim)
                 self.degradation.apply_to_scene(sim.scene)
             self.loops = [OnboardLoop(self.sim_config.quad, action_mode, self.config.action, self.config.controller,
-                                      imu_rate_hz=self.sim_config.imu.rate_hz) for _ in range(num_envs)]
+                                      imu_rate_hz=self.sim_config.imu.rate_hz,
+                                      velocity_filter=self.velocity_filter) for _ in range(num_envs)]
             tof = self.sim_config.tof
             self.appliers = [DegradationApplier(self.degradation, tof.min_mm, tof.max_mm) for _ in range(num_envs)]
             self.source = make_state_source(state_source, num_envs, model=model,

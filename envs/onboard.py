@@ -4,8 +4,24 @@ It flies the policy's setpoint with what a real drone has: the IMU (the Mahony a
 attitude, the gyro for the body rates) and the 15 Hz state source (position, velocity, heading). It
 never reads the truth the simulator passes (the env resets the Simulation with
 controller_sees_truth=False, so any read would raise). During the attitude filter's start-up gyro
-calibration (the reset frame) it holds the hover speed open loop, so the drone stays still. Between frames the position is predicted
-with the last velocity, p(t) = p_k + v_k (t - t_k).
+calibration (the reset frame) it holds the hover speed open loop, so the drone stays still, and reads the
+accelerometer's turn-on offset (the mean of that frame's samples less the at-rest reading).
+
+The velocity the controller damps with (VelocityFilterConfig): by default an IMU-propagated
+complementary filter, as a flight stack's state estimator predicts with the IMU between the slower
+position updates. Per 200 Hz sample the world acceleration R (f - b_a) - g e_z (R from the attitude
+filter, f the accelerometer, b_a its offset) advances the velocity and, from the frame's position, the
+position; per 15 Hz frame the velocity closes `source_gain` of its gap to the state source's velocity
+and, horizontally in the body frame, `drag_gain` of its gap to the rotor-drag reading
+v_B,xy = -f_xy / k, k = drag_xy * sum(rotor speeds) / mass (QuadrotorParams; the body-frame
+accelerometer of a quadrotor reads rotor drag, not gravity, horizontally: Leishman et al. 2014,
+"Quadrotors and accelerometers"). Why: the estimator's frame-difference velocity carries about
+0.17 m/s of per-frame noise (RPE_p 0.011 m over 1/15 s) and reads fast motion short (the model card's
+slopes); held over a frame and fed through the velocity gain, the noise banks the drone at 1-2 rad/s
+and the short reading lets the true speed run to 2-3 m/s, far out of the estimator's training flights,
+and the closed loop diverges within a second (`policies/pretrained/POLICY_CARD.md`). With
+``imu_propagation=False`` the velocity is the state source's, held over the frame, and the position is
+predicted with it, p(t) = p_k + v_k (t - t_k).
 
 Actions are four numbers in [-1, 1]:
 
@@ -32,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from envs.attitude import AttitudeConfig, AttitudeFilter
-from envs.quadrotor import QuadrotorParams
+from envs.quadrotor import GRAVITY_MPS2, RPM_TO_RAD_S, QuadrotorParams
 from envs.rotations import quat_to_yaw, yaw_to_quat
 from envs.controller import CascadedController, ControllerConfig, Setpoint
 
@@ -70,6 +86,81 @@ class ActionConfig:
                 raise ValueError(f"ActionConfig.{f.name}={v!r}: expected a finite value > 0")
 
 
+@dataclass(frozen=True)
+class VelocityFilterConfig:
+    """The onboard velocity filter (module docstring); gains are fractions of the gap closed per 15 Hz frame.
+
+    The gains were chosen on closed-loop office episodes of the waypoint follower on the shipped estimator
+    (reset seeds 100-109, apart from the evaluation's 0-19; reference shaping on, follower capped at 0.4 m/s):
+    source_gain 0.10-0.25 with drag_gain 0.5, and drag_gain 0.3-0.7 with source_gain 0.15, all flew
+    13.5-16.9 s per episode before the estimate diverged, against 2.0 s with the source's velocity held
+    ('hold') and 4.3 s without the drag term (drag_gain 0). 0.15 and 0.5 sit inside that plateau.
+    """
+
+    imu_propagation: bool = True  # integrate the accelerometer between frames (False: hold the source's velocity)
+    source_gain: float = 0.15  # fraction of the gap to the state source's velocity closed per frame, (0, 1]
+    drag_gain: float = 0.5  # fraction of the body-horizontal gap to the rotor-drag reading closed per frame, [0, 1)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.imu_propagation, bool):
+            raise ValueError(f"VelocityFilterConfig.imu_propagation={self.imu_propagation!r}: expected True or False")
+        g, d = self.source_gain, self.drag_gain
+        if isinstance(g, bool) or not (isinstance(g, (int, float)) and 0.0 < g <= 1.0):
+            raise ValueError(f"VelocityFilterConfig.source_gain={g!r}: expected a fraction in (0, 1]")
+        if isinstance(d, bool) or not (isinstance(d, (int, float)) and 0.0 <= d < 1.0):
+            raise ValueError(f"VelocityFilterConfig.drag_gain={d!r}: expected a fraction in [0, 1)")
+
+
+def parse_velocity_filter(text: str) -> VelocityFilterConfig | None:
+    """`source` -> None (the state source's own filter, envs.flights.SOURCE_VELOCITY_FILTERS), `hold` -> the
+    source's velocity held over the frame, `S,D` -> the IMU-propagated filter with source_gain S and drag_gain D."""
+    t = str(text).strip()
+    if t == "source":
+        return None
+    if t == "hold":
+        return VelocityFilterConfig(imu_propagation=False)
+    parts = t.split(",")
+    try:
+        gains = [float(x) for x in parts]
+    except ValueError:
+        gains = []
+    if len(gains) != 2:
+        raise ValueError(f"velocity filter {text!r}: expected 'source', 'hold' or two gains 'S,D' "
+                         "(source_gain in (0, 1], drag_gain in [0, 1)), e.g. '0.15,0.5'")
+    return VelocityFilterConfig(source_gain=gains[0], drag_gain=gains[1])
+
+
+def correct_velocity(vel: list[float], source_vel: list[float], quat: list[float],
+                     drag_vel_xy: tuple[float, float] | None, config: VelocityFilterConfig) -> list[float]:
+    """The velocity filter's frame update: world velocity vel (3,) [m/s] closes config.source_gain of its gap to
+    the source's source_vel (3,), then, in the body frame of the attitude quat (x, y, z, w), config.drag_gain
+    of its horizontal gap to the drag reading drag_vel_xy (vx, vy) [m/s] when there is one."""
+    v = [a + config.source_gain * (b - a) for a, b in zip(vel, source_vel)]
+    if drag_vel_xy is None or config.drag_gain == 0.0:
+        return v
+    x, y, z, w = quat
+    vb = _rotate(-x, -y, -z, w, v)  # world -> body
+    vb[0] += config.drag_gain * (drag_vel_xy[0] - vb[0])
+    vb[1] += config.drag_gain * (drag_vel_xy[1] - vb[1])
+    return _rotate(x, y, z, w, vb)
+
+
+def drag_velocity(specific_force_xy: Any, rotor_rpm_sum: float, params: QuadrotorParams) -> tuple[float, float]:
+    """Body-horizontal velocity (vx, vy) [m/s] read from the accelerometer's rotor drag.
+
+    specific_force_xy: the body x, y specific force [m/s^2] less its at-rest offset; rotor_rpm_sum: the four
+    rotor speeds summed [rpm]. The airframe model (QuadrotorParams, Forster 2015) gives the body-frame drag
+    F_xy = -drag_xy * sum(w [rad/s]) * v_xy and nothing else horizontal in the body frame (the thrust is
+    along body z), so v_xy = -m f_xy / (drag_xy * sum(w)).
+    """
+    k = params.drag_xy * rotor_rpm_sum * RPM_TO_RAD_S / params.mass_kg  # 1/s
+    if not k > 0.0:
+        raise ValueError(f"drag_velocity: rotor_rpm_sum={rotor_rpm_sum!r} with drag_xy={params.drag_xy!r} gives no drag; "
+                         "expected spinning rotors and a positive drag coefficient")
+    fx, fy = specific_force_xy
+    return -float(fx) / k, -float(fy) / k
+
+
 def check_action(action: Any) -> np.ndarray:
     """The action as a float64 (4,) array; ValueError unless 4 finite numbers in [-1, 1]."""
     a = np.asarray(action, dtype=np.float64)
@@ -92,13 +183,15 @@ class OnboardLoop:
 
     def __init__(self, params: QuadrotorParams, action_mode: str = "velocity", action: ActionConfig | None = None,
                  controller: ControllerConfig | None = None, attitude: AttitudeConfig | None = None,
-                 imu_rate_hz: float = 200.0) -> None:
+                 imu_rate_hz: float = 200.0, velocity_filter: VelocityFilterConfig | None = None) -> None:
         if action_mode not in ACTION_MODES:
             raise ValueError(f"unknown action_mode {action_mode!r}; expected one of {', '.join(ACTION_MODES)}")
         self.action_mode = action_mode
         self.action_config = action if action is not None else ActionConfig()
+        self.velocity_filter = velocity_filter if velocity_filter is not None else VelocityFilterConfig()
         self.controller = CascadedController(params, controller)
         self._hover_rpm = np.full(4, params.hover_rpm)
+        self._params = params
         self.filter = AttitudeFilter(attitude, num_envs=1)
         self.dt = 1.0 / imu_rate_hz
         self.reset(np.zeros(3), 0.0)
@@ -115,6 +208,16 @@ class OnboardLoop:
         self._vel_sp = np.zeros(3)
         self._vel_ref, self._acc_ref = np.zeros(3), np.zeros(3)  # the shaper's state, world [m/s], [m/s^2]
         self._yaw_sp0, self._yaw_rate = float(yaw), 0.0
+        # The velocity filter's state: velocity (world, m/s) and position since the frame (m), the accelerometer
+        # offset read at rest (m/s^2, body) and its running sums, this frame's specific-force sum and the last
+        # rpm command (for the drag coefficient).
+        self._vel_f = [0.0, 0.0, 0.0]
+        self._dpos = [0.0, 0.0, 0.0]
+        self._acc_off = [0.0, 0.0, 0.0]
+        self._rest_sum, self._rest_n = [0.0, 0.0, 0.0], 0
+        self._f_sum, self._f_n = [0.0, 0.0, 0.0], 0
+        self._rpm_sum = 4.0 * float(self._hover_rpm[0])
+        self._has_state = False
 
     def set_state(self, pos: np.ndarray, vel: np.ndarray, quat: np.ndarray, t: float) -> None:
         """The state source's estimate at frame time t [s]: pos [m], vel [m/s] (world), quat (xyzw)."""
@@ -122,6 +225,49 @@ class OnboardLoop:
         self._pos, self._vel, self._t = np.array(pos, dtype=np.float64), np.array(vel, dtype=np.float64), float(t)
         self._yaw = float(quat_to_yaw(np.asarray(quat, dtype=np.float64)))
         self.filter.correct_yaw(np.array([self._yaw]))
+        if self.velocity_filter.imu_propagation:
+            self._correct_velocity()
+
+    def _correct_velocity(self) -> None:
+        """The frame's update of the velocity filter (module docstring): towards the source, then the drag reading."""
+        src = self._vel.tolist()
+        if not self._has_state:  # the first frame: take the source's velocity (at rest, the known start)
+            v = src
+            self._has_state = True
+        else:
+            drag = None
+            if self._f_n and self._params.drag_xy > 0.0 and self._rpm_sum > 0.0:
+                f_xy = [self._f_sum[i] / self._f_n - self._acc_off[i] for i in range(2)]
+                drag = drag_velocity(f_xy, self._rpm_sum, self._params)
+            v = correct_velocity(self._vel_f, src, self.filter.quat[0].tolist(), drag, self.velocity_filter)
+        self._vel_f = v
+        self._dpos = [0.0, 0.0, 0.0]
+        self._f_sum, self._f_n = [0.0, 0.0, 0.0], 0
+
+    def _propagate(self, quat: np.ndarray, acc: np.ndarray) -> None:
+        """One IMU sample of the velocity filter: v += (R (f - b_a) - g e_z) dt, dp += v dt."""
+        dt = self.dt
+        f = [a - b for a, b in zip(acc.tolist(), self._acc_off)]
+        for i in range(3):
+            self._f_sum[i] += acc[i]
+        self._f_n += 1
+        a = _rotate(*quat.tolist(), f)
+        a[2] -= GRAVITY_MPS2
+        for i in range(3):
+            self._vel_f[i] += a[i] * dt
+            self._dpos[i] += self._vel_f[i] * dt
+
+    def _read_rest_offset(self, acc: np.ndarray) -> None:
+        """Accumulate a still sample: offset = mean(f) - g e_z (the drone starts at rest and level, `reset`)."""
+        for i in range(3):
+            self._rest_sum[i] += acc[i]
+        self._rest_n += 1
+        self._acc_off = [s / self._rest_n - u for s, u in zip(self._rest_sum, (0.0, 0.0, GRAVITY_MPS2))]
+
+    @property
+    def filtered_velocity(self) -> np.ndarray:
+        """The velocity (3,) [m/s, world] the controller damps with now (the filter's, or the source's)."""
+        return np.array(self._vel_f) if self.velocity_filter.imu_propagation else self._vel.copy()
 
     def set_action(self, action: np.ndarray) -> None:
         """The setpoint for the next frame from a checked action (4,) in [-1, 1]."""
@@ -154,14 +300,30 @@ class OnboardLoop:
 
     def __call__(self, t: float, gyro: np.ndarray, acc: np.ndarray, truth: Any) -> np.ndarray:
         calibrating = bool(self.filter.calibrating[0])
+        if calibrating and self.velocity_filter.imu_propagation:
+            self._read_rest_offset(acc)
         quat = self.filter.update(gyro[None], acc[None], self.dt)[0]
         if calibrating:  # keep still for the gyro-bias calibration: torque-free hover, no feedback
             return self._hover_rpm
-        pos = self._pos + self._vel * (t - self._t)
+        if self.velocity_filter.imu_propagation:
+            self._propagate(quat, acc)
+            pos, vel = self._pos + np.array(self._dpos), np.array(self._vel_f)
+        else:
+            pos, vel = self._pos + self._vel * (t - self._t), self._vel
         if self._pos_sp is None and self.action_config.reference_shaping:
             self._shape_reference()
             target = Setpoint(vel=self._vel_ref.copy(), acc=self._acc_ref.copy(), yaw=self._yaw_setpoint(t),
                               yaw_rate=self._yaw_rate)
         else:
             target = Setpoint(pos=self._pos_sp, vel=self._vel_sp, yaw=self._yaw_setpoint(t), yaw_rate=self._yaw_rate)
-        return self.controller.compute(pos, self._vel, quat, gyro, target, self.dt)
+        rpm = self.controller.compute(pos, vel, quat, gyro, target, self.dt)
+        self._rpm_sum = float(rpm.sum())
+        return rpm
+
+
+def _rotate(x: float, y: float, z: float, w: float, v: list[float]) -> list[float]:
+    """v (3,) rotated by the unit quaternion (x, y, z, w): v + 2 w (q x v) + 2 q x (q x v), in plain floats
+    (the 200 Hz path; numpy's call overhead costs more than the arithmetic for one vector)."""
+    vx, vy, vz = v
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return [vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz, vz + w * tz + x * ty - y * tx]

@@ -30,7 +30,9 @@ class WaypointFollowerConfig:
     """Gains and limits of the follower (units per field)."""
 
     gain_per_s: float = 1.5  # 1/s, commanded velocity per metre of target offset (velocity mode)
-    max_speed_xy_mps: float = 0.8  # m/s, horizontal speed cap; under the env's 1 m/s action limit
+    # m/s, horizontal speed cap, under the env's 1 m/s action limit: inside the estimator's training flights
+    # (the model card's envelope: true speed 0.32 m/s median, 0.70 m/s 99th percentile).
+    max_speed_xy_mps: float = 0.5
     max_speed_z_mps: float = 0.4  # m/s, vertical speed cap; under the env's 0.5 m/s action limit
     max_step_m: float = 0.5  # m, position mode: largest setpoint offset per frame (the inner loop's leash)
     face_target: bool = False  # turn the heading towards the target (yaw rate = yaw_gain * bearing)

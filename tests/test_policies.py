@@ -165,7 +165,7 @@ def test_fly_cli_writes_results_table_and_plots(tmp_path):
     assert len(res["episodes"]) == 2 and EPISODE_KEYS | {"waypoints_reached"} <= set(res["episodes"][0])
     assert SUMMARY_KEYS | {"waypoints_reached_mean"} <= set(res["summary"])
     assert res["summary"]["success_rate"] == 1.0 and res["summary"]["ate_m_mean"] == 0.0  # ground truth
-    for ep in res["episodes"]:  # the follower caps 0.8 m/s horizontally and 0.4 m/s vertically (plus overshoot)
+    for ep in res["episodes"]:  # the follower caps 0.5 m/s horizontally and 0.4 m/s vertically (plus overshoot)
         assert 0.3 < ep["max_speed_mps"] < 1.3 and 1.0 < ep["max_tilt_deg"] < 35.0
     assert (out / "table.md").read_text().count("| yes |") == 2
     assert [Path(p).name for p in res["plots"]] == ["paths_000.png"] and (out / "paths_000.png").stat().st_size > 0
@@ -191,7 +191,8 @@ def test_fly_max_speed_caps_the_follower_and_a_negative_velocity_tau_is_refused(
     kw = dict(max_episode_steps=150, task_params=SHORT_COURSE, plots=0, progress=False, seed=3)
     slow = fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "a", max_speed_mps=0.3,
                **kw)["episodes"][0]
-    free = fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "b", **kw)["episodes"][0]
+    free = fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "b", max_speed_mps=0.9,
+               **kw)["episodes"][0]
     # 0.3 m/s horizontal and the follower's 0.4 m/s vertical cap: at most 0.5 m/s, plus the loop's overshoot.
     assert slow["max_speed_mps"] < 0.6 and free["max_speed_mps"] > slow["max_speed_mps"] + 0.2, (slow, free)
     with pytest.raises(ValueError, match="max_speed_mps.*speed cap"):
@@ -212,9 +213,12 @@ def test_fly_explore_on_the_estimator_reports_coverage_and_a_nonzero_ate(tmp_pat
 
 
 def test_fly_starts_an_episode_after_a_crash_uncrashed(tmp_path):
-    # IMU dead reckoning drifts into the wall in episode 0 (seed 0, empty room); episode 1 must start clean.
+    # IMU dead reckoning with its velocity held over each frame (no onboard filter) drifts into the wall in
+    # episode 0 (seed 0, empty room); episode 1 must start clean.
+    from envs.onboard import VelocityFilterConfig
+
     res = fly("tio_gym/Waypoints-v0", "waypoint", "imu_only", 2, out_dir=tmp_path, max_episode_steps=40, plots=0,
-              progress=False)
+              progress=False, velocity_filter=VelocityFilterConfig(imu_propagation=False))
     first, second = res["episodes"]
     assert first["crashed"] and second["steps"] > 1
 

@@ -28,6 +28,15 @@ def _finite_float(text: str, zero_ok: bool) -> float:
     return value
 
 
+def _velocity_filter(text: str):
+    from envs.onboard import parse_velocity_filter
+
+    try:
+        return parse_velocity_filter(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
 def _positive_float(text: str) -> float:
     return _finite_float(text, zero_ok=False)
 
@@ -237,13 +246,19 @@ def _fly_args(p: argparse.ArgumentParser) -> None:
                         "overshoots it by a few): lower keeps the flight nearer the estimator's training envelope "
                         "(its model card)")
     p.add_argument("--max-speed", type=_positive_float, default=None,
-                   help="the waypoint follower's horizontal speed cap in m/s (default 0.8)")
+                   help="the waypoint follower's horizontal speed cap in m/s (default 0.5)")
     p.add_argument("--velocity-tau-s", type=_nonnegative_float, default=0.0,
                    help="time constant in s of a low-pass on the estimator's frame-difference velocity "
                         "(default 0: none)")
     p.add_argument("--reference-shaping", action="store_true",
                    help="pass velocity commands through the onboard loop's bounded reference shaper "
                         "(1.5 m/s^2, 3 m/s^3): flights within the estimator's training envelope")
+    p.add_argument("--velocity-filter", type=_velocity_filter, default=None, metavar="source|hold|S,D",
+                   help="the onboard loop's velocity: 'source' (default: the state source's own; IMU-propagated "
+                        "and corrected towards the estimate and the rotor-drag reading for the estimators, held "
+                        "for ground truth), 'hold' (the source's velocity held over each frame) or the "
+                        "propagated filter with gains S,D (fractions per frame towards the source and the drag "
+                        "reading, default 0.15,0.5)")
 
 
 @command("fly", "closed-loop episodes of a policy in an env: success, crashes, true error, ATE, coverage",
@@ -256,7 +271,7 @@ def fly_cmd(args: argparse.Namespace) -> dict[str, Any]:
                  estimator_checkpoint=args.estimator_checkpoint, plots=args.plots,
                  estimator_runtime=args.estimator_runtime, max_tilt_deg=args.max_tilt_deg,
                  max_speed_mps=args.max_speed, velocity_tau_s=args.velocity_tau_s,
-                 reference_shaping=args.reference_shaping)
+                 reference_shaping=args.reference_shaping, velocity_filter=args.velocity_filter)
     print(report.pop("table"))
     print(f"results.json, table.md and {len(report['plots'])} plots in {args.out}")
     return report

@@ -3,7 +3,10 @@
 One closed-loop waypoint episode in the office scene (tio_gym/Waypoints-v0, reset seed SEED), flown
 three times by the waypoint follower (policies.waypoint) with the same waypoints: on the shipped
 streaming TIO-Former estimate, on ground truth (the ceiling: a motion-capture lab) and on IMU dead
-reckoning (the floor). The policy and the onboard inner loop see only the chosen estimate; success,
+reckoning (the floor), each with the onboard loop's reference shaper on (envs.onboard.ActionConfig:
+acceleration 1.5 m/s^2, jerk 3 m/s^3, the collector's bounds), so that the flight stays inside the motion
+the estimator was trained on, and the onboard velocity filter each source flies with by default
+(envs.flights.SOURCE_VELOCITY_FILTERS). The policy and the onboard inner loop see only the chosen estimate; success,
 crashes and errors are scored from the truth, with the env's own termination (a crash, leaving the
 room, an estimate more than 1 m off, or the time limit). Writes runs/demo/report.md with plots of the
 paths, the estimate error over time and the six ToF grids at one frame.
@@ -29,10 +32,13 @@ SOURCES = (("estimator", "TIO-Former (shipped)"), ("ground_truth", "ground truth
 
 def _fly(state_source: str) -> dict[str, Any]:
     """One episode on a state source: the true and estimated paths, the raw ToF frames, the outcome."""
+    from envs.flights import FlightConfig
+    from envs.onboard import ActionConfig
     from policies.waypoint import WaypointFollower
     from tio_gym.fly import make_env
 
-    env = make_env(ENV_ID, scene=SCENE, state_source=state_source)
+    env = make_env(ENV_ID, scene=SCENE, state_source=state_source,
+                   flight_config=FlightConfig(action=ActionConfig(reference_shaping=True)))
     try:
         actor = WaypointFollower.from_env(env)
         t0 = time.perf_counter()
@@ -80,8 +86,10 @@ def run_demo(out_dir: str | Path = "runs/demo") -> dict[str, Any]:
     report = [
         "# tio-gym demo", "",
         f"One closed-loop `{ENV_ID}` episode in the `{SCENE}` scene (reset seed {SEED}: {n_wp} waypoints), flown "
-        "by the waypoint follower three times with the same waypoints. The policy and the onboard inner loop "
-        "see only the named state estimate; outcomes come from the truth. An episode ends on a crash, on "
+        "by the waypoint follower (0.5 m/s) three times with the same waypoints, velocity commands through the "
+        "onboard reference shaper (1.5 m/s^2, 3 m/s^3). The policy and the onboard inner loop "
+        "see only the named state estimate (for the two estimators, with the IMU-propagated velocity filter of "
+        "`envs.onboard`); outcomes come from the truth. An episode ends on a crash, on "
         "leaving the room, when the estimate is more than 1 m off the truth, or at the time limit; success "
         "is every waypoint reached within 0.25 m.", "",
         table, "",

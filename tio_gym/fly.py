@@ -27,7 +27,7 @@ import numpy as np
 
 from envs.controller import ControllerConfig
 from envs.flights import FlightConfig
-from envs.onboard import ActionConfig
+from envs.onboard import ActionConfig, VelocityFilterConfig
 from envs.registration import ENV_IDS
 from envs.rotations import quat_to_tilt
 from envs.state_source import FRAME_DT_S
@@ -230,7 +230,7 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
         estimator_checkpoint: str | os.PathLike | None = None, model: Any = None, plots: int = 4,
         progress: bool = True, estimator_runtime: str = "torch", max_tilt_deg: float | None = None,
         max_speed_mps: float | None = None, velocity_tau_s: float = 0.0,
-        reference_shaping: bool = False) -> dict[str, Any]:
+        reference_shaping: bool = False, velocity_filter: VelocityFilterConfig | None = None) -> dict[str, Any]:
     """Fly `episodes` episodes of `policy` in `env_id` and write the report (module docstring); returns it.
 
     model: a TIOFormer for the estimator state source (default: the shipped checkpoint, or the one at
@@ -241,7 +241,8 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
     its default; only for policy "waypoint"); velocity_tau_s: the time constant [s] of the low-pass on the
     estimator's frame-difference velocity (envs.flights.FlightConfig.velocity_tau_s; 0 = none);
     reference_shaping: pass velocity commands through the onboard loop's bounded reference shaper
-    (envs.onboard.ActionConfig.reference_shaping).
+    (envs.onboard.ActionConfig.reference_shaping); velocity_filter: the onboard loop's velocity filter
+    (envs.flights.FlightConfig.velocity_filter; None: the state source's own).
     """
     from policies.explore import ReactiveExplorer
     from policies.rl import check_spaces
@@ -263,7 +264,7 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
                max_episode_steps=max_episode_steps, task_params=task_params,
                model=_estimator_model(state_source, estimator_checkpoint, model),
                flight_config=FlightConfig(estimator_runtime=estimator_runtime, controller=controller,
-                                          velocity_tau_s=velocity_tau_s,
+                                          velocity_tau_s=velocity_tau_s, velocity_filter=velocity_filter,
                                           action=ActionConfig(reference_shaping=reference_shaping)))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
