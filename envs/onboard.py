@@ -13,11 +13,12 @@ position updates. Per 200 Hz sample the world acceleration R (f - b_a) - g e_z (
 filter, f the accelerometer, b_a its offset) advances the velocity and, from the frame's position, the
 position; per 15 Hz frame the velocity closes `source_gain` of its gap to the state source's velocity
 and, horizontally in the body frame, `drag_gain` of its gap to the rotor-drag reading
-v_B,xy = -f_xy / k, k = drag_xy * sum(rotor speeds) / mass (QuadrotorParams; the body-frame
+v_B,xy = -f_xy / k, k = drag_xy * sum(rotor speeds) / mass (QuadrotorParams, with the rotor speeds of
+the loop's last command, which the motors follow within 30 ms; the body-frame
 accelerometer of a quadrotor reads rotor drag, not gravity, horizontally: Leishman et al. 2014,
 "Quadrotors and accelerometers"). Why: the estimator's frame-difference velocity carries about
 0.17 m/s of per-frame noise (RPE_p 0.011 m over 1/15 s) and reads fast motion short (the model card's
-slopes); held over a frame and fed through the velocity gain, the noise banks the drone at 1-2 rad/s
+slopes); held over a frame and fed through the velocity gain, the noise banks the drone at 0.7-2.3 rad/s
 and the short reading lets the true speed run to 2-3 m/s, far out of the estimator's training flights,
 and the closed loop diverges within a second (`policies/pretrained/POLICY_CARD.md`). With
 ``imu_propagation=False`` the velocity is the state source's, held over the frame, and the position is
@@ -245,17 +246,22 @@ class OnboardLoop:
         self._f_sum, self._f_n = [0.0, 0.0, 0.0], 0
 
     def _propagate(self, quat: np.ndarray, acc: np.ndarray) -> None:
-        """One IMU sample of the velocity filter: v += (R (f - b_a) - g e_z) dt, dp += v dt."""
+        """One IMU sample of the velocity filter: v += (R (f - b_a) - g e_z) dt, dp += v dt (plain floats)."""
         dt = self.dt
-        f = [a - b for a, b in zip(acc.tolist(), self._acc_off)]
-        for i in range(3):
-            self._f_sum[i] += acc[i]
+        fx, fy, fz = acc.tolist()
+        s, o = self._f_sum, self._acc_off
+        s[0] += fx
+        s[1] += fy
+        s[2] += fz
         self._f_n += 1
-        a = _rotate(*quat.tolist(), f)
-        a[2] -= GRAVITY_MPS2
-        for i in range(3):
-            self._vel_f[i] += a[i] * dt
-            self._dpos[i] += self._vel_f[i] * dt
+        ax, ay, az = _rotate(*quat.tolist(), [fx - o[0], fy - o[1], fz - o[2]])
+        v, p = self._vel_f, self._dpos
+        v[0] += ax * dt
+        v[1] += ay * dt
+        v[2] += (az - GRAVITY_MPS2) * dt
+        p[0] += v[0] * dt
+        p[1] += v[1] * dt
+        p[2] += v[2] * dt
 
     def _read_rest_offset(self, acc: np.ndarray) -> None:
         """Accumulate a still sample: offset = mean(f) - g e_z (the drone starts at rest and level, `reset`)."""
