@@ -165,6 +165,8 @@ def test_fly_cli_writes_results_table_and_plots(tmp_path):
     assert len(res["episodes"]) == 2 and EPISODE_KEYS | {"waypoints_reached"} <= set(res["episodes"][0])
     assert SUMMARY_KEYS | {"waypoints_reached_mean"} <= set(res["summary"])
     assert res["summary"]["success_rate"] == 1.0 and res["summary"]["ate_m_mean"] == 0.0  # ground truth
+    assert res["onboard"]["velocity_filter"]["imu_propagation"] is False  # ground truth's exact velocity, held
+    assert res["onboard"]["follower_max_speed_mps"] == 0.5 and res["onboard"]["reference_shaping"] is False
     for ep in res["episodes"]:  # the follower caps 0.5 m/s horizontally and 0.4 m/s vertically (plus overshoot)
         assert 0.3 < ep["max_speed_mps"] < 1.3 and 1.0 < ep["max_tilt_deg"] < 35.0
     assert (out / "table.md").read_text().count("| yes |") == 2
@@ -302,6 +304,16 @@ def test_bad_cli_values_give_one_line_errors_and_exit_2(argv, named, tmp_path, c
     assert main(argv + ["--out", str(tmp_path)]) == 2
     err = [line for line in capsys.readouterr().err.splitlines() if not line.startswith("pybullet build time")]
     assert len(err) == 1 and named in err[0] and err[0].startswith(f"tio-gym {argv[0]}: error:")
+
+
+@pytest.mark.parametrize("value, named", [("0.15", "'source', 'hold' or two gains"), ("0,0.5", "source_gain")])
+def test_a_bad_velocity_filter_is_an_argument_error(value, named, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exit_info:  # argparse's own exit for a value its type refuses
+        main(["fly", "--env", "tio_gym/Hover-v0", "--policy", "waypoint", "--velocity-filter", value,
+              "--out", str(tmp_path)])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "argument --velocity-filter" in err and named in err and "Traceback" not in err
 
 
 @pytest.mark.parametrize("name, source", [("ppo_waypoints_estimator", "estimator"),

@@ -10,11 +10,14 @@ Hover, true final error under 0.25 m and no failure (crash, out of the room, div
 Explore, the episode flown to its time limit: no crash, never out of the room, the estimate never diverged
 (an episode the estimate cut short has explored nothing). Every episode also reports the true final error to the
 current target, the ATE of the estimate against the truth over the episode (RMSE, no alignment,
-estimator.metrics.ate_p) and, for Explore, the coverage. Writes OUT/results.json, OUT/table.md and
+estimator.metrics.ate_p) and, for Explore, the coverage. Writes OUT/results.json (with the onboard settings
+it flew: reference shaping, tilt limit, velocity filter, the follower's speed cap), OUT/table.md and
 top-view plots of the true and estimated paths for the first few episodes.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import json
 import os
@@ -283,13 +286,19 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
             flown.append(fly_episode(env, actor, seed + k, task))
         wall = time.perf_counter() - t0
         scene_obj = env.unwrapped.flights.scene
+        env_filter = env.unwrapped.flights.velocity_filter
     finally:
         env.close()
     records = [e["record"] for e in flown]
     report: dict[str, Any] = {
         "env_id": env_id, "task": task, "policy": policy, "state_source": state_source, "scene": scene,
         "degradation": degradation, "seed": seed, "max_episode_steps": max_episode_steps,
-        "task_params": task_params or {}, "summary": _summary(records, task, wall), "episodes": records}
+        "task_params": task_params or {},
+        "onboard": {"reference_shaping": reference_shaping, "max_tilt_deg": controller.max_tilt_deg,
+                    "velocity_filter": dataclasses.asdict(env_filter), "velocity_tau_s": velocity_tau_s,
+                    "estimator_runtime": estimator_runtime,
+                    "follower_max_speed_mps": None if kind != "waypoint" else actor.config.max_speed_xy_mps},
+        "summary": _summary(records, task, wall), "episodes": records}
     names = []
     for k, ep in enumerate(flown[:max(plots, 0)]):
         title = f"{task} ep {k} (seed {seed + k}), {state_source}: {'success' if ep['record']['success'] else 'fail'}"
