@@ -50,7 +50,7 @@ import numpy as np
 
 from envs.attitude import AttitudeConfig, AttitudeFilter
 from envs.quadrotor import GRAVITY_MPS2, RPM_TO_RAD_S, QuadrotorParams
-from envs.rotations import quat_to_yaw, yaw_to_quat
+from envs.rotations import quat_to_yaw, rotate_to_body, rotate_to_world, yaw_to_quat
 from envs.controller import CascadedController, ControllerConfig, Setpoint
 
 ACTION_MODES = ("velocity", "position")
@@ -139,11 +139,10 @@ def correct_velocity(vel: list[float], source_vel: list[float], quat: list[float
     v = [a + config.source_gain * (b - a) for a, b in zip(vel, source_vel)]
     if drag_vel_xy is None or config.drag_gain == 0.0:
         return v
-    x, y, z, w = quat
-    vb = _rotate(-x, -y, -z, w, v)  # world -> body
-    vb[0] += config.drag_gain * (drag_vel_xy[0] - vb[0])
-    vb[1] += config.drag_gain * (drag_vel_xy[1] - vb[1])
-    return _rotate(x, y, z, w, vb)
+    bx, by, bz = rotate_to_body(quat, v)
+    bx += config.drag_gain * (drag_vel_xy[0] - bx)
+    by += config.drag_gain * (drag_vel_xy[1] - by)
+    return rotate_to_world(quat, [bx, by, bz])
 
 
 def drag_velocity(specific_force_xy: Any, rotor_rpm_sum: float, params: QuadrotorParams) -> tuple[float, float]:
@@ -254,7 +253,7 @@ class OnboardLoop:
         s[1] += fy
         s[2] += fz
         self._f_n += 1
-        ax, ay, az = _rotate(*quat.tolist(), [fx - o[0], fy - o[1], fz - o[2]])
+        ax, ay, az = rotate_to_world(quat.tolist(), [fx - o[0], fy - o[1], fz - o[2]])
         v, p = self._vel_f, self._dpos
         v[0] += ax * dt
         v[1] += ay * dt
@@ -326,10 +325,3 @@ class OnboardLoop:
         self._rpm_sum = float(rpm.sum())
         return rpm
 
-
-def _rotate(x: float, y: float, z: float, w: float, v: list[float]) -> list[float]:
-    """v (3,) rotated by the unit quaternion (x, y, z, w): v + 2 w (q x v) + 2 q x (q x v), in plain floats
-    (the 200 Hz path; numpy's call overhead costs more than the arithmetic for one vector)."""
-    vx, vy, vz = v
-    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
-    return [vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz, vz + w * tz + x * ty - y * tx]

@@ -125,3 +125,14 @@ def rotate_to_body(q: tuple[float, float, float, float] | list[float],
         2 * (x * y - s * z) * vx + (1 - 2 * (x * x + z * z)) * vy + 2 * (y * z + s * x) * vz,
         2 * (x * z + s * y) * vx + 2 * (y * z - s * x) * vy + (1 - 2 * (x * x + y * y)) * vz,
     )
+
+
+def rotate_to_world(q: tuple[float, float, float, float] | list[float],
+                    v: tuple[float, float, float] | list[float]) -> list[float]:
+    """R v for one quaternion (x, y, z, w) and one body vector, in Python floats: v + 2 w (q x v) + 2 q x (q x v).
+
+    The counterpart of rotate_to_body for the onboard loop's 200 Hz path."""
+    x, y, z, w = q
+    vx, vy, vz = v
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return [vx + w * tx + y * tz - z * ty, vy + w * ty + z * tx - x * tz, vz + w * tz + x * ty - y * tx]

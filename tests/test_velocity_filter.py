@@ -12,6 +12,7 @@ from envs.attitude import AttitudeConfig
 from envs.flights import SOURCE_VELOCITY_FILTERS, FlightConfig
 from envs.onboard import OnboardLoop, VelocityFilterConfig, correct_velocity, drag_velocity, parse_velocity_filter
 from envs.quadrotor import GRAVITY_MPS2, RPM_TO_RAD_S, QuadrotorParams
+from envs.rotations import quat_to_matrix, rotate_to_body, rotate_to_world, rotvec_to_quat
 
 SAMPLES_PER_FRAME = 13  # IMU samples between two frames in these tests (frame period 13 / 200 s)
 ACC_OFFSET = np.array([0.05, -0.03, 0.02])  # m/s^2, an accelerometer turn-on offset (BMI088-sized)
@@ -93,6 +94,13 @@ def test_the_correction_closes_its_gains_of_the_gaps_to_the_source_and_the_drag_
     # closed gives body (0.2, -0.5, 0.1), world (0.5, 0.2, 0.1). z has no drag reading.
     v = correct_velocity([1.0, 0.0, 0.0], [0.0, 0.0, 0.5], quat, (0.4, -0.2), cfg)
     np.testing.assert_allclose(v, [0.5, 0.2, 0.1], atol=1e-12)
+
+
+def test_the_float_rotations_of_the_200_hz_path_agree_with_the_matrix():
+    q = rotvec_to_quat(np.array([0.3, -0.5, 1.1]))
+    v = [0.4, -1.3, 2.2]
+    np.testing.assert_allclose(rotate_to_world(q.tolist(), v), quat_to_matrix(q) @ v, atol=1e-12)
+    np.testing.assert_allclose(rotate_to_body(q.tolist(), rotate_to_world(q.tolist(), v)), v, atol=1e-12)
 
 
 def test_drag_velocity_inverts_the_airframe_drag_model():
