@@ -208,14 +208,14 @@ class OnboardLoop:
         self._vel_sp = np.zeros(3)
         self._vel_ref, self._acc_ref = np.zeros(3), np.zeros(3)  # the shaper's state, world [m/s], [m/s^2]
         self._yaw_sp0, self._yaw_rate = float(yaw), 0.0
-        # The velocity filter's state: velocity (world, m/s) and position since the frame (m), the accelerometer
-        # offset read at rest (m/s^2, body) and its running sums, this frame's specific-force sum and the last
-        # rpm command (for the drag coefficient).
+        # The velocity filter's state: velocity (world, m/s) and position since the frame (m), the IMU samples of
+        # the still start-up frame and the accelerometer offset they give (m/s^2, body; None until read), this
+        # frame's horizontal specific-force sum and the last rpm command (for the drag coefficient).
         self._vel_f = [0.0, 0.0, 0.0]
         self._dpos = [0.0, 0.0, 0.0]
-        self._acc_off = [0.0, 0.0, 0.0]
-        self._rest_sum, self._rest_n = [0.0, 0.0, 0.0], 0
-        self._f_sum, self._f_n = [0.0, 0.0, 0.0], 0
+        self._rest_imu: list[np.ndarray] = []
+        self._acc_off: list[float] | None = None
+        self._f_sum, self._f_n = [0.0, 0.0], 0
         self._rpm_sum = 4.0 * float(self._hover_rpm[0])
         self._has_state = False
 
@@ -242,7 +242,7 @@ class OnboardLoop:
             v = correct_velocity(self._vel_f, src, self.filter.quat[0].tolist(), drag, self.velocity_filter)
         self._vel_f = v
         self._dpos = [0.0, 0.0, 0.0]
-        self._f_sum, self._f_n = [0.0, 0.0, 0.0], 0
+        self._f_sum, self._f_n = [0.0, 0.0], 0
 
     def _propagate(self, quat: np.ndarray, acc: np.ndarray) -> None:
         """One IMU sample of the velocity filter: v += (R (f - b_a) - g e_z) dt, dp += v dt (plain floats)."""
@@ -251,7 +251,6 @@ class OnboardLoop:
         s, o = self._f_sum, self._acc_off
         s[0] += fx
         s[1] += fy
-        s[2] += fz
         self._f_n += 1
         ax, ay, az = rotate_to_world(quat.tolist(), [fx - o[0], fy - o[1], fz - o[2]])
         v, p = self._vel_f, self._dpos
@@ -262,12 +261,14 @@ class OnboardLoop:
         p[1] += v[1] * dt
         p[2] += v[2] * dt
 
-    def _read_rest_offset(self, acc: np.ndarray) -> None:
-        """Accumulate a still sample: offset = mean(f) - g e_z (the drone starts at rest and level, `reset`)."""
-        for i in range(3):
-            self._rest_sum[i] += acc[i]
-        self._rest_n += 1
-        self._acc_off = [s / self._rest_n - u for s, u in zip(self._rest_sum, (0.0, 0.0, GRAVITY_MPS2))]
+    def _rest_offset(self) -> list[float]:
+        """The accelerometer offset of the still start-up samples (the drone starts at rest and level, `reset`):
+        estimator.imu_calibration.imu_rest_offset, the estimator's own at-rest calibration; zero without samples."""
+        if not self._rest_imu:
+            return [0.0, 0.0, 0.0]
+        from estimator.imu_calibration import imu_rest_offset  # torch is loaded already by the sources that filter
+
+        return imu_rest_offset(np.stack(self._rest_imu))[3:].tolist()
 
     @property
     def filtered_velocity(self) -> np.ndarray:
@@ -306,11 +307,13 @@ class OnboardLoop:
     def __call__(self, t: float, gyro: np.ndarray, acc: np.ndarray, truth: Any) -> np.ndarray:
         calibrating = bool(self.filter.calibrating[0])
         if calibrating and self.velocity_filter.imu_propagation:
-            self._read_rest_offset(acc)
+            self._rest_imu.append(np.concatenate([gyro, acc]))
         quat = self.filter.update(gyro[None], acc[None], self.dt)[0]
         if calibrating:  # keep still for the gyro-bias calibration: torque-free hover, no feedback
             return self._hover_rpm
         if self.velocity_filter.imu_propagation:
+            if self._acc_off is None:
+                self._acc_off = self._rest_offset()
             self._propagate(quat, acc)
             pos, vel = self._pos + np.array(self._dpos), np.array(self._vel_f)
         else:
