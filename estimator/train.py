@@ -186,6 +186,23 @@ def _load_matching(path, model_config: TIOFormerConfig, device: torch.device, ve
     return model, extra
 
 
+def warm_start(model: TIOFormer, path, device: torch.device | str = "cpu") -> dict[str, list[str]]:
+    """Copy into `model` every tensor of the checkpoint at `path` (any config) whose name and shape match:
+    a start for a variant of another architecture (e.g. the ToF branch, temporal stack and head of the fused
+    model for the ToF-only one); the buffers count as tensors (the IMU normalisation comes along). Returns {"loaded": names, "kept": the model's names left as initialised};
+    ValueError if the checkpoint cannot be read or shares no tensor with the model."""
+    try:
+        source, _ = load_checkpoint(path, map_location=device)
+    except (ValueError, FileNotFoundError) as e:
+        raise ValueError(f"cannot warm-start from {path}: {e}") from e
+    src, own = source.state_dict(), model.state_dict()
+    loaded = [k for k, v in own.items() if k in src and src[k].shape == v.shape]
+    if not loaded:
+        raise ValueError(f"cannot warm-start from {path}: no tensor matches the model in name and shape")
+    model.load_state_dict({**own, **{k: src[k] for k in loaded}})
+    return {"loaded": loaded, "kept": [k for k in own if k not in set(loaded)]}
+
+
 def aux_weight(step: int, total_steps: int, config: TrainConfig) -> float:
     """Factor (0..1) on the auxiliary loss weights (L_mh^p, L_mh^R, L_scale, L_res) at optimiser step
     ``step``: 0 before ``aux_start_frac`` of training, then rising linearly to 1 at ``aux_full_frac``."""
@@ -244,6 +261,7 @@ def train(
     progress: bool = True,
     resume: bool = False,
     init_checkpoint: str | Path | None = None,
+    warm_start_checkpoint: str | Path | None = None,
 ) -> dict:
     """Train TIO-Former and return a summary.
 
@@ -258,12 +276,16 @@ def train(
         init_checkpoint: start a fresh run from this checkpoint's weights (same model config, except that
             its imu_calibration may differ; its IMU normalisation is kept): fine-tuning with another
             objective, schedule or IMU calibration. Ignored on resume.
+        warm_start_checkpoint: start a fresh run from the tensors of this checkpoint (any model config) that
+            match the model in name and shape (:func:`warm_start`); the others keep their initialisation.
+            Exclusive with init_checkpoint; ignored on resume.
 
     Returns:
         dict: ``best_path``, ``last_path``, ``best_epoch``, ``best_val`` (the validation figures of
         best.pt), ``epochs_run`` (total epochs completed, resumed ones included), ``train_wall_s`` (seconds
         spent in those epochs, training and validation, resumed ones included), ``global_step``,
-        ``history`` (per-epoch train/val figures), ``train_frames_per_s`` (training throughput of the
+        ``history`` (per-epoch train/val figures), ``warm_start`` (None, or the loaded / kept tensor names),
+        ``train_frames_per_s`` (training throughput of the
         last epoch: predicted frames per second, data and preprocessing included), ``num_parameters``.
 
     Raises:
@@ -276,6 +298,8 @@ def train(
         raise ValueError(f"model_config must be a TIOFormerConfig, got {type(model_config).__name__}")
     if not isinstance(config, TrainConfig):
         raise ValueError(f"config must be a TrainConfig, got {type(config).__name__}")
+    if init_checkpoint is not None and warm_start_checkpoint is not None:
+        raise ValueError("init_checkpoint and warm_start_checkpoint are exclusive: give one start")
     if not train_seqs or not val_seqs:
         raise ValueError(f"train and validation flights are both needed, got {len(train_seqs)} and {len(val_seqs)}")
     out_dir = Path(out_dir)
@@ -306,10 +330,13 @@ def train(
     if init_checkpoint is not None and not (resume and last_path.exists()):
         start, _ = _load_matching(init_checkpoint, model_config, device, "start from", free=("imu_calibration",))
         model.load_state_dict(start.state_dict())
+    warm = None
+    if warm_start_checkpoint is not None and not (resume and last_path.exists()):
+        warm = warm_start(model, warm_start_checkpoint, device)
     optimizer = torch.optim.AdamW(_param_groups(model, config.weight_decay), lr=config.lr)
     # train_wall_s: seconds spent in epochs (training and validation), summed over every resume.
     state = {"epoch": 0, "global_step": 0, "best_score": math.inf, "best_epoch": -1, "best_val": {}, "history": [],
-             "train_wall_s": 0.0}
+             "train_wall_s": 0.0, "warm_start": warm}
 
     if resume and last_path.exists():
         loaded, extra = _load_matching(last_path, model_config, device, "resume from")
@@ -399,6 +426,7 @@ def train(
         "global_step": state["global_step"],
         "train_wall_s": state["train_wall_s"],
         "history": state["history"],
+        "warm_start": state["warm_start"],
         "train_frames_per_s": fps if not math.isnan(fps) else (state["history"][-1]["frames_per_s"] if state["history"] else fps),
         "num_parameters": model.num_parameters(),
         "model_config": model_config.to_dict(),

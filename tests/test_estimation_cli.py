@@ -102,6 +102,8 @@ def test_markdown_table_formats_rows():
 
 @pytest.mark.parametrize("argv, message", [
     (["train-estimator", "--data", "{data}", "--variant", "bogus"], "unknown variant 'bogus'"),
+    (["train-estimator", "--data", "{data}", "--variant", "tof_only", "--warm-start", "{empty}/none.pt"],
+     "is not a file"),
     (["eval-estimator", "--data", "{empty}"], "no manifest.json"),
     (["eval-estimator", "--data", "{data}", "--variants", "tof_only", "--checkpoints", "{empty}"], "no checkpoint"),
 ])
@@ -139,6 +141,23 @@ def test_a_fine_tune_on_pooled_folders_records_its_lineage_for_the_model_card(sm
     assert first < second  # the run that made the init checkpoint comes first
     assert "| 1 + 1 |" in card  # epochs per run in the training table
     assert "| method | horizon | corr x |" in card
+
+
+def test_a_warm_started_baseline_records_its_source_for_the_model_card(small_dataset, trained, tmp_path):
+    s = train_variant("tof_only", small_dataset, tmp_path / "runs", epochs=1, max_steps_per_epoch=1,
+                      progress=False, threads=1, warm_start=trained / "naive.pt")
+    assert s["warm_start_from"]["path"] == str(trained / "naive.pt")
+    assert len(s["warm_start_from"]["sha256"]) == 12 and s["init"] is None
+    assert "view_encoder.net.0.weight" in s["warm_start"]["loaded"] and "fusion.query" in s["warm_start"]["kept"]
+    ckpt = tmp_path / "ckpts"
+    ckpt.mkdir()
+    (ckpt / "tof_only.pt").write_bytes(Path(s["best_path"]).read_bytes())
+    (ckpt / "tof_only.train.json").write_text(json.dumps(s, default=str))
+    assert main(["eval-estimator", "--data", str(small_dataset), "--checkpoints", str(ckpt), "--variants", "tof_only",
+                 "--out", str(tmp_path / "eval"), "--model-card"]) == 0
+    card = (ckpt / "MODEL_CARD.md").read_text()
+    assert f"--variant tof_only --epochs 1 --aux-start 0.35 --aux-full 0.65 --warm-start {trained / 'naive.pt'} --ship" in card
+    assert f"was warm-started from `{trained / 'naive.pt'}` (SHA-256 `{s['warm_start_from']['sha256']}...`)" in card
 
 
 def test_the_model_card_names_the_collect_command_of_each_preset_folder():

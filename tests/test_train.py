@@ -173,6 +173,31 @@ def test_fine_tuning_starts_from_the_given_weights_and_checks_the_config(flights
               init_checkpoint=first["last_path"])
 
 
+def test_warm_start_copies_the_tensors_another_variant_shares(flights, tmp_path):
+    train_seqs, val_seqs = flights
+    fused = train(TINY, train_seqs, val_seqs, tmp_path / "fused", _cfg(epochs=1), progress=False)
+    source, _ = load_checkpoint(fused["last_path"])
+    tof = dataclasses.replace(TINY, inputs="tof_only")
+    run = train(tof, train_seqs, val_seqs, tmp_path / "tof", _cfg(epochs=1, samples_per_epoch=4, lr=1e-12),
+                progress=False, warm_start_checkpoint=fused["last_path"])
+    tuned, _ = load_checkpoint(run["last_path"])
+    src, got = source.state_dict(), tuned.state_dict()
+    loaded, kept = set(run["warm_start"]["loaded"]), set(run["warm_start"]["kept"])
+    # The ToF branch, temporal stack and head come from the fused model; the learned query replacing h_I does
+    # not exist there, and the IMU encoder does not exist in the ToF-only model.
+    assert {"view_encoder.net.0.weight", "view_tr.attn.qkv.weight", "head.0.weight"} <= loaded
+    assert kept == {"fusion.query"}
+    assert not any(k.startswith("imu_encoder") for k in got)
+    for k in ("view_encoder.net.0.weight", "temporal.blocks.0.attn.qkv.weight", "head.2.bias"):
+        torch.testing.assert_close(got[k], src[k], rtol=0, atol=1e-6, msg=k)
+    with pytest.raises(ValueError, match="exclusive"):
+        train(tof, train_seqs, val_seqs, tmp_path / "x", _cfg(epochs=1), progress=False,
+              init_checkpoint=fused["last_path"], warm_start_checkpoint=fused["last_path"])
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="cannot warm-start from"):
+        train(tof, train_seqs, val_seqs, tmp_path / "y", _cfg(epochs=1), progress=False, warm_start_checkpoint=bad)
+
 def test_corrupt_checkpoint_raises_a_clear_error(flights, tmp_path):
     train_seqs, val_seqs = flights
     out = tmp_path / "bad"

@@ -4,6 +4,7 @@ the baselines, and write the paper's main table with trajectory plots."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import re
@@ -83,7 +84,7 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
                   seed: int = 0, resume: bool = False, ship: bool = False, progress: bool = True,
                   max_steps_per_epoch: int | None = None, threads: int = 2, aux_start: float = 0.35,
                   aux_full: float = 0.65, init: str | os.PathLike | None = None, lr: float = 1e-3,
-                  imu_calibration: str | None = None) -> dict[str, Any]:
+                  imu_calibration: str | None = None, warm_start: str | os.PathLike | None = None) -> dict[str, Any]:
     """Train one named variant on a dataset's train split (validating on val); optionally copy the best
     checkpoint into estimator/checkpoints/<variant>.pt with the training summary beside it.
 
@@ -93,7 +94,9 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
     init: a checkpoint of the same architecture to start from (fine-tuning), recorded in the summary.
     lr: peak AdamW learning rate (TrainConfig.lr; a fine-tune usually wants less than the default 1e-3).
     imu_calibration: TIOFormerConfig.imu_calibration for this run (default: the variant's own); an init
-    checkpoint may differ in it."""
+    checkpoint may differ in it.
+    warm_start: a checkpoint of any variant whose tensors that match this one's in name and shape start the
+    run (estimator.train.warm_start), recorded in the summary with the first 12 hex digits of its SHA-256."""
     from estimator.train import TrainConfig, train
 
     if variant not in VARIANTS:
@@ -115,10 +118,16 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
         init_from = {k: v for k, v in json.loads(init_info.read_text()).items() if k != "history"}
     model_config = v.model if imu_calibration is None else dataclasses.replace(v.model, imu_calibration=imu_calibration)
     t0 = time.perf_counter()
-    summary = train(model_config, train_seqs, val_seqs, out, cfg, progress=progress, resume=resume, init_checkpoint=init)
+    if warm_start is not None and not Path(warm_start).is_file():
+        raise ValueError(f"warm start checkpoint {warm_start} is not a file")
+    warm_sha = None if warm_start is None else hashlib.sha256(Path(warm_start).read_bytes()).hexdigest()[:12]
+    summary = train(model_config, train_seqs, val_seqs, out, cfg, progress=progress, resume=resume, init_checkpoint=init,
+                    warm_start_checkpoint=warm_start)
     summary = {"variant": variant, "data": " ".join(str(f) for f in folders), "train_flights": len(train_seqs),
                "val_flights": len(val_seqs), "wall_s": time.perf_counter() - t0,
-               "init": None if init is None else str(init), "init_from": init_from, "resumed": bool(resume), **summary}
+               "init": None if init is None else str(init), "init_from": init_from,
+               "warm_start_from": None if warm_start is None else {"path": str(warm_start), "sha256": warm_sha},
+               "resumed": bool(resume), **summary}
     if ship:
         CHECKPOINT_DIR.mkdir(parents=True, exist_ok=True)
         tmp = CHECKPOINT_DIR / f".{variant}.pt.tmp"
@@ -263,6 +272,7 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
                              f"--aux-start {tc['aux_start_frac']:g} --aux-full {tc['aux_full_frac']:g}"
                              + (f" --lr {tc['lr']:g}" if tc["lr"] != 1e-3 else "")
                              + (f" --init {run['init']}" if run.get("init") else "")
+                             + (f" --warm-start {w['path']}" if (w := run.get("warm_start_from")) else "")
                              + (f" --imu-calibration {cal}" if (cal := _imu_calibration(run)) != VARIANTS[name].model.imu_calibration
                                 else "") + " --ship")
     lines += [f"tio-gym eval-estimator --data {report['data']} --model-card", "```", "",
@@ -270,7 +280,16 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
               "the simulator stands now; runs trained before 2026-12-14 saw collections of the simulator of their "
               "time (the EuRoC IMU bias random walk and one frame at rest before frame 0, `git log envs/imu.py "
               "envs/simulation.py`), and the last run of every variant but `tof_only` trained on the current "
-              "collections.", "",
+              "collections."]
+    for name, summary in trained:
+        for run in _lineage(summary):
+            if w := run.get("warm_start_from"):
+                ws = run.get("warm_start") or {"loaded": [], "kept": []}
+                n = len(ws["loaded"])
+                lines[-1] += (f" The `{name}` run on `{run['data']}` was warm-started from `{w['path']}` (SHA-256 "
+                              f"`{w['sha256']}...`): the {n} of its {n + len(ws['kept'])} tensors that model shares "
+                              f"in name and shape, the others freshly initialised.")
+    lines += ["",
               "## Training", "",
               "| checkpoint | model | augmentation | parameters | epochs (per run) | optimiser steps (per run) | best epoch of the last run (val ATE) | "
               "train frames/s | wall |",
