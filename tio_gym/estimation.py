@@ -279,8 +279,7 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
               "The commands replay each checkpoint's lineage. The datasets are re-made by the `collect` commands as "
               "the simulator stands now; runs trained before 2026-12-14 saw collections of the simulator of their "
               "time (the EuRoC IMU bias random walk and one frame at rest before frame 0, `git log envs/imu.py "
-              "envs/simulation.py`), and the last run of every variant but `tof_only` trained on the current "
-              "collections."]
+              "envs/simulation.py`), and the last run of every variant trained on the current collections."]
     for name, summary in trained:
         for run in _lineage(summary):
             if w := run.get("warm_start_from"):
