@@ -189,8 +189,9 @@ def _load_matching(path, model_config: TIOFormerConfig, device: torch.device, ve
 def warm_start(model: TIOFormer, path, device: torch.device | str = "cpu") -> dict[str, list[str]]:
     """Copy into `model` every tensor of the checkpoint at `path` (any config) whose name and shape match:
     a start for a variant of another architecture (e.g. the ToF branch, temporal stack and head of the fused
-    model for the ToF-only one); the buffers count as tensors (the IMU normalisation comes along). Returns {"loaded": names, "kept": the model's names left as initialised};
-    ValueError if the checkpoint cannot be read or shares no tensor with the model."""
+    model for the ToF-only one); the buffers count as tensors (the IMU normalisation comes along).
+    Returns {"loaded": names, "kept": the model's names left as initialised}; ValueError if the checkpoint
+    cannot be read or shares no tensor with the model."""
     try:
         source, _ = load_checkpoint(path, map_location=device)
     except (ValueError, FileNotFoundError) as e:
@@ -200,7 +201,7 @@ def warm_start(model: TIOFormer, path, device: torch.device | str = "cpu") -> di
     if not loaded:
         raise ValueError(f"cannot warm-start from {path}: no tensor matches the model in name and shape")
     model.load_state_dict({**own, **{k: src[k] for k in loaded}})
-    return {"loaded": loaded, "kept": [k for k in own if k not in set(loaded)]}
+    return {"loaded": loaded, "kept": [k for k in own if k not in src or src[k].shape != own[k].shape]}
 
 
 def aux_weight(step: int, total_steps: int, config: TrainConfig) -> float:
@@ -285,8 +286,8 @@ def train(
         best.pt), ``epochs_run`` (total epochs completed, resumed ones included), ``train_wall_s`` (seconds
         spent in those epochs, training and validation, resumed ones included), ``global_step``,
         ``history`` (per-epoch train/val figures), ``warm_start`` (None, or the loaded / kept tensor names),
-        ``train_frames_per_s`` (training throughput of the
-        last epoch: predicted frames per second, data and preprocessing included), ``num_parameters``.
+        ``train_frames_per_s`` (training throughput of the last epoch: predicted frames per second, data and
+        preprocessing included), ``num_parameters``.
 
     Raises:
         ValueError: a bad argument, or a last.pt that cannot be read or belongs to another model config.
