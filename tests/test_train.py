@@ -198,6 +198,7 @@ def test_warm_start_copies_the_tensors_another_variant_shares(flights, tmp_path)
     with pytest.raises(ValueError, match="cannot warm-start from"):
         train(tof, train_seqs, val_seqs, tmp_path / "y", _cfg(epochs=1), progress=False, warm_start_checkpoint=bad)
 
+
 def test_corrupt_checkpoint_raises_a_clear_error(flights, tmp_path):
     train_seqs, val_seqs = flights
     out = tmp_path / "bad"

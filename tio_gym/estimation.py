@@ -101,6 +101,8 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
 
     if variant not in VARIANTS:
         raise ValueError(f"unknown variant {variant!r}; expected one of {', '.join(VARIANTS)}")
+    if warm_start is not None and not Path(warm_start).is_file():
+        raise ValueError(f"warm start checkpoint {warm_start} is not a file")
     v = VARIANTS[variant]
     folders = [data] if isinstance(data, (str, os.PathLike)) else list(data)
     if not folders:
@@ -118,8 +120,6 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
         init_from = {k: v for k, v in json.loads(init_info.read_text()).items() if k != "history"}
     model_config = v.model if imu_calibration is None else dataclasses.replace(v.model, imu_calibration=imu_calibration)
     t0 = time.perf_counter()
-    if warm_start is not None and not Path(warm_start).is_file():
-        raise ValueError(f"warm start checkpoint {warm_start} is not a file")
     warm_sha = None if warm_start is None else hashlib.sha256(Path(warm_start).read_bytes()).hexdigest()[:12]
     summary = train(model_config, train_seqs, val_seqs, out, cfg, progress=progress, resume=resume, init_checkpoint=init,
                     warm_start_checkpoint=warm_start)
@@ -258,6 +258,7 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
              "Made by these commands on a 2-core CPU machine (no GPU):", "", "```bash",
              "tio-gym collect --preset paper --workers 2 --out data/paper"]
     trained = []
+    warm_notes = []  # one sentence per warm-started run, after the commands
     extra = sorted({f for name in VARIANTS if (ckpt / f"{name}.train.json").is_file()
                     for f in json.loads((ckpt / f"{name}.train.json").read_text())["data"].split()} - {"data/paper"})
     lines += [collect_command(folder) for folder in extra]
@@ -268,27 +269,25 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
             trained.append((name, s))
             for run in _lineage(s):  # oldest first: each fine-tune starts from the checkpoint the run before shipped
                 tc = run["train_config"]
+                if w := run.get("warm_start_from"):
+                    ws = run.get("warm_start") or {"loaded": [], "kept": []}
+                    n = len(ws["loaded"])
+                    warm_notes.append(f" The `{name}` run on `{run['data']}` was warm-started from `{w['path']}` "
+                                      f"(SHA-256 `{w['sha256']}...`): the {n} of its {n + len(ws['kept'])} tensors "
+                                      f"that model shares in name and shape, the others freshly initialised.")
                 lines.append(f"tio-gym train-estimator --data {run['data']} --variant {name} --epochs {tc['epochs']} "
                              f"--aux-start {tc['aux_start_frac']:g} --aux-full {tc['aux_full_frac']:g}"
                              + (f" --lr {tc['lr']:g}" if tc["lr"] != 1e-3 else "")
                              + (f" --init {run['init']}" if run.get("init") else "")
-                             + (f" --warm-start {w['path']}" if (w := run.get("warm_start_from")) else "")
+                             + (f" --warm-start {w['path']}" if w else "")
                              + (f" --imu-calibration {cal}" if (cal := _imu_calibration(run)) != VARIANTS[name].model.imu_calibration
                                 else "") + " --ship")
     lines += [f"tio-gym eval-estimator --data {report['data']} --model-card", "```", "",
               "The commands replay each checkpoint's lineage. The datasets are re-made by the `collect` commands as "
               "the simulator stands now; runs trained before 2026-12-14 saw collections of the simulator of their "
               "time (the EuRoC IMU bias random walk and one frame at rest before frame 0, `git log envs/imu.py "
-              "envs/simulation.py`), and the last run of every variant trained on the current collections."]
-    for name, summary in trained:
-        for run in _lineage(summary):
-            if w := run.get("warm_start_from"):
-                ws = run.get("warm_start") or {"loaded": [], "kept": []}
-                n = len(ws["loaded"])
-                lines[-1] += (f" The `{name}` run on `{run['data']}` was warm-started from `{w['path']}` (SHA-256 "
-                              f"`{w['sha256']}...`): the {n} of its {n + len(ws['kept'])} tensors that model shares "
-                              f"in name and shape, the others freshly initialised.")
-    lines += ["",
+              "envs/simulation.py`), and the last run of every variant trained on the current collections."
+              + "".join(warm_notes), "",
               "## Training", "",
               "| checkpoint | model | augmentation | parameters | epochs (per run) | optimiser steps (per run) | best epoch of the last run (val ATE) | "
               "train frames/s | wall |",
