@@ -128,8 +128,10 @@ def context_index(t_len: int, spec: MemorySpec, device=None) -> tuple[torch.Tens
 class MemoryState:
     """Fixed-size streaming state: named batch-first tensors (dim 0 = env), reset per env.
 
-    Attention variants: local_k, local_v (B, layers, heads, C, d_head); fifo_k, fifo_v (B, layers, heads,
-    S, d_head) when S > 0; n_local, n_fifo (B,) int64 fill counts (equal in every layer). GRU: h (B, layers, d).
+    Attention variants: one cache per layer ``kv_<i>`` (B, 2, heads, C + S, d_head) holding keys (index 0)
+    and values (1) in the order the query attends to them (local slots 0..C-1, newest first, then FIFO slots
+    0..S-1, newest first); n_local, n_fifo (B,) int64 fill counts (equal in every layer). GRU: h (B, layers, d).
+    One tensor per layer keeps the exported step free of per-layer slicing and stacking.
     """
 
     def __init__(self, tensors: dict[str, torch.Tensor]):
@@ -204,12 +206,9 @@ class MemoryAttention(nn.Module):
         shape = x.shape[:-1] + (self.heads, self.d_head)
         return q.reshape(shape), k.reshape(shape), v.reshape(shape)
 
-    def summarize(self, k_mean: torch.Tensor, v_mean: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Eq. 6 on pooled keys/values (..., d_model) -> summary (k_bar, v_bar) (..., d_model)."""
-        if self.phi_m is None:
-            return k_mean, v_mean
-        u = torch.cat([k_mean, v_mean], dim=-1)
-        return (u + self.phi_m(u)).chunk(2, dim=-1)
+    def summarize(self, u: torch.Tensor) -> torch.Tensor:
+        """Eq. 6 on a pooled chunk u = [k_mean; v_mean] (..., 2 d_model) -> summary [k_bar; v_bar] (same shape)."""
+        return u if self.phi_m is None else u + self.phi_m(u)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Whole-sequence form: x (B, T, d) -> (B, T, d), each step seeing exactly its streaming context."""
@@ -220,7 +219,7 @@ class MemoryAttention(nn.Module):
             g = self.spec.chunk_size
             km = _merge(k[:, :, : n * g].reshape(b, self.heads, n, g, self.d_head).mean(3))  # (B, n, d)
             vm = _merge(v[:, :, : n * g].reshape(b, self.heads, n, g, self.d_head).mean(3))
-            kb, vb = self.summarize(km, vm)
+            kb, vb = self.summarize(torch.cat([km, vm], dim=-1)).chunk(2, dim=-1)
             kb = kb.reshape(b, n, self.heads, self.d_head).transpose(1, 2)
             vb = vb.reshape(b, n, self.heads, self.d_head).transpose(1, 2)
             k, v = torch.cat([k, kb], dim=2), torch.cat([v, vb], dim=2)
@@ -230,48 +229,31 @@ class MemoryAttention(nn.Module):
         y = torch.softmax(scores, dim=-1) @ v  # (B, H, T, dh)
         return self.proj(_merge(y))
 
-    def step(
-        self,
-        x: torch.Tensor,
-        local_k: torch.Tensor,
-        local_v: torch.Tensor,
-        fifo_k: torch.Tensor | None,
-        fifo_v: torch.Tensor | None,
-        n_local: torch.Tensor,
-        n_fifo: torch.Tensor,
-    ):
-        """Streaming form for one layer: x (B, d), caches (B, H, C|S, dh), counts (B,) before this token.
+    def step(self, x: torch.Tensor, cache: torch.Tensor, full: torch.Tensor, mask: torch.Tensor):
+        """Streaming form for one layer: x (B, d); cache (B, 2, H, C + S, dh) before this token (MemoryState
+        layout); full (B,) bool, the local cache is full (its G oldest are evicted into the FIFO); mask
+        (B, 1, 1, C + S) additive (0 or -inf), the slots filled after inserting this token.
 
-        Returns (y (B, d), local_k, local_v, fifo_k, fifo_v, n_local, n_fifo) after inserting this token.
+        Returns (y (B, d), the cache after inserting this token).
         """
         c, g, s = self.spec.local_capacity, self.spec.chunk_size, self.spec.fifo_capacity
-        b = x.shape[0]
-        q, k, v = self._split(x)  # (B, H, dh)
-        full = n_local >= c
+        b, d = x.shape
+        qkv = self.qkv(x)
+        q = qkv[:, :d].reshape(b, self.heads, 1, self.d_head)
+        kv = qkv[:, d:].reshape(b, 2, self.heads, 1, self.d_head)
+        # Shift in the new pair at local slot 0; slot C-1 drops (evicted, or empty while not full).
+        parts = [kv, cache[:, :, :, : c - 1]]
         if s > 0:
-            km = _merge(local_k[:, :, c - g :].mean(2, keepdim=True)).squeeze(1)  # (B, d)
-            vm = _merge(local_v[:, :, c - g :].mean(2, keepdim=True)).squeeze(1)
-            kb, vb = self.summarize(km, vm)
-            kb = kb.reshape(b, self.heads, 1, self.d_head)
-            vb = vb.reshape(b, self.heads, 1, self.d_head)
-            f4 = full.reshape(b, 1, 1, 1)
-            fifo_k = torch.where(f4, torch.cat([kb, fifo_k[:, :, : s - 1]], dim=2), fifo_k)
-            fifo_v = torch.where(f4, torch.cat([vb, fifo_v[:, :, : s - 1]], dim=2), fifo_v)
-            n_fifo = torch.where(full, torch.clamp(n_fifo + 1, max=s), n_fifo)
-        # Evict the G oldest when full, then shift in the new pair at slot 0 (slot C-1 drops: evicted or empty).
-        n_local = torch.where(full, n_local - g, n_local) + 1
-        local_k = torch.cat([k.unsqueeze(2), local_k[:, :, : c - 1]], dim=2)
-        local_v = torch.cat([v.unsqueeze(2), local_v[:, :, : c - 1]], dim=2)
-        ok = torch.arange(c, device=x.device).unsqueeze(0) < n_local.unsqueeze(1)  # (B, C)
-        keys, values = local_k, local_v
-        if s > 0:
-            ok_f = torch.arange(s, device=x.device).unsqueeze(0) < n_fifo.unsqueeze(1)
-            ok = torch.cat([ok, ok_f], dim=1)
-            keys, values = torch.cat([local_k, fifo_k], dim=2), torch.cat([local_v, fifo_v], dim=2)
-        scores = (keys @ q.unsqueeze(-1)).squeeze(-1) / math.sqrt(self.d_head) + self.slot_bias  # (B, H, C+S)
-        scores = scores.masked_fill(~ok.unsqueeze(1), float("-inf"))
-        y = (torch.softmax(scores, dim=-1).unsqueeze(-2) @ values).squeeze(-2)  # (B, H, dh)
-        return self.proj(y.flatten(-2)), local_k, local_v, fifo_k, fifo_v, n_local, n_fifo
+            # Eq. 6 summary of the G oldest local pairs; (B, 2, H, dh) flattens to [k_merged; v_merged].
+            summary = self.summarize(cache[:, :, :, c - g : c].mean(3).reshape(b, 2 * d))
+            summary = summary.reshape(b, 2, self.heads, 1, self.d_head)
+            fifo = cache[:, :, :, c:]
+            shifted = torch.cat([summary, cache[:, :, :, c : c + s - 1]], dim=3)
+            parts.append(torch.where(full.reshape(b, 1, 1, 1, 1), shifted, fifo))
+        cache = torch.cat(parts, dim=3)
+        scores = q @ cache[:, 0].transpose(-1, -2) / math.sqrt(self.d_head) + self.slot_bias[:, None] + mask
+        y = torch.softmax(scores, dim=-1) @ cache[:, 1]  # (B, H, 1, dh)
+        return self.proj(y.reshape(b, d)), cache
 
 
 class FeedForward(nn.Sequential):
@@ -314,40 +296,29 @@ class StreamingCausalTransformer(nn.Module):
         return self.ln_f(x)
 
     def init_state(self, batch: int, dtype=torch.float32, device=None) -> MemoryState:
-        c, s = self.spec.local_capacity, self.spec.fifo_capacity
-        shape = (batch, self.layers, self.heads)
-        t = {
-            "local_k": torch.zeros(*shape, c, self.d_head, dtype=dtype, device=device),
-            "local_v": torch.zeros(*shape, c, self.d_head, dtype=dtype, device=device),
-        }
-        if s > 0:
-            t["fifo_k"] = torch.zeros(*shape, s, self.d_head, dtype=dtype, device=device)
-            t["fifo_v"] = torch.zeros(*shape, s, self.d_head, dtype=dtype, device=device)
+        shape = (batch, 2, self.heads, self.spec.tokens, self.d_head)
+        t = {f"kv_{i}": torch.zeros(shape, dtype=dtype, device=device) for i in range(self.layers)}
         t["n_local"] = torch.zeros(batch, dtype=torch.long, device=device)
         t["n_fifo"] = torch.zeros(batch, dtype=torch.long, device=device)
         return MemoryState(t)
 
     def step(self, x: torch.Tensor, state: MemoryState) -> tuple[torch.Tensor, MemoryState]:
-        has_fifo = self.spec.fifo_capacity > 0
+        c, g, s = self.spec.local_capacity, self.spec.chunk_size, self.spec.fifo_capacity
         n_local, n_fifo = state["n_local"], state["n_fifo"]
-        lk, lv, fk, fv = [], [], [], []
+        full = n_local >= c
+        if s > 0:
+            n_fifo = torch.where(full, torch.clamp(n_fifo + 1, max=s), n_fifo)
+        n_local = torch.where(full, n_local - g, n_local) + 1
+        filled = torch.cat([torch.arange(c, device=x.device) < n_local[:, None],
+                            torch.arange(s, device=x.device) < n_fifo[:, None]], dim=1)  # (B, C + S)
+        mask = torch.zeros(filled.shape, dtype=x.dtype, device=x.device).masked_fill(~filled, float("-inf"))
+        mask = mask[:, None, None]
+        t = {}
         for i, blk in enumerate(self.blocks):
-            a, k_i, v_i, fk_i, fv_i, nl, nf = blk.attn.step(
-                blk.ln1(x),
-                state["local_k"][:, i],
-                state["local_v"][:, i],
-                state["fifo_k"][:, i] if has_fifo else None,
-                state["fifo_v"][:, i] if has_fifo else None,
-                n_local,
-                n_fifo,
-            )
+            a, t[f"kv_{i}"] = blk.attn.step(blk.ln1(x), state[f"kv_{i}"], full, mask)
             x = x + a
             x = x + blk.ff(blk.ln2(x))
-            lk.append(k_i), lv.append(v_i), fk.append(fk_i), fv.append(fv_i)
-        t = {"local_k": torch.stack(lk, 1), "local_v": torch.stack(lv, 1)}
-        if has_fifo:
-            t["fifo_k"], t["fifo_v"] = torch.stack(fk, 1), torch.stack(fv, 1)
-        t["n_local"], t["n_fifo"] = nl, nf
+        t["n_local"], t["n_fifo"] = n_local, n_fifo
         return self.ln_f(x), MemoryState(t)
 
 

@@ -88,7 +88,7 @@ def test_default_model_streams_like_its_sequence_forward():
         seq = m(x, imu)
         stream, state = run_steps(m, x, imu)
     assert (stream - torch.cat([seq["delta_p"], seq["delta_phi"]], -1)).abs().max().item() < 1e-5
-    assert state["local_k"].shape == (1, 3, 4, 8, 32) and state["fifo_k"].shape == (1, 3, 4, 4, 32)
+    assert state.names() == ("kv_0", "kv_1", "kv_2", "n_local", "n_fifo") and state["kv_0"].shape == (1, 2, 4, 12, 32)
 
 
 def test_streaming_state_size_is_constant_over_a_long_flight():
