@@ -124,7 +124,7 @@ def test_a_dataset_without_a_test_split_is_refused(small_dataset, tmp_path, caps
 
 def test_a_fine_tune_on_pooled_folders_records_its_lineage_for_the_model_card(small_dataset, trained, tmp_path):
     s = train_variant("naive", [small_dataset, small_dataset], tmp_path / "runs", epochs=1, max_steps_per_epoch=1,
-                      progress=False, threads=1, init=trained / "naive.pt")
+                      progress=False, threads=1, init=trained / "naive.pt", window=96)
     assert s["train_flights"] == 2 * 5 and s["val_flights"] == 2 * 1
     assert s["data"] == f"{small_dataset} {small_dataset}"
     assert s["init"] == str(trained / "naive.pt") and s["init_from"]["epochs_run"] == 1
@@ -137,7 +137,7 @@ def test_a_fine_tune_on_pooled_folders_records_its_lineage_for_the_model_card(sm
                  "--out", str(tmp_path / "eval"), "--model-card"]) == 0
     card = (ckpt / "MODEL_CARD.md").read_text()
     first = card.index(f"--data {small_dataset} --variant naive --epochs 1 --aux-start 0.35 --aux-full 0.65 --ship")
-    second = card.index(f"--init {trained / 'naive.pt'} --ship")
+    second = card.index(f"--window 96 --init {trained / 'naive.pt'} --ship")
     assert first < second  # the run that made the init checkpoint comes first
     assert "| 1 + 1 |" in card  # epochs per run in the training table
     assert "| method | horizon | corr x |" in card

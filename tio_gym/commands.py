@@ -142,6 +142,8 @@ def _train_est_args(p: argparse.ArgumentParser) -> None:
                    help="start from the tensors of this checkpoint (any variant) that match in name and shape, "
                         "e.g. the fused model's ToF branch for tof_only")
     p.add_argument("--lr", type=_positive_float, default=1e-3, help="peak AdamW learning rate (default 0.001)")
+    p.add_argument("--window", type=_positive_int, default=64,
+                   help="increments per training and validation window [frames] (default 64)")
     p.add_argument("--imu-calibration", default=None,
                    help="IMU windows as measured (none) or less the offsets read at rest at the flight's start "
                         "(at_rest); default: the variant's own")
@@ -157,7 +159,7 @@ def train_estimator_cmd(args: argparse.Namespace) -> dict[str, Any]:
     s = train_variant(args.variant, args.data, out, args.epochs, seed=args.seed, resume=args.resume,
                       ship=args.ship, max_steps_per_epoch=args.max_steps_per_epoch, threads=args.threads,
                       aux_start=args.aux_start, aux_full=args.aux_full, init=args.init, lr=args.lr,
-                      imu_calibration=args.imu_calibration, warm_start=args.warm_start)
+                      imu_calibration=args.imu_calibration, warm_start=args.warm_start, window=args.window)
     best = s.get("best_val", {})
     print(f"{args.variant}: best epoch {s.get('best_epoch')} val loss {best.get('loss', float('nan')):.4f} "
           f"val ATE {best.get('ate_p', float('nan')):.3f} m; {s.get('train_frames_per_s', 0):.0f} frames/s; "

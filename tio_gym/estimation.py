@@ -84,7 +84,8 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
                   seed: int = 0, resume: bool = False, ship: bool = False, progress: bool = True,
                   max_steps_per_epoch: int | None = None, threads: int = 2, aux_start: float = 0.35,
                   aux_full: float = 0.65, init: str | os.PathLike | None = None, lr: float = 1e-3,
-                  imu_calibration: str | None = None, warm_start: str | os.PathLike | None = None) -> dict[str, Any]:
+                  imu_calibration: str | None = None, warm_start: str | os.PathLike | None = None,
+                  window: int = 64) -> dict[str, Any]:
     """Train one named variant on a dataset's train split (validating on val); optionally copy the best
     checkpoint into estimator/checkpoints/<variant>.pt with the training summary beside it.
 
@@ -96,7 +97,8 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
     imu_calibration: TIOFormerConfig.imu_calibration for this run (default: the variant's own); an init
     checkpoint may differ in it.
     warm_start: a checkpoint of any variant whose tensors that match this one's in name and shape start the
-    run (estimator.train.warm_start), recorded in the summary with the first 12 hex digits of its SHA-256."""
+    run (estimator.train.warm_start), recorded in the summary with the first 12 hex digits of its SHA-256.
+    window: increments per training (and validation) window [frames] (TrainConfig.window)."""
     from estimator.train import TrainConfig, train
 
     if variant not in VARIANTS:
@@ -110,7 +112,8 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
     train_seqs = [s for f in folders for s in load_split(f, "train")]
     val_seqs = [s for f in folders for s in load_split(f, "val")]
     cfg = TrainConfig(epochs=epochs, seed=seed, augment=v.augment, num_threads=threads, select_by="ate_p",
-                      max_steps_per_epoch=max_steps_per_epoch, aux_start_frac=aux_start, aux_full_frac=aux_full, lr=lr)
+                      max_steps_per_epoch=max_steps_per_epoch, aux_start_frac=aux_start, aux_full_frac=aux_full, lr=lr,
+                      window=window)
     out = Path(out_dir) / variant
     # The summary of the run that made the init checkpoint, read now (shipping overwrites it), so the model
     # card can list every run behind a fine-tuned checkpoint.
@@ -278,6 +281,7 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
                 lines.append(f"tio-gym train-estimator --data {run['data']} --variant {name} --epochs {tc['epochs']} "
                              f"--aux-start {tc['aux_start_frac']:g} --aux-full {tc['aux_full_frac']:g}"
                              + (f" --lr {tc['lr']:g}" if tc["lr"] != 1e-3 else "")
+                             + (f" --window {tc['window']}" if tc["window"] != 64 else "")
                              + (f" --init {run['init']}" if run.get("init") else "")
                              + (f" --warm-start {w['path']}" if w else "")
                              + (f" --imu-calibration {cal}" if (cal := _imu_calibration(run)) != VARIANTS[name].model.imu_calibration
@@ -313,7 +317,8 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
         sets = sorted({(r["data"], r["train_flights"], r["val_flights"]) for _, s in trained for r in _lineage(s)})
         lines += ["", "Data: " + "; ".join(f"`{d}`, {n_tr} training and {n_va} validation flights" for d, n_tr, n_va in sets)
                   + " (each run's folders are in its command above; 70:15:15 per scene). "
-                  f"Windows of {tc['window']} frames, batch {tc['batch_size']}, AdamW lr {tc['lr']} "
+                  f"Windows of {tc['window']} frames (a run's own --window where its command gives one), batch "
+                  f"{tc['batch_size']}, AdamW lr {tc['lr']} "
                   f"(cosine, {tc['warmup_frac']:.0%} warm-up; a run's own --lr where its command gives one), the "
                   "paper's degradation augmentation (where the table says so), and per run the objective its "
                   "command names: the paper's auxiliary terms off for the first --aux-start of the steps and at "
