@@ -4,8 +4,17 @@ The graph is one streaming step with the memory as explicit inputs and outputs:
     inputs  x (B, 6, 3, 8, 8) [m], imu (B, 8, 6), [view_valid (B, 6) bool, mean_pool fusion only],
             then the state tensors in_<name> (MemoryState order)
     outputs delta_p (B, 3) [m], delta_phi (B, 3) [rad], then out_<name> (the next state)
-Shapes are fixed for the given batch (default 1) unless dynamic_batch=True. The preprocessing (imputation,
-gated difference) and the pose integration stay outside the graph, on the host.
+Shapes are fixed for the given batch (default 1) unless dynamic_batch=True. The pose integration stays
+outside the graph, on the host, and by default so does the preprocessing (imputation, gated difference).
+
+With ``preprocessing=True`` the graph is the whole of estimator.streaming.frame_step: it starts one stage
+earlier, from the reliability-masked ranges, holds the causal imputation and the gated difference as well,
+and guards the state (an env without a previous frame or with a non-finite increment gets zero deltas and
+keeps its memory):
+    inputs  range_m (B, 6, 8, 8) [m], A (B, 6, 8, 8), imu (B, 8, 6), in_prev_filled (B, 6, 8, 8) [m],
+            in_prev_A (B, 6, 8, 8), in_has_prev (B,) bool, then the state tensors in_<name>
+    outputs delta_p, delta_phi, out_prev_filled (the imputed grids of this frame), then out_<name>
+the form StreamingOdometry's onnx and torchscript runtimes run, one call per frame.
 """
 
 from __future__ import annotations
@@ -19,22 +28,32 @@ from torch import nn
 
 from .memory import MemoryState
 from .model import TIOFormer
-from .streaming import integrate_np
+from .preprocess import ImputeState
+from .streaming import frame_step, integrate_np
 
 OPSET = 17
 
 
 class StepGraph(nn.Module):
-    """The streaming step with the memory as explicit tensors: (x, imu, [view_valid], *state) ->
-    (delta_p, delta_phi, *next state), the form ONNX export and the TorchScript runtime trace."""
+    """The streaming step with the memory as explicit tensors, the form ONNX export and the TorchScript
+    runtime trace: (x, imu, [view_valid], *state) -> (delta_p, delta_phi, *next state), or with
+    ``preprocessing`` (range_m, A, imu, prev_filled, prev_A, has_prev, *state) -> (delta_p, delta_phi,
+    filled, *next state) (module docstring)."""
 
-    def __init__(self, model: TIOFormer, names: tuple[str, ...]):
+    def __init__(self, model: TIOFormer, names: tuple[str, ...], preprocessing: bool = False):
         super().__init__()
-        self.model, self.names = model, names
+        self.model, self.names, self.preprocessing = model, names, preprocessing
         self.masked = model.config.fusion == "mean_pool"
 
-    def forward(self, x, imu, *rest):
-        view_valid, state = (rest[0], rest[1:]) if self.masked else (None, rest)
+    def forward(self, *inputs):
+        if self.preprocessing:
+            range_m, a, imu, prev_filled, prev_a, has_prev = inputs[:6]
+            memory = MemoryState(dict(zip(self.names, inputs[6:])))
+            dp, dphi, _, new, filled = frame_step(self.model, range_m, a, imu,
+                                                  ImputeState(prev_filled, prev_a, has_prev), memory)
+            return (dp, dphi, filled) + tuple(new[n] for n in self.names)
+        x, imu = inputs[:2]
+        view_valid, state = (inputs[2], inputs[3:]) if self.masked else (None, inputs[2:])
         dp, dphi, _, new = self.model._step(x, imu, MemoryState(dict(zip(self.names, state))), view_valid)
         return (dp, dphi) + tuple(new[n] for n in self.names)
 
@@ -48,27 +67,46 @@ def state_names(model: TIOFormer) -> tuple[str, ...]:
     return model.init_state(1).names()
 
 
-def export_onnx(model: TIOFormer, path, batch_size: int = 1, dynamic_batch: bool = False, opset: int = OPSET) -> Path:
-    """Write the streaming step of `model` (eval, CPU, float32) as an ONNX graph at path; returns the path."""
+def step_signature(model: TIOFormer, batch_size: int, preprocessing: bool = False
+                   ) -> tuple[tuple[torch.Tensor, ...], list[str], list[str]]:
+    """Example inputs (zeros, an empty memory) and the input and output names of the StepGraph of `model`."""
+    names = state_names(model)
+    state = model.init_state(batch_size)
+    p = next(model.parameters())
+    grid = torch.zeros(batch_size, 6, 8, 8, device=p.device)
+    imu = torch.zeros(batch_size, 8, 6, device=p.device)
+    memory = tuple(state[n] for n in names)
+    if preprocessing:
+        has_prev = torch.zeros(batch_size, dtype=torch.bool, device=p.device)
+        args = (grid, grid.clone(), imu, grid.clone(), grid.clone(), has_prev) + memory
+        inputs = ["range_m", "A", "imu", "in_prev_filled", "in_prev_A", "in_has_prev"]
+        outputs = ["delta_p", "delta_phi", "out_prev_filled"]
+    else:
+        x = torch.zeros(batch_size, 6, 3, 8, 8, device=p.device)
+        extra = (torch.ones(batch_size, 6, dtype=torch.bool, device=p.device),) if _extra_inputs(model) else ()
+        args = (x, imu) + extra + memory
+        inputs = ["x", "imu", *_extra_inputs(model)]
+        outputs = ["delta_p", "delta_phi"]
+    return args, inputs + [f"in_{n}" for n in names], outputs + [f"out_{n}" for n in names]
+
+
+def export_onnx(model: TIOFormer, path, batch_size: int = 1, dynamic_batch: bool = False, opset: int = OPSET,
+                preprocessing: bool = False) -> Path:
+    """Write the streaming step of `model` (eval, CPU, float32) as an ONNX graph at path, with the
+    preprocessing inside when `preprocessing` (module docstring); returns the path."""
     if opset < 17:
         raise ValueError(f"opset {opset} < 17 is not supported")
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     model = model.eval()
-    names = state_names(model)
-    state = model.init_state(batch_size)
-    x = torch.zeros(batch_size, 6, 3, 8, 8)
-    imu = torch.zeros(batch_size, 8, 6)
-    extra = (torch.ones(batch_size, 6, dtype=torch.bool),) if _extra_inputs(model) else ()
-    inputs = ["x", "imu", *_extra_inputs(model)] + [f"in_{n}" for n in names]
-    outputs = ["delta_p", "delta_phi"] + [f"out_{n}" for n in names]
+    args, inputs, outputs = step_signature(model, batch_size, preprocessing)
     dyn = {n: {0: "batch"} for n in inputs + outputs} if dynamic_batch else None
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
         torch.onnx.export(
-            StepGraph(model, names), (x, imu) + extra + tuple(state[n] for n in names), str(path),
+            StepGraph(model, state_names(model), preprocessing), args, str(path),
             input_names=inputs, output_names=outputs, dynamic_axes=dyn, opset_version=opset, dynamo=False,
         )
     return path

@@ -11,12 +11,13 @@ The first step after a reset of an env only fills its previous frame and returns
 For a model with ``imu_calibration="at_rest"`` that first frame's IMU window, taken at rest, also gives the
 env's IMU offsets (estimator.imu_calibration), removed from every later window until the next reset;
 ``reset(..., imu_offset=...)`` gives them instead, for a stream that starts mid-flight.
-With ``runtime="onnx"`` the model step runs in ONNX Runtime (the estimator.export graph for this batch
-size, one thread) instead of PyTorch: the same numbers up to float32 rounding, several times faster on
-a CPU, without the view attention (``Estimate.view_attn`` is None). ``runtime="torchscript"`` runs the
-same traced step graph as a frozen TorchScript module (PyTorch's own JIT, no extra dependency): the
-Python overhead of the eager module goes, the numbers are again those of ``torch`` up to float32
-rounding, and the view attention is again not returned.
+The per-frame work after the input handling (`frame_step`: imputation, gated difference, model step and the
+state guard below) is one call. With ``runtime="onnx"`` it runs in ONNX Runtime (the estimator.export
+graph with preprocessing=True for this batch size, one thread) instead of PyTorch: the same numbers up to
+float32 rounding, several times faster on a CPU, without the view attention (``Estimate.view_attn`` is
+None). ``runtime="torchscript"`` runs the same traced graph as a frozen TorchScript module (PyTorch's own
+JIT, no extra dependency): the Python overhead of the eager module goes, the numbers are again those of
+``torch`` up to float32 rounding, and the view attention is again not returned.
 The state has a fixed size whatever the flight's length: preprocessing grids, the model's bounded memory,
 the last IMU sample, the IMU offsets and the pose.
 
@@ -31,6 +32,7 @@ Invalid readings (no NaN or inf ever enters the state):
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -113,40 +115,52 @@ def _as_tensor(name: str, a, shape: tuple[int, ...]) -> torch.Tensor:
 RUNTIMES = ("torch", "onnx", "torchscript")
 
 
-class _TorchScriptStep:
-    """The model's streaming step as a frozen TorchScript trace, with the signature of TIOFormer._step.
+def frame_step(model: TIOFormer, range_m: torch.Tensor, a: torch.Tensor, imu: torch.Tensor,
+               pre: preprocess.ImputeState, mem: MemoryState):
+    """One frame for every env after the host-side input handling: the causal preprocessing, the model step
+    and the guard of the module docstring (an env without a previous frame, or whose increment is not
+    finite, gets zero deltas and keeps its memory).
 
-    The trace is that of the ONNX graph (estimator.export.StepGraph: memory as explicit tensors), for a
-    fixed batch size; freezing folds the weights in as constants."""
+    range_m, a: (B, 6, 8, 8) reliability-masked ranges [m] and weights; imu (B, 8, 6) as the model takes it.
+    Returns (delta_p (B, 3) [m], delta_phi (B, 3) [rad], view_attn or None, next memory, the imputed grids of
+    this frame (B, 6, 8, 8) [m]). Eager for runtime="torch"; the other runtimes run its trace
+    (estimator.export.StepGraph with preprocessing=True).
+    """
+    x, new_pre = preprocess.preprocess_step(range_m, a, pre)
+    dp, dphi, alpha, new_mem = model._step(x, imu, mem, preprocess.view_validity(a))
+    ok = pre.has_prev & torch.isfinite(dp).all(-1) & torch.isfinite(dphi).all(-1)
+    okc = ok.unsqueeze(-1)
+    dp, dphi = torch.where(okc, dp, torch.zeros_like(dp)), torch.where(okc, dphi, torch.zeros_like(dphi))
+    return dp, dphi, alpha, new_mem.where(ok, mem), new_pre.prev_filled
+
+
+class _TorchScriptStep:
+    """The preprocessing and model step as a frozen TorchScript trace of estimator.export.StepGraph
+    (preprocessing=True: memory and previous frame as explicit tensors), for a fixed batch size; freezing
+    folds the weights in as constants. The signature of frame_step without the model."""
 
     def __init__(self, model: TIOFormer, batch_size: int):
         import warnings
 
-        from .export import StepGraph, state_names
+        from .export import StepGraph, state_names, step_signature
 
         if next(model.parameters()).dtype != torch.float32:
             raise ValueError("the torchscript runtime needs a float32 model")
         self.names = state_names(model)
-        self.masked = model.config.fusion == "mean_pool"
-        state = model.init_state(batch_size)
-        p = next(model.parameters())
-        x = torch.zeros(batch_size, 6, 3, 8, 8, device=p.device)
-        imu = torch.zeros(batch_size, 8, 6, device=p.device)
-        extra = (torch.ones(batch_size, 6, dtype=torch.bool, device=p.device),) if self.masked else ()
+        args, _, _ = step_signature(model, batch_size, preprocessing=True)
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # tracer warnings on shape arithmetic, constant for a fixed batch
-            traced = torch.jit.trace(StepGraph(model.eval(), self.names), (x, imu) + extra
-                                     + tuple(state[n] for n in self.names), check_trace=False)
+            traced = torch.jit.trace(StepGraph(model.eval(), self.names, preprocessing=True), args, check_trace=False)
             self.graph = torch.jit.optimize_for_inference(torch.jit.freeze(traced.eval()))
 
-    def __call__(self, x: torch.Tensor, imu: torch.Tensor, mem: MemoryState, view_valid: torch.Tensor):
-        extra = (view_valid,) if self.masked else ()
-        out = self.graph(x, imu, *extra, *(mem[n] for n in self.names))
-        return out[0], out[1], None, MemoryState(dict(zip(self.names, out[2:])))
+    def __call__(self, range_m, a, imu, pre: preprocess.ImputeState, mem: MemoryState):
+        out = self.graph(range_m, a, imu, pre.prev_filled, pre.prev_A, pre.has_prev, *(mem[n] for n in self.names))
+        return out[0], out[1], None, MemoryState(dict(zip(self.names, out[3:]))), out[2]
 
 
 class _OnnxStep:
-    """The model's streaming step in ONNX Runtime, with the signature of TIOFormer._step."""
+    """The preprocessing and model step in ONNX Runtime (the estimator.export graph with preprocessing=True),
+    with the signature of frame_step without the model."""
 
     def __init__(self, model: TIOFormer, batch_size: int):
         import tempfile
@@ -159,20 +173,18 @@ class _OnnxStep:
         if next(model.parameters()).dtype != torch.float32:
             raise ValueError("the onnx runtime needs a float32 model")
         self.names = state_names(model)
-        self.masked = model.config.fusion == "mean_pool"
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = opts.inter_op_num_threads = 1
         with tempfile.TemporaryDirectory() as tmp:  # the session keeps the graph in memory
-            path = export_onnx(model.cpu(), Path(tmp) / "step.onnx", batch_size=batch_size)
+            path = export_onnx(model.cpu(), Path(tmp) / "step.onnx", batch_size=batch_size, preprocessing=True)
             self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
-    def __call__(self, x: torch.Tensor, imu: torch.Tensor, mem: MemoryState, view_valid: torch.Tensor):
-        feeds = {"x": np.ascontiguousarray(x.numpy()), "imu": np.ascontiguousarray(imu.numpy())}
-        if self.masked:
-            feeds["view_valid"] = np.ascontiguousarray(view_valid.numpy())
-        feeds.update({f"in_{n}": np.ascontiguousarray(mem[n].numpy()) for n in self.names})
+    def __call__(self, range_m, a, imu, pre: preprocess.ImputeState, mem: MemoryState):
+        inputs = {"range_m": range_m, "A": a, "imu": imu, "in_prev_filled": pre.prev_filled, "in_prev_A": pre.prev_A,
+                  "in_has_prev": pre.has_prev} | {f"in_{n}": mem[n] for n in self.names}
+        feeds = {k: np.ascontiguousarray(v.numpy()) for k, v in inputs.items()}
         out = [torch.from_numpy(o) for o in self.session.run(None, feeds)]
-        return out[0], out[1], None, MemoryState(dict(zip(self.names, out[2:])))
+        return out[0], out[1], None, MemoryState(dict(zip(self.names, out[3:]))), out[2]
 
 
 class StreamingOdometry:
@@ -204,7 +216,7 @@ class StreamingOdometry:
         elif runtime == "torchscript":
             self._step = _TorchScriptStep(model, b)
         else:
-            self._step = model._step
+            self._step = functools.partial(frame_step, self.model)
 
     def _ids(self, env_ids) -> np.ndarray:
         if env_ids is None:
@@ -286,15 +298,9 @@ class StreamingOdometry:
             self._calibrated = torch.ones_like(self._calibrated)
         imu_t = model_imu(imu_t, self._imu_offset, self.model.config.imu_calibration)
 
-        active = self._pre.has_prev.clone()  # envs with a previous frame produce an increment
-        x, self._pre = preprocess.preprocess_step(range_m, a, self._pre)
-        view_valid = preprocess.view_validity(a)
-        dp_t, dphi_t, alpha, mem = self._step(x, imu_t, self._mem, view_valid)
-        ok = active & torch.isfinite(dp_t).all(-1) & torch.isfinite(dphi_t).all(-1)
-        self._mem = mem.where(ok, self._mem)
-        okc = ok.unsqueeze(-1)
-        dp = torch.where(okc, dp_t, torch.zeros_like(dp_t)).to(torch.float64).cpu().numpy()
-        dphi = torch.where(okc, dphi_t, torch.zeros_like(dphi_t)).to(torch.float64).cpu().numpy()
+        dp_t, dphi_t, alpha, self._mem, filled = self._step(range_m, a, imu_t, self._pre, self._mem)
+        self._pre = preprocess.ImputeState(filled, a, torch.ones_like(self._pre.has_prev))
+        dp, dphi = dp_t.to(torch.float64).cpu().numpy(), dphi_t.to(torch.float64).cpu().numpy()
         self._pos, self._quat = integrate_np(self._pos, self._quat, dp, dphi)
         attn = None if alpha is None else alpha.to(torch.float64).cpu().numpy()
         return Estimate(self._pos.copy(), self._quat.copy(), dp, dphi, attn)

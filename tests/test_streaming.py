@@ -108,6 +108,24 @@ def test_nan_and_inf_readings_never_enter_the_state():
     assert all(bool(torch.isfinite(t.float()).all()) for t in tensors)
 
 
+@pytest.mark.parametrize("runtime", ["torch", "onnx", "torchscript"])
+def test_a_non_finite_model_output_leaves_pose_and_memory_unchanged(runtime):
+    if runtime == "onnx":
+        pytest.importorskip("onnxruntime")
+    model = small_model()
+    with torch.no_grad():  # env-independent: every key, value and increment is NaN
+        model.temporal.blocks[0].attn.qkv.bias.fill_(float("nan"))
+    odo = StreamingOdometry(model, num_envs=2, runtime=runtime)
+    start = np.array([[1.0, 2.0, 0.5], [0.0, -1.0, 1.0]])
+    odo.reset(start, np.tile([0.0, 0.0, 0.0, 1.0], (2, 1)))
+    r, s, imu = frames(2, 6)
+    for k in range(6):
+        est = odo.step(r[k], s[k], imu[k])
+        assert (est.delta_p == 0).all() and (est.delta_phi == 0).all()
+    np.testing.assert_array_equal(est.pos, start)
+    assert all(bool((t == 0).all()) for t in odo._mem.tensors.values())  # still the empty memory
+
+
 def test_nan_imu_sample_is_replaced_by_a_zero_order_hold():
     r, s, imu = frames(1, 6)
     bad = imu.copy()
