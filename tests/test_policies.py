@@ -232,7 +232,8 @@ def trained_zip(tmp_path_factory) -> Path:
     """A PPO policy trained for 64 steps (plumbing, not skill) through the CLI."""
     out = tmp_path_factory.mktemp("ppo")
     rc = main(["train-policy", "--env", "tio_gym/Waypoints-v0", "--algo", "ppo", "--steps", "64", "--n-envs", "2",
-               "--state-source", "ground_truth", "--max-steps", "40", "--checkpoint-every", "32", "--out", str(out)])
+               "--state-source", "ground_truth", "--max-steps", "40", "--checkpoint-every", "32", "--reference-shaping",
+               "--out", str(out)])
     assert rc == 0
     return out
 
@@ -245,6 +246,27 @@ def test_train_policy_cli_writes_policy_checkpoints_and_tensorboard_logs(trained
     meta = json.loads((trained_zip / "policy.json").read_text())
     assert meta["num_timesteps"] == 64 and meta["env_kwargs"]["state_source"] == "ground_truth"
     assert meta["command"].startswith("tio-gym train-policy --env tio_gym/Waypoints-v0")
+    assert "--seed 0 " in meta["command"] and " --reference-shaping --out " in meta["command"]
+    assert "--tof-obs" not in meta["command"] and meta["reference_shaping"] is True
+
+
+def test_train_policy_cli_passes_the_reference_shaper_and_runtime_to_the_envs(monkeypatch, tmp_path):
+    import policies.rl
+
+    seen = {}
+
+    def fake(env_id, algo, steps, n_envs, seed, out, env_kwargs, **kw):
+        seen.update(env_kwargs)
+        return {"num_timesteps": 0, "wall_s": 0.0, "steps_per_s": 0.0, "policy": "", "checkpoints": [],
+                "tensorboard": None}
+
+    monkeypatch.setattr(policies.rl, "train_policy", fake)
+    assert main(["train-policy", "--env", "tio_gym/Waypoints-v0", "--reference-shaping", "--estimator-runtime", "onnx",
+                 "--out", str(tmp_path)]) == 0
+    assert seen["flight_config"].action.reference_shaping and seen["flight_config"].estimator_runtime == "onnx"
+    seen.clear()
+    assert main(["train-policy", "--env", "tio_gym/Waypoints-v0", "--out", str(tmp_path)]) == 0
+    assert "flight_config" not in seen  # the env's own defaults: unshaped, torch runtime
 
 
 def test_load_policy_reads_the_zip_back_and_flies_it(trained_zip, tmp_path):

@@ -303,6 +303,9 @@ def _train_policy_args(p: argparse.ArgumentParser) -> None:
                    help="TIO-Former checkpoint for --state-source estimator (default: the shipped one)")
     p.add_argument("--estimator-runtime", choices=list(ESTIMATOR_RUNTIMES), default="torch",
                    help="where the estimator's model step runs (default torch; torchscript and onnx are faster)")
+    p.add_argument("--reference-shaping", action="store_true",
+                   help="velocity actions through the onboard loop's bounded reference shaper (as fly's option): "
+                        "fly the policy with it too")
 
 
 @command("train-policy", "train a policy with stable-baselines3 (PPO or SAC) on batched envs", _train_policy_args)
@@ -312,10 +315,12 @@ def train_policy_cmd(args: argparse.Namespace) -> dict[str, Any]:
     env_kwargs: dict[str, Any] = {"state_source": args.state_source, "scene": args.scene,
                                   "degradation": args.degradation, "tof_obs": args.tof_obs,
                                   "action_mode": args.action_mode, "max_episode_steps": args.max_steps}
-    if args.estimator_runtime != "torch":
+    if args.estimator_runtime != "torch" or args.reference_shaping:
         from envs.flights import FlightConfig
+        from envs.onboard import ActionConfig
 
-        env_kwargs["flight_config"] = FlightConfig(estimator_runtime=args.estimator_runtime)
+        env_kwargs["flight_config"] = FlightConfig(estimator_runtime=args.estimator_runtime,
+                                                   action=ActionConfig(reference_shaping=args.reference_shaping))
     task_params = _task_params(args.task_params)
     if task_params is not None:
         env_kwargs["task_params"] = task_params
@@ -328,12 +333,13 @@ def train_policy_cmd(args: argparse.Namespace) -> dict[str, Any]:
         env_kwargs["model"] = load_checkpoint(args.estimator_checkpoint)[0]
     import shlex
 
-    command_line = ("tio-gym train-policy " + " ".join(
-        f"--{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in vars(args).items()
-        if k not in ("command", "json", "tof_obs") and v not in (None, "")) + (" --tof-obs" if args.tof_obs else ""))
+    command_line = "tio-gym train-policy " + " ".join(
+        f"--{k.replace('_', '-')}" + ("" if isinstance(v, bool) else f" {shlex.quote(str(v))}")
+        for k, v in vars(args).items() if k not in ("command", "json") and v is not None and v is not False and v != "")
     s = train_policy(args.env, args.algo, args.steps, args.n_envs, args.seed, args.out, env_kwargs,
                      checkpoint_every=args.checkpoint_every, progress=True,
-                     metadata={"command": command_line, "estimator_checkpoint": args.estimator_checkpoint})
+                     metadata={"command": command_line, "estimator_checkpoint": args.estimator_checkpoint,
+                               "reference_shaping": args.reference_shaping})
     print(f"{args.algo} on {args.env} ({args.state_source}, {args.scene}): {s['num_timesteps']} steps in "
           f"{s['wall_s']:.1f} s ({s['steps_per_s']:.0f} env steps/s); policy {s['policy']}, "
           f"{len(s['checkpoints'])} checkpoints, TensorBoard logs in {s['tensorboard']}")
