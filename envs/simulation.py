@@ -2,7 +2,7 @@
 
 Physics runs at 600 Hz; the IMU samples (and the onboard controller runs) every 3 physics steps
 (200 Hz); a ToF frame is captured every 40 physics steps (15 Hz). The clock starts SimConfig.rest_s
-(1 s) before frame 0, the drone held still at its start pose: the flight stack's start-up calibration,
+(5 s) before frame 0, the drone held still at its start pose: the flight stack's start-up calibration,
 whose IMU samples are kept (`Simulation.rest_imu`, the recorded stream from t = -rest_s); its last 1/15 s
 is frame 0's IMU window (DESIGN section 5; DESIGN's one frame early is rest_s = 1/15 s).
 """
@@ -50,9 +50,14 @@ class SimConfig:
     imu: ImuConfig = field(default_factory=ImuConfig)
     tof: ToFConfig = field(default_factory=ToFConfig)
     # s the drone is held still at its start pose before frame 0 while the IMU already samples: the flight
-    # stack's start-up calibration (the Crazyflie firmware averages 1024 still gyro samples, about 1 s at
-    # 1 kHz, before it arms: sensors_bmi088_bmp3xx.c). At least one frame (frame 0's IMU window).
-    rest_s: float = 1.0
+    # stack's start-up calibration. The Crazyflie firmware averages 1024 still gyro samples (about 1 s at
+    # 1 kHz, sensors_bmi088_bmp3xx.c) before it arms; 5 s is chosen by measurement (session 14): the offset
+    # read at rest has the accelerometer's white noise over the period, 1.72e-3 / sqrt(rest_s) m/s^2 per axis
+    # (envs/imu.py), and the rotor drag turns it into a constant velocity error of that over 0.165 1/s
+    # (0.010 m/s after 1 s, 0.0047 m/s after 5 s), which dominated the estimators' horizontal drift: the
+    # shipped TIO-Former's paper-split ATE is 0.167 m on 1 s collections, 0.129 m on 5 s and 0.126 m on 10 s
+    # (same weights). At least one frame (frame 0's IMU window); SimConfig(rest_s=1.0) gives the old timing.
+    rest_s: float = 5.0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.rest_s, (int, float)) and math.isfinite(self.rest_s)
@@ -190,7 +195,7 @@ class Simulation:
         self._imu_buf_t, self._imu_buf = [], []
         self.crashed, self.crash_body = False, None
         self._rpm_cmd = [self.config.quad.hover_rpm] * 4
-        # Start on the IMU grid at or before -rest_s (step -600 for 1 s at 600/200 Hz; with rest_s = 1/15 s,
+        # Start on the IMU grid at or before -rest_s (step -3000 for 5 s at 600/200 Hz; with rest_s = 1/15 s,
         # step -42, at or before tau_{-1}).
         n_imu = self.config.steps_per_imu
         self._step = (-int(round(self.config.rest_s * self.config.physics_hz)) // n_imu) * n_imu

@@ -84,7 +84,7 @@ class FlightSequence:
         vel: float64 (T, 3) true velocity in W [m/s].
         name, scene, trajectory: identifiers (file stem, scene name, trajectory kind).
         imu_offset: float64 (6,) the flight's at-rest IMU offsets (estimator.imu_calibration), read from
-            frame 0's window when not given (the dataset loader gives those of the raw stream's 1 s at rest
+            frame 0's window when not given (the dataset loader gives those of the raw stream's still period
             before frame 0, tio_gym.estimation); a slice keeps its flight's.
     """
 

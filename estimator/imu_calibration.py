@@ -2,12 +2,12 @@
 
 Every recorded flight and every env episode starts at rest and level (DESIGN section 7: the estimator
 is reset at a known pose and consumes frame 0 as its previous frame). Before frame 0 the simulation holds
-the drone still for SimConfig.rest_s = 1 s while the IMU samples (the flight stack's start-up calibration,
+the drone still for SimConfig.rest_s = 5 s while the IMU samples (the flight stack's start-up calibration,
 as the Crazyflie firmware's; the env's attitude filter calibrates its gyro bias over the same samples,
 envs/attitude.py). At rest the IMU should read IMU_AT_REST = (0, 0, 0) rad/s and (0, 0, +g) m/s^2, so the
 mean of those samples minus IMU_AT_REST is the flight's turn-on bias (BMI088: +-1 deg/s gyro, +-20 mg
-accelerometer, envs/imu.py) up to their white noise: 0.0017 m/s^2 and 0.00024 rad/s per axis over 201
-samples at 200 Hz (frame 0's 8x6 window alone, the fallback when the samples are unknown: 0.009 m/s^2, which
+accelerometer, envs/imu.py) up to their white noise: 0.00077 m/s^2 and 0.00011 rad/s per axis over 1001
+samples at 200 Hz (0.0017 m/s^2 and 0.00024 rad/s over 1 s; frame 0's 8x6 window alone, the fallback when the samples are unknown: 0.009 m/s^2, which
 the drag below turns into a 0.05 m/s velocity error that grows to 0.8 m over 15 s).
 
 Why it matters: a quadrotor's accelerometer reads thrust and rotor drag only, and the horizontal rotor

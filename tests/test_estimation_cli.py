@@ -48,7 +48,7 @@ def test_splits_load_as_flight_sequences(small_dataset):
     with h5py.File(path, "r") as f:
         t, gyro, acc = f["imu/t"][()], f["imu/gyro"][()], f["imu/acc"][()]
     seq = next(s for s in train + val + test if s.name == path.stem)
-    assert (t <= 0).sum() == 201
+    assert (t <= 0).sum() == 1001  # SimConfig.rest_s = 5 s at 200 Hz
     np.testing.assert_allclose(seq.imu_offset, imu_rest_offset(np.concatenate([gyro, acc], 1)[t <= 0]))
     assert not np.allclose(seq.imu_offset, imu_rest_offset(seq.imu[0]))
 
@@ -175,6 +175,6 @@ def test_a_file_whose_imu_stream_starts_after_frame_0_is_refused(small_dataset, 
     bad = tmp_path / "late.h5"
     bad.write_bytes(sorted(small_dataset.glob("*.h5"))[0].read_bytes())
     with h5py.File(bad, "r+") as f:
-        f["imu/t"][...] = f["imu/t"][()] + 2.0
+        f["imu/t"][...] = f["imu/t"][()] + 6.0  # past the 5 s still period: no sample at t <= 0
     with pytest.raises(DatasetError, match="no sample at or before frame 0"):
         _read_frames(bad)

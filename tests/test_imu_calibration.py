@@ -119,9 +119,9 @@ def test_in_the_env_the_offset_read_at_rest_is_the_simulated_imus_turn_on_bias()
         bias = np.concatenate([flights.sims[0].imu.bias_gyro[0], flights.sims[0].imu.bias_acc[0]])
         offset = flights.source.odometry._imu_offset[0].double().numpy()
         assert bool(flights.source.odometry._calibrated[0])
-        # read over the whole still start-up period (SimConfig.rest_s = 1 s, 201 samples), not frame 0's window
+        # read over the whole still start-up period (SimConfig.rest_s = 5 s, 1001 samples), not frame 0's window
         np.testing.assert_allclose(offset, imu_rest_offset(flights.sims[0].rest_imu), atol=1e-6)
-        # up to the period's white noise, 4 sigma (sigma = 3.5e-3 rad/s and 0.024 m/s^2 per sample / sqrt(201))
+        # up to the period's white noise, 4 sigma (sigma = 3.5e-3 rad/s and 0.024 m/s^2 per sample / sqrt(1001))
         # and its bias random walk
         np.testing.assert_allclose(offset[:3], bias[:3], atol=1e-3)  # rad/s; the bias is ~0.017 rad/s
         np.testing.assert_allclose(offset[3:], bias[3:], atol=7e-3)  # m/s^2; the bias is ~0.2 m/s^2

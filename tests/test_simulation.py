@@ -35,12 +35,12 @@ def test_frames_are_15hz_and_imu_window_spans_previous_frame(quiet_sim):
     assert [f.index for f in frames] == list(range(6))
     np.testing.assert_allclose([f.t for f in frames], np.arange(6) / 15.0, atol=1e-12)
     log = sim.log.arrays()
-    # The IMU stream starts with the still start-up period (SimConfig.rest_s = 1 s) and samples at k / 200 s;
+    # The IMU stream starts with the still start-up period (SimConfig.rest_s = 5 s) and samples at k / 200 s;
     # rest_imu holds exactly its samples up to frame 0 (t <= 0).
-    assert sim.config.rest_s == 1.0 and log["t"][0] == pytest.approx(-1.0)
+    assert sim.config.rest_s == 5.0 and log["t"][0] == pytest.approx(-5.0)
     np.testing.assert_allclose(np.diff(log["t"]), 1.0 / 200.0, atol=1e-12)
     rest = log["t"] <= 1e-12
-    assert rest.sum() == 201
+    assert rest.sum() == 1001
     np.testing.assert_array_equal(sim.rest_imu, np.concatenate([log["gyro"], log["acc"]], 1)[rest])
     assert frames[3].imu.shape == (8, 6) and frames[3].imu.dtype == np.float32
     # Window of frame 3: the stream interpolated on linspace(tau_2, tau_3, 8), holding the last sample

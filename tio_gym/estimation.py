@@ -288,9 +288,13 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
                                 else "") + " --ship")
     lines += [f"tio-gym eval-estimator --data {report['data']} --model-card", "```", "",
               "The commands replay each checkpoint's lineage. The datasets are re-made by the `collect` commands as "
-              "the simulator stands now; runs trained before 2026-12-14 saw collections of the simulator of their "
-              "time (the EuRoC IMU bias random walk and one frame at rest before frame 0, `git log envs/imu.py "
-              "envs/simulation.py`), and the last run of every variant trained on the current collections."
+              "the simulator stands now; every run trained on collections of the simulator of its time (`git log "
+              "envs/imu.py envs/simulation.py`): the early ones with the EuRoC IMU bias random walk and one frame at "
+              "rest before frame 0, the last run of every variant with the current IMU and 1 s at rest. The still "
+              "period is 5 s since session 14 (`SimConfig.rest_s`) and the evaluated collection was re-made with "
+              "it; a model calibrated at rest sees only windows less the offsets read over that period, so the "
+              "longer period shrinks the calibration's error (white noise over 5 s instead of 1 s) without "
+              "changing what the model was trained on."
               + "".join(warm_notes), "",
               "## Training", "",
               "| checkpoint | model | augmentation | parameters | epochs (per run) | optimiser steps (per run) | best epoch of the last run (val ATE) | "
@@ -329,7 +333,7 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
                      + " of true path (a deviation, see estimator/losses.py)" if scale_min else "")
                   + ". Best checkpoint by validation ATE. One seed per model (the paper reports three)."
                   + (" A model whose IMU is 'calibrated at rest' takes every IMU window less the offsets its flight "
-                     "read at rest over the 1 s before frame 0 (`estimator/imu_calibration.py`: the turn-on bias, which hides the "
+                     "read at rest over the still period before frame 0 (`SimConfig.rest_s`, `estimator/imu_calibration.py`: the turn-on bias, which hides the "
                      "rotor-drag signal of the horizontal velocity); a run that switched it on started from a "
                      "checkpoint trained without it."
                      if any(_imu_calibration(s) == "at_rest" for _, s in trained) else "")]
