@@ -5,7 +5,10 @@ up; depth is perpendicular along each boresight) and commands, in the env's velo
 
 - forward speed ramped down from `cruise_speed_mps` as the front clearance falls from `slow_range_m`
   to `stop_range_m`, and a slow back-off when it falls under `back_off_range_m`;
-- a sideways push away from a left/right view closer than `side_range_m`;
+- a sideways push away from a left/right view closer than `side_range_m`; the horizontal command keeps to
+  directions some view sees: six 45 deg views leave the diagonals between them blind (22.5-67.5 deg off
+  each axis), so when the sideways part exceeds tan(half FoV) times the forward part, the forward speed is
+  cut to |v_y| tan(half FoV) and the drone moves inside the side view's cone;
 - yaw: a turn in place while blocked (front under `stop_range_m`), held in one direction (towards the
   more open side) until the front is clear past `clear_range_m`; otherwise a steer towards the more
   open half of the front view when the front is within `slow_range_m`; otherwise a turn towards the
@@ -42,7 +45,10 @@ FRONT, RIGHT, BACK, DOWN, LEFT, UP = (VIEW_NAMES.index(n) for n in ("front", "ri
 class ExplorerConfig:
     """Ranges, speeds and gains of the reactive explorer (units per field)."""
 
-    cruise_speed_mps: float = 0.8  # m/s, forward speed in the open, under the env's 1 m/s action limit
+    # m/s, forward speed in the open, under the env's 1 m/s action limit. 0.5 (0.8 before session 14): with the
+    # blind-diagonal rule below it took the office crash rate on the estimator from 16 to 5 of 20 tuning
+    # episodes (seeds 100-119; ground truth at 0.8: 9 of 20), reacting in time to what enters a view close by.
+    cruise_speed_mps: float = 0.5
     slow_range_m: float = 1.5  # m, front clearance under which the forward speed ramps down and steering starts
     stop_range_m: float = 0.7  # m, front clearance at which forward motion stops and the drone turns in place
     clear_range_m: float = 1.2  # m, front clearance that ends a turn in place (hysteresis above stop_range_m)
@@ -59,6 +65,7 @@ class ExplorerConfig:
     altitude_min_m: float = 0.5  # m, lowest estimated height the target altitude is clamped to
     altitude_max_m: float = 2.2  # m, highest
     max_range_m: float = 4.0  # m, depth of an observation value 1.0 (envs.tof.ToFConfig.max_mm / 1000)
+    view_half_fov_deg: float = 22.5  # deg, half the square FoV of each view (envs.tof.ToFConfig.fov_deg / 2)
     band_rows: tuple[int, int] = (2, 6)  # rows [lo, hi) of the horizontal views used (+-8.8 deg about boresight)
 
     def __post_init__(self) -> None:
@@ -72,6 +79,8 @@ class ExplorerConfig:
                 continue
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
                 raise ValueError(f"ExplorerConfig.{f.name}={v!r}: expected a finite value > 0")
+        if self.view_half_fov_deg >= 90.0:
+            raise ValueError(f"ExplorerConfig.view_half_fov_deg={self.view_half_fov_deg!r}: expected a half FoV < 90 deg")
         if not self.back_off_range_m < self.stop_range_m < self.clear_range_m:
             raise ValueError(f"ExplorerConfig: need back_off_range_m ({self.back_off_range_m}) < stop_range_m "
                              f"({self.stop_range_m}) < clear_range_m ({self.clear_range_m}) m")
@@ -137,7 +146,8 @@ class ReactiveExplorer:
             raise ValueError(f"the explore policy flies action_mode='velocity', not {mode!r}")
         base = config if config is not None else ExplorerConfig()
         max_range = flights.sim_config.tof.max_mm * 1e-3  # m
-        return cls(dataclasses.replace(base, max_range_m=max_range), flights.config.action)
+        half_fov = 0.5 * flights.sim_config.tof.fov_deg  # deg
+        return cls(dataclasses.replace(base, max_range_m=max_range, view_half_fov_deg=half_fov), flights.config.action)
 
     def reset(self, env_ids: Any = None) -> None:
         """Forget the turns in progress of env_ids (all when None)."""
@@ -171,6 +181,9 @@ class ReactiveExplorer:
         # Sideways push out of side_range_m, positive to the left (+y).
         push_left = np.maximum(0.0, c.side_range_m - k.right) - np.maximum(0.0, c.side_range_m - k.left)
         vy = np.clip(c.side_gain_per_s * push_left, -c.cruise_speed_mps, c.cruise_speed_mps)
+        # Keep out of the blind diagonals: forward at most |v_y| tan(half FoV) once v_y leaves the front cone.
+        cone = math.tan(math.radians(c.view_half_fov_deg))
+        vx = np.where((vx > 0.0) & (np.abs(vy) > cone * vx), np.minimum(vx, np.abs(vy) * cone), vx)
 
         # Yaw: turn in place (with hysteresis), steer from the near front, or head for the target.
         open_left = np.where(k.left + k.front_left >= k.right + k.front_right, 1.0, -1.0)

@@ -1,6 +1,7 @@
 """Policies on the envs' observations, the SB3 glue, and the `fly` / `train-policy` commands."""
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -119,6 +120,9 @@ def test_explorer_pushes_off_side_walls_and_keeps_floor_and_ceiling_clearance():
     c = ExplorerConfig()
     a, _ = ReactiveExplorer(c).predict(np.stack([_obs(left=0.3), _obs(down=0.3), _obs(up=0.2, z=2.0)]))
     assert a[0, 1] == pytest.approx(-c.side_gain_per_s * (c.side_range_m - 0.3))  # pushed right (-y)
+    # and forward no faster than keeps the motion inside the right view's cone (the diagonals are blind)
+    assert a[0, 0] == pytest.approx(abs(a[0, 1]) * math.tan(math.radians(c.view_half_fov_deg)))
+    assert a[0, 0] < c.cruise_speed_mps
     assert a[1, 2] > 0.0 and a[2, 2] < 0.0
     blind, _ = ReactiveExplorer(c).predict(_obs(front=0.0))  # no return reads as max range, not as a wall
     assert blind[0] == pytest.approx(c.cruise_speed_mps)
