@@ -7,8 +7,9 @@ as the Crazyflie firmware's; the env's attitude filter calibrates its gyro bias 
 envs/attitude.py). At rest the IMU should read IMU_AT_REST = (0, 0, 0) rad/s and (0, 0, +g) m/s^2, so the
 mean of those samples minus IMU_AT_REST is the flight's turn-on bias (BMI088: +-1 deg/s gyro, +-20 mg
 accelerometer, envs/imu.py) up to their white noise: 0.00077 m/s^2 and 0.00011 rad/s per axis over 1001
-samples at 200 Hz (0.0017 m/s^2 and 0.00024 rad/s over 1 s; frame 0's 8x6 window alone, the fallback when the samples are unknown: 0.009 m/s^2, which
-the drag below turns into a 0.05 m/s velocity error that grows to 0.8 m over 15 s).
+samples at 200 Hz (0.0017 m/s^2 and 0.00024 rad/s over 1 s; frame 0's 8x6 window alone, the fallback when
+the samples are unknown: 0.009 m/s^2, which the drag below turns into a 0.05 m/s velocity error that grows
+to 0.8 m over 15 s).
 
 Why it matters: a quadrotor's accelerometer reads thrust and rotor drag only, and the horizontal rotor
 drag, 0.17 m/s^2 per m/s of body velocity here (envs/quadrotor.py, Forster 2015), lies under the 0.20 m/s^2

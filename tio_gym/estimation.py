@@ -333,9 +333,9 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
                      + " of true path (a deviation, see estimator/losses.py)" if scale_min else "")
                   + ". Best checkpoint by validation ATE. One seed per model (the paper reports three)."
                   + (" A model whose IMU is 'calibrated at rest' takes every IMU window less the offsets its flight "
-                     "read at rest over the still period before frame 0 (`SimConfig.rest_s`, `estimator/imu_calibration.py`: the turn-on bias, which hides the "
-                     "rotor-drag signal of the horizontal velocity); a run that switched it on started from a "
-                     "checkpoint trained without it."
+                     "read at rest over the still period before frame 0 (`SimConfig.rest_s`, "
+                     "`estimator/imu_calibration.py`: the turn-on bias, which hides the rotor-drag signal of the "
+                     "horizontal velocity); a run that switched it on started from a checkpoint trained without it."
                      if any(_imu_calibration(s) == "at_rest" for _, s in trained) else "")]
     lines += ["", "## Test split (open loop from the initial pose, 4-7 m segments)", "",
               f"{report['test_flights']} test flights (held-out random flights and every canonical path).", "",
