@@ -140,7 +140,9 @@ def test_sweep_file_with_unknown_keys_or_impossible_values_is_refused(tmp_path, 
     for text, message in (("view_counts: [7]", "not a number of lost views"),
                           ("pixel_ratios: [1.5]", "missing-pixel fraction"),
                           ("closed_degradations: ['view_loss=2:sideways']", "sideways"),
-                          ("seeds: 3", "expected a list"), ("- 1\n- 2", "expected a mapping")):
+                          ("seeds: 3", "expected a list"), ("- 1\n- 2", "expected a mapping"),
+                          ("closed_reference_shaping: 1", "expected true or false"),
+                          ("closed_runtime: tensorrt", "closed_runtime='tensorrt'")):
         bad.write_text(text)
         with pytest.raises(ValueError, match=message):
             load_config(bad)
@@ -149,6 +151,31 @@ def test_sweep_file_with_unknown_keys_or_impossible_values_is_refused(tmp_path, 
     cfg = load_config(good)
     assert cfg.seeds == (4,) and cfg.closed_degradations == ("", "pixel_loss=0.3:patch")
     assert dataclasses.replace(cfg, seeds=(0,)).view_variants == ("tio_former", "concat")
+
+
+def test_closed_cells_fly_the_loop_their_config_names(dataset, checkpoints, monkeypatch):
+    import tio_gym.fly
+    from tio_gym.stress import run_cell
+
+    cfg = _config(dataset, checkpoints, closed_reference_shaping=False, closed_runtime="torch")
+    closed = [c for c in plan(cfg) if c.experiment == "closed"]
+    shaped = [c for c in plan(_config(dataset, checkpoints)) if c.experiment == "closed"]
+    assert [c.key for c in closed] != [c.key for c in shaped]  # a resumed sweep never mixes the two loops
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def fake_make_env(env_id, **kw):
+        seen.append(kw["flight_config"])
+        raise Stop
+
+    monkeypatch.setattr(tio_gym.fly, "make_env", fake_make_env)
+    for config, cells in ((cfg, closed), (_config(dataset, checkpoints), shaped)):
+        estimator_cell = next(c for c in cells if c.variant == "tio_former")
+        with pytest.raises(Stop):
+            run_cell((estimator_cell, config))
+    assert [(f.action.reference_shaping, f.estimator_runtime) for f in seen] == [(False, "torch"), (True, "onnx")]
 
 
 @pytest.mark.parametrize("extra, message", [

@@ -13,7 +13,8 @@ the cells it finished:
 - ``pixels``: open loop with a fraction RHO of the valid pixels lost, the augmented model against the
   one trained without augmentation (``no_aug``): ATE, ATE / ATE_clean and the failure rate;
 - ``closed``: the waypoint follower (policies.waypoint) in tio_gym/Waypoints-v0 on the estimator,
-  each scene under each degradation, with ground truth as the ceiling: success and crash rate;
+  each scene under each degradation, with ground truth as the ceiling: success and crash rate; by default
+  on the loop of the headline closed-loop figures (`tio-gym fly --reference-shaping --estimator-runtime onnx`);
 - ``attention``: the IMU-guided view attention (mean over heads) by the dominant direction of the
   true body-frame motion, over frames faster than ATTENTION_MIN_SPEED_M_S.
 
@@ -41,6 +42,7 @@ import numpy as np
 
 from envs.degradation import PIXEL_LOSS_MODES, VIEW_LOSS_MODES, DegradationApplier, parse_degradation
 from envs.scenes import SCENE_NAMES
+from envs.state_source import ESTIMATOR_RUNTIMES
 from estimator.data import FlightSequence
 from tio_gym.backend import check_backend, run_items
 from tio_gym.estimation import CHECKPOINT_DIR, VARIANTS
@@ -80,6 +82,9 @@ class StressConfig:
         closed_variant: the checkpoint the closed-loop estimator runs.
         closed_references: state sources flown clean beside it (ground_truth: the ceiling, imu_only: the floor).
         closed_max_steps: frames per closed-loop episode (None = the env's default).
+        closed_reference_shaping: the follower's velocity commands go through the onboard loop's reference
+            shaper (envs.onboard.ActionConfig.reference_shaping), as `tio-gym fly --reference-shaping` flies it.
+        closed_runtime: the closed-loop estimator's runtime (envs.flights.FlightConfig.estimator_runtime).
         attention_variant: the checkpoint whose view attention is mapped ("" = off; needs cross-attention).
     """
 
@@ -101,6 +106,8 @@ class StressConfig:
     closed_variant: str = "tio_former"
     closed_references: tuple[str, ...] = REFERENCE_SOURCES
     closed_max_steps: int | None = None
+    closed_reference_shaping: bool = True
+    closed_runtime: str = "onnx"
     attention_variant: str = "tio_former"
 
     def __post_init__(self) -> None:
@@ -143,6 +150,12 @@ class StressConfig:
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
                 raise ValueError(f"stress config {name}={v!r}; expected an integer >= 1 or null")
+        if not isinstance(self.closed_reference_shaping, bool):
+            raise ValueError(f"stress config closed_reference_shaping={self.closed_reference_shaping!r}; "
+                             "expected true or false")
+        if self.closed_runtime not in ESTIMATOR_RUNTIMES:
+            raise ValueError(f"stress config closed_runtime={self.closed_runtime!r}; expected one of "
+                             f"{', '.join(ESTIMATOR_RUNTIMES)}")
         if self.closed_degradations and not self.scenes:
             raise ValueError("stress config: closed_degradations need at least one scene")
 
@@ -260,12 +273,14 @@ def plan(config: StressConfig) -> list[Cell]:
         open_cells("pixels", config.pixel_variants,
                    [f"pixel_loss={r:g}:{config.pixel_mode}" for r in config.pixel_ratios])
     if "closed" in exps:
-        ctx = (("episodes", config.closed_episodes), ("max_steps", config.closed_max_steps))
+        ctx = (("episodes", config.closed_episodes), ("max_steps", config.closed_max_steps),
+               ("reference_shaping", config.closed_reference_shaping))
         for scene in config.scenes:
             for s in config.seeds:
                 cells.extend(Cell("closed", ref, "", s, scene, ctx) for ref in config.closed_references)
                 cells.extend(Cell("closed", config.closed_variant, d, s, scene,
-                                  ctx + (("checkpoint", ckpt[config.closed_variant]),))
+                                  ctx + (("checkpoint", ckpt[config.closed_variant]),
+                                         ("runtime", config.closed_runtime)))
                              for d in config.closed_degradations)
     if "views" in exps or "pixels" in exps:  # the zero-motion reference on the same segments
         cells.append(Cell("reference", "zero_motion", context=open_ctx))
@@ -328,13 +343,18 @@ def _open_cell(cell: Cell, config: StressConfig) -> dict[str, Any]:
 
 
 def _closed_cell(cell: Cell, config: StressConfig) -> dict[str, Any]:
+    from envs.flights import FlightConfig
+    from envs.onboard import ActionConfig
     from policies.waypoint import WaypointFollower
     from tio_gym.fly import fly_episode, make_env
 
     ref = cell.variant in REFERENCE_SOURCES
     model = None if ref else _model(str(checkpoint_path(config, cell.variant)))
+    flight = FlightConfig(estimator_runtime=config.closed_runtime,
+                          action=ActionConfig(reference_shaping=config.closed_reference_shaping))
     env = make_env(CLOSED_ENV_ID, scene=cell.scene, state_source=cell.variant if ref else "estimator",
-                   degradation=cell.degradation, max_episode_steps=config.closed_max_steps, model=model)
+                   degradation=cell.degradation, max_episode_steps=config.closed_max_steps, model=model,
+                   flight_config=flight)
     try:
         actor = WaypointFollower.from_env(env)
         records = [fly_episode(env, actor, 1000 * cell.seed + k, "waypoints")["record"]
