@@ -154,7 +154,8 @@ def evaluate(
         ``agreement`` (per horizon in AGREEMENT_HORIZONS, per-axis corr and slope of the predicted against the
         true body-frame increments: :func:`estimator.metrics.increment_agreement`),
         ``agreement_by_condition`` (the one-second agreement over only the windows of each CONDITIONS bin:
-        :func:`estimator.metrics.conditional_agreement`) and,
+        :func:`estimator.metrics.conditional_agreement`), ``agreement_by_trajectory`` (the one-second
+        agreement per trajectory kind) and,
         if kept, ``trajectories``: per segment ``name``, ``pos_est`` (T, 3), ``pos_gt`` (T, 3),
         ``quat_gt`` (T, 4) as float64 numpy arrays.
     """
@@ -201,8 +202,13 @@ def evaluate(
     agreement = {h: increment_agreement(pred_dp, true_dp, h) for h in AGREEMENT_HORIZONS}
     by_condition = {name: conditional_agreement(pred_dp, true_dp, [c[key] for c in conds], lo, hi, CONDITION_HORIZON)
                     for name, (key, lo, hi) in CONDITIONS.items()}
+    kinds = [m["trajectory"] for m in per_seq]
+    by_kind = {g: increment_agreement([p for p, k in zip(pred_dp, kinds) if k == g],
+                                      [t for t, k in zip(true_dp, kinds) if k == g], CONDITION_HORIZON)
+               for g in sorted(set(kinds)) if any(len(t) >= CONDITION_HORIZON for t, k in zip(true_dp, kinds) if k == g)}
     out = {"per_sequence": per_seq, "aggregate": agg, "by_trajectory": groups("trajectory"), "by_scene": groups("scene"),
-           "row": row, "agreement": agreement, "agreement_by_condition": by_condition}
+           "row": row, "agreement": agreement, "agreement_by_condition": by_condition,
+           "agreement_by_trajectory": by_kind}
     if keep_trajectories:
         out["trajectories"] = trajs
     return out

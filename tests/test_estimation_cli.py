@@ -76,6 +76,9 @@ def test_eval_writes_the_main_table_with_dead_reckoning_and_each_checkpoint(smal
     assert 0.0 < env["tilt_deg_max"] < 35.0 and "The flights' envelope" in card
     assert set(report["ate_by_trajectory"]["naive"]) == {"random", "circle"}
     assert "ATE_p by trajectory kind" in card and "| method | circle | random |" in card
+    by_kind = report["agreement_by_trajectory"][VARIANTS["naive"].label]
+    assert set(by_kind) == {"random", "circle"} and all(len(a["slope"]) == 3 for a in by_kind.values())
+    assert "By trajectory kind: the one-second slope" in card
     ablation = report["input_ablation"]  # the only fused checkpoint here is naive: probed with each ablation
     label = VARIANTS["naive"].label
     assert ablation["variant"] == "naive"

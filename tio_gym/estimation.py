@@ -228,10 +228,11 @@ def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: 
     by_traj = {k: {s: g["ate_p"] for s, g in r["by_trajectory"].items()} for k, r in results.items()}
     agreement = {r["row"]["method"]: r["agreement"] for r in results.values()}
     by_condition = {r["row"]["method"]: r["agreement_by_condition"] for r in results.values()}
+    by_kind = {r["row"]["method"]: r["agreement_by_trajectory"] for r in results.values()}
     report = {"data": str(data), "test_flights": len(test), "envelope": flight_envelope(test), "rows": rows,
               "ate_by_scene": by_scene,
               "ate_by_trajectory": by_traj, "agreement": agreement, "agreement_by_condition": by_condition,
-              "input_ablation": ablation}
+              "agreement_by_trajectory": by_kind, "input_ablation": ablation}
     (out / "table.md").write_text(table + "\n")
     (out / "results.json").write_text(json.dumps(_plain(report), indent=1))
     report["plots"] = [str(p) for p in _plot_trajectories(results, out, plots)]
@@ -382,6 +383,17 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
             lines.append(f"| {method} | " + " | ".join(
                 f"{c['slope'][0]:.2f} / {c['slope'][1]:.2f} ({c['num_windows'][0]} / {c['num_windows'][1]})"
                 for c in by_c.values()) + " |")
+    if "agreement_by_trajectory" in report:
+        kinds = sorted(next(iter(report["agreement_by_trajectory"].values())))
+        lines += ["", "By trajectory kind: the one-second slope on body x / y (a path flown a few per cent short "
+                  "of its true length ends that many per cent of the way off; correlation on x / y in brackets):",
+                  "", "| method | " + " | ".join(kinds) + " |", "| --- |" + " --- |" * len(kinds)]
+        for method, by_k in report["agreement_by_trajectory"].items():
+            if method.startswith(("zero motion", "IMU dead")):
+                continue
+            lines.append(f"| {method} | " + " | ".join(
+                f"{by_k[k]['slope'][0]:.3f} / {by_k[k]['slope'][1]:.3f} ({by_k[k]['corr'][0]:.3f} / "
+                f"{by_k[k]['corr'][1]:.3f})" for k in kinds) + " |")
     ablation = report["input_ablation"]
     if ablation is not None:
         lines += ["", "## What the fused model draws on", "",
