@@ -65,7 +65,8 @@ def test_degrading_a_recorded_flight_follows_the_string(dataset):
 
 
 def test_sweep_writes_report_results_and_figures_with_counts(dataset, checkpoints, tmp_path):
-    cfg = _config(dataset, checkpoints)
+    # no_return=glass in a room without glass: the loop sees nothing different, and the report says so.
+    cfg = _config(dataset, checkpoints, closed_degradations=("", "view_loss=2:persistent", "no_return=glass"))
     s = stress(cfg, tmp_path / "s", progress=False)
     n_segs = min(3, len(segment_sequences(load_split(dataset, "test"))))
     views = s["views"]["tio_former"]["rows"]
@@ -80,8 +81,10 @@ def test_sweep_writes_report_results_and_figures_with_counts(dataset, checkpoint
     assert s["pixels_headline"]["no_aug"]["ratio"] == 0.5
     closed = s["closed"]
     assert [(r["state_source"], r["degradation"]) for r in closed] == [
-        ("ground_truth", ""), ("imu_only", ""), ("estimator", ""), ("estimator", "view_loss=2:persistent")]
+        ("ground_truth", ""), ("imu_only", ""), ("estimator", ""), ("estimator", "view_loss=2:persistent"),
+        ("estimator", "no_return=glass")]
     assert all(r["episodes"] == 2 for r in closed)  # 1 scene x 2 seeds x 1 episode
+    assert [r["same_as_clean"] for r in closed] == [False, False, False, False, True]
     att = s["attention"]
     rows = np.array(att["mean"], dtype=float)
     seen = np.array(att["frames"]) > 0
@@ -91,6 +94,7 @@ def test_sweep_writes_report_results_and_figures_with_counts(dataset, checkpoint
     for heading in ("## Lost views", "## Missing pixels", "## Closed loop", "## View attention"):
         assert heading in report
     assert "57 %" in report  # the paper's figure stands beside ours
+    assert "Every episode under `no_return=glass` is identical to its clean episode" in report
     assert s["reference"]["segments"] == n_segs and "holding the initial pose (zero motion)" in report
     for png in ("views.png", "pixels.png", "closed.png", "attention.png"):
         assert (out / png).stat().st_size > 1000

@@ -77,7 +77,8 @@ class StressConfig:
         pixel_variants: checkpoints compared under missing pixels (augmented against not, per fusion).
         max_segments: open loop on at most this many test segments, evenly spaced (None = all).
         scenes: closed-loop scenes.
-        closed_degradations: degradation strings flown closed loop ("" = clean).
+        closed_degradations: degradation strings flown closed loop ("" = clean). The default's black and glass
+            already return next to nothing (envs/materials.py), white_paint is the scenes' walls.
         closed_episodes: episodes per scene, degradation and seed (episode k of seed s: reset seed 1000 s + k).
         closed_variant: the checkpoint the closed-loop estimator runs.
         closed_references: state sources flown clean beside it (ground_truth: the ceiling, imu_only: the floor).
@@ -101,7 +102,7 @@ class StressConfig:
     scenes: tuple[str, ...] = ("corridor", "office", "pantry", "meeting_room")
     closed_degradations: tuple[str, ...] = ("", "view_loss=1:persistent", "view_loss=3:random",
                                             "pixel_loss=0.3:patch", "pixel_loss=0.5:burst", "range_noise=0.02",
-                                            "no_return=black+glass")
+                                            "no_return=black+glass", "no_return=white_paint")
     closed_episodes: int = 2
     closed_variant: str = "tio_former"
     closed_references: tuple[str, ...] = REFERENCE_SOURCES
