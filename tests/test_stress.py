@@ -84,7 +84,7 @@ def test_sweep_writes_report_results_and_figures_with_counts(dataset, checkpoint
         ("ground_truth", ""), ("imu_only", ""), ("estimator", ""), ("estimator", "view_loss=2:persistent"),
         ("estimator", "no_return=glass")]
     assert all(r["episodes"] == 2 for r in closed)  # 1 scene x 2 seeds x 1 episode
-    assert [r["same_as_clean"] for r in closed] == [False, False, False, False, True]
+    assert [r["same_as_clean_scenes"] for r in closed] == [[], [], [], [], ["empty_room"]]
     att = s["attention"]
     rows = np.array(att["mean"], dtype=float)
     seen = np.array(att["frames"]) > 0
@@ -94,7 +94,7 @@ def test_sweep_writes_report_results_and_figures_with_counts(dataset, checkpoint
     for heading in ("## Lost views", "## Missing pixels", "## Closed loop", "## View attention"):
         assert heading in report
     assert "57 %" in report  # the paper's figure stands beside ours
-    assert "Every episode under `no_return=glass` is identical to its clean episode" in report
+    assert "Under `no_return=glass` every episode in empty_room is identical to its clean episode" in report
     assert s["reference"]["segments"] == n_segs and "holding the initial pose (zero motion)" in report
     for png in ("views.png", "pixels.png", "closed.png", "attention.png"):
         assert (out / png).stat().st_size > 1000

@@ -86,9 +86,12 @@ def summarise(config: StressConfig, cells: list[Cell], done: dict[str, dict[str,
                 eps = [e for scene in config.scenes for e in by[("closed", variant, d, s, scene)]["episodes"]]
                 per_seed.append(eps)
             flat = [e for eps in per_seed for e in eps]
-            clean = (None if not d or "" not in config.closed_degradations else
-                     [e for s in config.seeds for scene in config.scenes
-                      for e in by[("closed", variant, "", s, scene)]["episodes"]])
+            def episodes(deg: str, scene: str) -> list:
+                return [e for s in config.seeds for e in by[("closed", variant, deg, s, scene)]["episodes"]]
+
+            # Scenes where every episode equals its clean one: the degradation changed nothing the loop saw.
+            same = ([] if not d or "" not in config.closed_degradations else
+                    [scene for scene in config.scenes if episodes(d, scene) == episodes("", scene)])
             rows.append({
                 "state_source": variant if variant in REFERENCE_SOURCES else "estimator", "variant": variant,
                 "degradation": d,
@@ -97,8 +100,7 @@ def summarise(config: StressConfig, cells: list[Cell], done: dict[str, dict[str,
                 "final_error_m": _stat([float(np.median([e["final_error_m"] for e in eps])) for eps in per_seed]),
                 "ate_m": _stat([float(np.mean([e["ate_m"] for e in eps])) for eps in per_seed]),
                 "episodes": len(flat),
-                # Every episode the same as without the degradation: it changed nothing the loop saw.
-                "same_as_clean": clean is not None and flat == clean,
+                "same_as_clean_scenes": same,
                 "by_scene": {scene: {
                     "success_pct": 100.0 * float(np.mean([e["success"] for s in config.seeds
                                                           for e in by[("closed", variant, d, s, scene)]["episodes"]])),
@@ -188,11 +190,12 @@ def report_markdown(config: StressConfig, summary: dict[str, Any]) -> str:
             lines.append(f"| {r['state_source']} | {r['degradation'] or 'none'} | {_pm(r['success_pct'])} | "
                          f"{_pm(r['crash_pct'])} | {_pm(r['final_error_m'], 2)} | {_pm(r['ate_m'], 2)} | "
                          f"{r['episodes']} |")
-        same = [r["degradation"] for r in summary["closed"] if r.get("same_as_clean")]
-        if same:
-            lines += ["", f"Every episode under {', '.join(f'`{d}`' for d in same)} is identical to its clean "
-                      "episode: the degradation changed nothing the loop saw (a `no_return` material that already "
-                      "returns nothing where the drone flies, envs/materials.py, or one the scenes do not hold)."]
+        for r in summary["closed"]:
+            if r.get("same_as_clean_scenes"):
+                lines += ["", f"Under `{r['degradation']}` every episode in {', '.join(r['same_as_clean_scenes'])} is "
+                          "identical to its clean episode: the degradation changed nothing the loop saw there (a "
+                          "`no_return` material that already returns nothing where the drone flies, envs/materials.py, "
+                          "or one the scene does not hold)."]
         lines += ["", "By scene (success / crash %, all seeds):", "",
                   "| state source | degradation | " + " | ".join(config.scenes) + " |",
                   "| --- | --- |" + " --- |" * len(config.scenes)]
