@@ -143,6 +143,8 @@ def test_a_fine_tune_on_pooled_folders_records_its_lineage_for_the_model_card(sm
     second = card.index(f"--window 96 --init {trained / 'naive.pt'} --ship")
     assert first < second  # the run that made the init checkpoint comes first
     assert "| 1 + 1 |" in card  # epochs per run in the training table
+    assert s["rest_s"] == {str(small_dataset): 5.0}  # SimConfig.rest_s of the collection, recorded per folder
+    assert "Each variant's last run: `naive` 5 s at rest." in card
     assert "| method | horizon | corr x |" in card
 
 

@@ -80,6 +80,19 @@ def load_split(folder: str | os.PathLike, split: str) -> list[FlightSequence]:
     return [_read_frames(p) for p in split_files(folder, split)]
 
 
+def still_period_s(folder: str | os.PathLike) -> float:
+    """The still period before frame 0 [s] (SimConfig.rest_s) of a dataset's first train flight: minus the
+    time of its first raw IMU sample."""
+    files = split_files(folder, "train")
+    if not files:
+        raise ValueError(f"{folder}: no train flight")
+    try:
+        with h5py.File(files[0], "r") as f:
+            return float(-f["imu/t"][0])
+    except (OSError, KeyError) as e:
+        raise DatasetError(f"{files[0]}: cannot read the IMU stream ({e})") from None
+
+
 def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike], out_dir: str | os.PathLike, epochs: int,
                   seed: int = 0, resume: bool = False, ship: bool = False, progress: bool = True,
                   max_steps_per_epoch: int | None = None, threads: int = 2, aux_start: float = 0.35,
@@ -128,6 +141,7 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
                     warm_start_checkpoint=warm_start)
     summary = {"variant": variant, "data": " ".join(str(f) for f in folders), "train_flights": len(train_seqs),
                "val_flights": len(val_seqs), "wall_s": time.perf_counter() - t0,
+               "rest_s": {str(f): round(still_period_s(f), 6) for f in folders},
                "init": None if init is None else str(init), "init_from": init_from,
                "warm_start_from": None if warm_start is None else {"path": str(warm_start), "sha256": warm_sha},
                "resumed": bool(resume), **summary}
@@ -254,6 +268,11 @@ def collect_command(folder: str) -> str:
     return f"tio-gym collect --preset {m.group(1)}{seed} --workers 2 --out {folder}"
 
 
+def _rest_text(rest_s: dict[str, float]) -> str:
+    periods = sorted(set(rest_s.values()))
+    return " and ".join(f"{r:g} s" for r in periods) + " at rest"
+
+
 def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike = CHECKPOINT_DIR) -> Path:
     """Write checkpoint_dir/MODEL_CARD.md: data, commands, training figures and the test-split table from
     `evaluate_all`'s report (re-made by `tio-gym eval-estimator --data DIR --model-card`)."""
@@ -291,11 +310,12 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
               "The commands replay each checkpoint's lineage. The datasets are re-made by the `collect` commands as "
               "the simulator stands now; every run trained on collections of the simulator of its time (`git log "
               "envs/imu.py envs/simulation.py`): the early ones with the EuRoC IMU bias random walk and one frame at "
-              "rest before frame 0, the last run of every variant with the current IMU and 1 s at rest. The still "
-              "period is 5 s since session 14 (`SimConfig.rest_s`) and the evaluated collection was re-made with "
-              "it; a model calibrated at rest sees only windows less the offsets read over that period, so the "
-              "longer period shrinks the calibration's error (white noise over 5 s instead of 1 s) without "
-              "changing what the model was trained on."
+              "rest before frame 0, later ones with the current IMU and 1 s at rest; the still period is 5 s since "
+              "session 14 (`SimConfig.rest_s`) and the evaluated collection was re-made with it. A model calibrated "
+              "at rest sees only windows less the offsets read over that period, so a longer period shrinks the "
+              "calibration's error (white noise over 5 s instead of 1 s). Each variant's last run: "
+              + "; ".join(f"`{name}` " + (_rest_text(s["rest_s"]) if s.get("rest_s") else "1 s at rest (its period was "
+                                           "not recorded before session 15)") for name, s in trained) + "."
               + "".join(warm_notes), "",
               "## Training", "",
               "| checkpoint | model | augmentation | parameters | epochs (per run) | optimiser steps (per run) | best epoch of the last run (val ATE) | "
