@@ -77,6 +77,10 @@ def summarise(config: StressConfig, cells: list[Cell], done: dict[str, dict[str,
                 "failure_pct": next(r["failure_pct"] for r in t["rows"][1:] if r["level"] == top)}
             for v, t in out["pixels"].items()}
     if "closed" in config.experiments:
+        def episodes(variant: str, deg: str, scene: str) -> list:
+            """Every closed-loop episode of one variant, degradation and scene, over the seeds."""
+            return [e for s in config.seeds for e in by[("closed", variant, deg, s, scene)]["episodes"]]
+
         rows = []
         sources = [(r, "") for r in config.closed_references] + [(config.closed_variant, d)
                                                                   for d in config.closed_degradations]
@@ -86,12 +90,9 @@ def summarise(config: StressConfig, cells: list[Cell], done: dict[str, dict[str,
                 eps = [e for scene in config.scenes for e in by[("closed", variant, d, s, scene)]["episodes"]]
                 per_seed.append(eps)
             flat = [e for eps in per_seed for e in eps]
-            def episodes(deg: str, scene: str) -> list:
-                return [e for s in config.seeds for e in by[("closed", variant, deg, s, scene)]["episodes"]]
-
             # Scenes where every episode equals its clean one: the degradation changed nothing the loop saw.
             same = ([] if not d or "" not in config.closed_degradations else
-                    [scene for scene in config.scenes if episodes(d, scene) == episodes("", scene)])
+                    [scene for scene in config.scenes if episodes(variant, d, scene) == episodes(variant, "", scene)])
             rows.append({
                 "state_source": variant if variant in REFERENCE_SOURCES else "estimator", "variant": variant,
                 "degradation": d,
@@ -102,10 +103,8 @@ def summarise(config: StressConfig, cells: list[Cell], done: dict[str, dict[str,
                 "episodes": len(flat),
                 "same_as_clean_scenes": same,
                 "by_scene": {scene: {
-                    "success_pct": 100.0 * float(np.mean([e["success"] for s in config.seeds
-                                                          for e in by[("closed", variant, d, s, scene)]["episodes"]])),
-                    "crash_pct": 100.0 * float(np.mean([e["crashed"] for s in config.seeds
-                                                        for e in by[("closed", variant, d, s, scene)]["episodes"]]))}
+                    "success_pct": 100.0 * float(np.mean([e["success"] for e in episodes(variant, d, scene)])),
+                    "crash_pct": 100.0 * float(np.mean([e["crashed"] for e in episodes(variant, d, scene)]))}
                     for scene in config.scenes}})
         out["closed"] = rows
     if "attention" in config.experiments:
