@@ -15,7 +15,9 @@ space:
   <= a_max (the rate is lowered until both hold).
 - ``random``: a chain of waypoints in free space (each leg collision-free with margin) flown with a
   speed profile (random cruise speeds, slowdowns at turns, hover pauses sized so the mean speed
-  meets `mean_speed`), sampled into a uniform cubic B-spline in time. The B-spline's convex hull
+  meets `mean_speed`), sampled into a uniform cubic B-spline in time. With `arc_prob` > 0 some legs
+  are helical arcs tangent to the leg before (sustained turning at one speed, as on the circles;
+  the paper preset's flights keep straight legs only). The B-spline's convex hull
   property bounds speed and acceleration by the control points' first and second differences, so
   |v| <= v_max and |a| <= a_max hold exactly, not only on samples; the curve is C2.
 
@@ -218,6 +220,11 @@ class RandomFlightConfig:
     yaw_hold_max_s: float = 4.0  # s, longest hold between two random yaw turns
     knot_dt_s: float = 0.5  # s, B-spline knot spacing (larger: smoother, wider corner cuts)
     hover_s: float = 1.0  # s, hover at the start and at the end (>= knot_dt_s, so both ends are at rest)
+    # Curved legs (0 = straight legs only, the paper preset's flights): the probability that a leg is a
+    # helical arc tangent to the previous leg, flown at one cruise speed, instead of a straight line.
+    arc_prob: float = 0.0
+    arc_radius_range: tuple[float, float] = (0.5, 2.0)  # m, arc radius (the canonical circles: 0.7-2 m)
+    arc_angle_range: tuple[float, float] = (90.0, 450.0)  # deg, angle swept by one arc (> 360: over a lap)
 
     def __post_init__(self) -> None:
         owner = "RandomFlightConfig"
@@ -238,6 +245,12 @@ class RandomFlightConfig:
         _check_range(owner, "knot_dt_s", self.knot_dt_s, 0.01, 5.0)
         _check_range(owner, "hover_s", self.hover_s, self.knot_dt_s, 600.0)
         _check_range(owner, "duration_s", self.duration_s, 2 * self.hover_s + 4 * self.knot_dt_s, 36000.0)
+        _check_range(owner, "arc_prob", self.arc_prob, 0.0, 1.0)
+        for name, hi in (("arc_radius_range", 20.0), ("arc_angle_range", 1080.0)):
+            r = getattr(self, name)
+            if not (isinstance(r, (tuple, list)) and len(r) == 2 and all(
+                    isinstance(v, (int, float)) and math.isfinite(v) for v in r) and 0.0 < r[0] <= r[1] <= hi):
+                raise ValueError(f"RandomFlightConfig.{name}={r!r}: expected (min, max) with 0 < min <= max <= {hi}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -751,9 +764,39 @@ def _sample_waypoints(scene: Scene, rng: np.random.Generator, margin: float, z_l
     return pts[scene.is_free(pts, margin)]
 
 
+_ARC_STEP_M = 0.25  # m, spacing of the waypoints along an arc leg (about one knot at 0.5 m/s)
+_ARC_CLIMB_MAX = 0.25  # m of climb per m flown along an arc, at most (a gentle helix)
+_ARC_TRIES = 8  # arcs drawn before a straight leg is flown instead
+_ARC_SLACK_M = 0.1  # m, extra clearance of an arc's waypoints: the smoothed curve cuts inside the polygon
+
+
+def _arc_leg(scene: Scene, rng: np.random.Generator, cfg: RandomFlightConfig, prev: np.ndarray, heading: float,
+             z_lo: float, z_hi: float, margin: float) -> np.ndarray | None:
+    """Waypoints (n, 3) after `prev` along a helical arc tangent to `heading` (rad, in the xy plane): radius,
+    swept angle, sense and climb drawn from cfg; every piece free with margin. None if the draw does not fit."""
+    radius = float(rng.uniform(*cfg.arc_radius_range))
+    sweep = math.radians(float(rng.uniform(*cfg.arc_angle_range)))
+    sense = 1.0 if rng.random() < 0.5 else -1.0
+    length = radius * sweep
+    dz = float(rng.uniform(-1.0, 1.0)) * _ARC_CLIMB_MAX * length
+    n = max(2, int(math.ceil(length / _ARC_STEP_M)))
+    frac = np.arange(1, n + 1) / n
+    centre = prev[:2] + sense * radius * np.array([-math.sin(heading), math.cos(heading)])
+    angle = heading - sense * math.pi / 2 + sense * sweep * frac
+    pts = np.column_stack([centre[0] + radius * np.cos(angle), centre[1] + radius * np.sin(angle),
+                           np.clip(prev[2] + dz * frac, z_lo, z_hi)])
+    if not scene.is_free(pts, margin + _ARC_SLACK_M).all():
+        return None
+    chain = np.vstack([prev[None], pts])
+    if not all(scene.segment_free(a, b, margin) for a, b in zip(chain[:-1], chain[1:])):
+        return None
+    return pts
+
+
 def _random_waypoints(scene: Scene, rng: np.random.Generator, cfg: RandomFlightConfig, z_lo: float, z_hi: float,
-                      target_len: float) -> np.ndarray:
-    """A chain of waypoints, every leg free with margin (exact segment test), total length >= target_len."""
+                      target_len: float) -> tuple[np.ndarray, np.ndarray]:
+    """A chain of waypoints, every leg free with margin (exact segment test), total length >= target_len,
+    and the leg each segment belongs to (an arc leg spans several segments; a straight leg one)."""
     m = cfg.margin + _WAYPOINT_SLACK_M
     start = np.empty((0, 3))
     for _ in range(20):
@@ -764,11 +807,26 @@ def _random_waypoints(scene: Scene, rng: np.random.Generator, cfg: RandomFlightC
         raise ValueError(f"random: no free point with margin={cfg.margin} m at z in [{z_lo:.2f}, {z_hi:.2f}] m "
                          f"in scene {scene.name!r}")
     wps = [start[0]]
+    legs: list[int] = []
     total = 0.0
     lmin, lmax = cfg.leg_length_range
     restarts = 0  # fresh start points drawn because the start lay in a pocket with no free leg out
     while total < target_len:
         prev = wps[-1]
+        leg = legs[-1] + 1 if legs else 0
+        if cfg.arc_prob > 0 and rng.random() < cfg.arc_prob:
+            d = prev - wps[-2] if len(wps) > 1 else None
+            heading = (math.atan2(d[1], d[0]) if d is not None and np.hypot(d[0], d[1]) > 1e-9
+                       else float(rng.uniform(-np.pi, np.pi)))
+            for _ in range(_ARC_TRIES):
+                arc = _arc_leg(scene, rng, cfg, prev, heading, z_lo, z_hi, m)
+                if arc is not None:
+                    total += float(np.sum(np.linalg.norm(np.diff(np.vstack([prev[None], arc]), axis=0), axis=1)))
+                    wps.extend(arc)
+                    legs.extend([leg] * len(arc))
+                    break
+            if arc is not None:
+                continue
         chosen = None
         for _ in range(4):
             cand = _sample_waypoints(scene, rng, m, z_lo, z_hi, 64)
@@ -791,7 +849,8 @@ def _random_waypoints(scene: Scene, rng: np.random.Generator, cfg: RandomFlightC
             chosen = wps[-2]  # dead end: fly back along the (free) previous leg
         total += float(np.linalg.norm(chosen - prev))
         wps.append(chosen)
-    return np.array(wps)
+        legs.append(leg)
+    return np.array(wps), np.array(legs, dtype=int)
 
 
 def _trapezoid(length: np.ndarray, v_a: np.ndarray, v_b: np.ndarray, v_c: np.ndarray, acc: float) -> dict:
@@ -850,42 +909,55 @@ def _make_random(scene: Scene, rng: np.random.Generator, cfg: RandomFlightConfig
     n_knots = int(math.ceil(cfg.duration_s / cfg.knot_dt_s - 1e-9))
     dt = cfg.duration_s / n_knots
     for _ in range(5):
-        wps = _random_waypoints(scene, rng, cfg, z_lo, z_hi, cfg.mean_speed * cfg.duration_s)
-        ctrl_pos = _time_waypoints(scene, rng, cfg, wps, dt, n_knots)
-        if ctrl_pos is not None:
+        wps, legs = _random_waypoints(scene, rng, cfg, z_lo, z_hi, cfg.mean_speed * cfg.duration_s)
+        timed = _time_waypoints(scene, rng, cfg, wps, legs, dt, n_knots)
+        if timed is not None:
+            ctrl_pos, legs_flown = timed
             break
     else:
         raise ValueError(f"random: could not fit a free flight in scene {scene.name!r} with margin={cfg.margin} m")
     ctrl_yaw = _random_yaw(rng, cfg, dt, n_knots)
-    params = dict(_config_json(cfg), knot_dt_s_used=dt, n_waypoints=int(len(wps)))
+    params = dict(_config_json(cfg), knot_dt_s_used=dt, n_waypoints=int(len(wps)),
+                  n_arcs=int(np.sum(np.bincount(legs_flown) > 1)))
     return RandomFlightTrajectory(ctrl_pos, ctrl_yaw, dt, wps, params)
 
 
-def _time_waypoints(scene: Scene, rng: np.random.Generator, cfg: RandomFlightConfig, wps: np.ndarray, dt: float,
-                    n_knots: int) -> np.ndarray | None:
-    """Control points (n_knots + 3, 3) of a flight along the waypoint chain, or None if the chain
+def _time_waypoints(scene: Scene, rng: np.random.Generator, cfg: RandomFlightConfig, wps: np.ndarray,
+                    legs: np.ndarray, dt: float, n_knots: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Control points (n_knots + 3, 3) of a flight along the waypoint chain and the leg of each segment
+    flown (the chain's tail is dropped when the flight time runs out), or None if the chain
     cannot be flown clear of obstacles (the caller draws another). Speed profile per leg (random
     cruise speed, trapezoid at _PROFILE_ACC_FRAC * a_max), slowdowns or stops at the waypoints, hover
     pauses filling the flight time; sampled at the knots. Turns are slowed (or made stops) until
     every second difference of the control points is within a_max dt^2, and stops are made full
-    (>= 3 knots at the waypoint: the curve then follows the legs exactly) until the curve is free."""
+    (>= 3 knots at the waypoint: the curve then follows the legs exactly) until the curve is free. The
+    segments of one leg (`legs`: the leg of each segment; an arc has many) share one cruise speed and
+    never stop between them unless the curve needs it to stay free."""
     seg = np.diff(wps, axis=0)
     length = np.linalg.norm(seg, axis=1)
     keep = length > 1e-9
     if not keep.all():
         wps = np.vstack([wps[:1], wps[1:][keep]])
-        seg, length = seg[keep], length[keep]
+        seg, length, legs = seg[keep], length[keep], legs[keep]
+    legs = np.unique(legs, return_inverse=True)[1]  # 0 .. n_groups - 1 in flight order
     unit = seg / length[:, None]
     n_legs = len(length)
-    cruise = cfg.v_max * (cfg.cruise_frac_min + (1.0 - cfg.cruise_frac_min) * rng.random(n_legs) ** 2)
+    cruise = cfg.v_max * (cfg.cruise_frac_min + (1.0 - cfg.cruise_frac_min) * rng.random(int(legs[-1]) + 1) ** 2)
+    cruise = cruise[legs]
     turn_cos = np.sum(unit[1:] * unit[:-1], axis=1)
     chord = np.linalg.norm(unit[1:] - unit[:-1], axis=1)  # 2 sin(turn / 2)
     stop = (rng.random(n_legs - 1) < cfg.stop_prob) | (turn_cos < _SHARP_TURN_COS)
+    inner = legs[1:] == legs[:-1]  # junctions inside an arc
+    stop &= ~inner  # never stop there
     weight = rng.exponential(size=n_legs - 1)
     acc = _PROFILE_ACC_FRAC * cfg.a_max
     with np.errstate(divide="ignore"):
         v_turn = np.where(chord > 1e-9, (cfg.a_max - acc) * dt / chord, np.inf)
     v_lim = np.minimum(np.minimum(cruise[1:], cruise[:-1]), v_turn)
+    # Inside an arc (a polygon inscribed in a circle of radius length / chord), the centripetal limit.
+    with np.errstate(divide="ignore"):
+        v_arc = np.sqrt((cfg.a_max - acc) * 0.5 * (length[1:] + length[:-1]) / np.maximum(chord, 1e-12))
+    v_lim = np.where(inner, np.minimum(v_lim, v_arc), v_lim)
     full = np.zeros(n_legs - 1, dtype=bool)
     used = n_legs
     t_ctrl = (np.arange(n_knots + 3) - 1) * dt
@@ -953,7 +1025,7 @@ def _time_waypoints(scene: Scene, rng: np.random.Generator, cfg: RandomFlightCon
             j = int(cand[np.argmin(np.abs(t_junction[cand] - t_bad))])
             stop[j] = full[j] = True
             continue
-        return ctrl
+        return ctrl, legs[:used]
     return None
 
 

@@ -10,7 +10,8 @@ import pytest
 from envs.simulation import SimConfig, Simulation
 from policies.trajectories import PAPER_MEAN_SPEED_MPS, make_trajectory
 from tio_gym.cli import main
-from tio_gym.collect import AGILE_TRAJECTORY, PAPER_SCENES, agile_jobs, collect, plan_jobs
+from tio_gym.collect import (AGILE_TRAJECTORY, CURVED_TRAJECTORY, PAPER_SCENES, agile_jobs, collect, curved_jobs,
+                             plan_jobs)
 from tio_gym.dataset import (
     DatasetError, assign_splits, read_manifest, read_sequence, split_files, write_sequence,
 )
@@ -140,6 +141,18 @@ def test_agile_preset_flies_random_paths_at_twice_the_paper_pace():
         assert speed.max() <= AGILE_TRAJECTORY["v_max"] + 1e-6
         assert speed.mean() > 2 * PAPER_MEAN_SPEED_MPS, scene
         assert np.abs(s.yaw_rate).max() <= AGILE_TRAJECTORY["yaw_rate_max"] + 1e-6
+
+
+def test_curved_preset_flies_random_paths_with_arc_legs():
+    jobs = curved_jobs(0)
+    assert len(jobs) == 100 and {j.trajectory for j in jobs} == {"random"}
+    assert sorted({j.scene for j in jobs}) == sorted(PAPER_SCENES) and len({j.file for j in jobs}) == 100
+    assert all(j.trajectory_params == CURVED_TRAJECTORY for j in jobs) and CURVED_TRAJECTORY["arc_prob"] > 0
+    job = next(j for j in jobs if j.scene == "office")
+    with Simulation(job.scene, job.seed, SimConfig()) as sim:
+        traj = make_trajectory(job.trajectory, sim.scene, np.random.default_rng([job.seed, 0]),
+                               duration_s=job.duration_s, **job.trajectory_params)
+    assert traj.params["n_arcs"] >= 1 and traj.params["arc_prob"] == CURVED_TRAJECTORY["arc_prob"]
 
 
 @pytest.mark.parametrize("argv, message", [

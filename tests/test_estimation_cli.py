@@ -170,6 +170,7 @@ def test_the_model_card_names_the_collect_command_of_each_preset_folder():
 
     assert collect_command("data/paper_s500") == "tio-gym collect --preset paper --seed 500 --workers 2 --out data/paper_s500"
     assert collect_command("data/agile") == "tio-gym collect --preset agile --workers 2 --out data/agile"
+    assert collect_command("data/curved") == "tio-gym collect --preset curved --workers 2 --out data/curved"
     assert collect_command("/tmp/mine").startswith("# /tmp/mine:")
 
 

@@ -187,6 +187,35 @@ def test_random_flight_is_three_dimensional_with_yaw_turns(scenes):
     assert np.sum(np.abs(np.diff(pt.yaw))) > math.pi  # rad of yaw turned in total
 
 
+def _turning_fraction(traj) -> float:
+    """Fraction of the flight spent turning on a radius under 2.5 m at over 0.25 m/s (horizontal)."""
+    pt = traj.sample(_dense_t(traj, 0.02))
+    v, a = pt.vel[:, :2], pt.acc[:, :2]
+    speed = np.linalg.norm(v, axis=1)
+    curvature = np.abs(v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0]) / np.maximum(speed, 1e-9) ** 3
+    return float(np.mean((speed > 0.25) & (curvature > 1 / 2.5)))
+
+
+@pytest.mark.parametrize("scene_name", ("office", "meeting_room"))
+def test_arc_legs_turn_for_long_within_the_limits_and_clear_of_obstacles(scenes, scene_name):
+    scene = scenes(scene_name, 1)
+    limits = dict(v_max=1.0, a_max=1.5, yaw_rate_max=0.6)
+    straight = [_make("random", scene, seed, duration_s=82.0, **limits) for seed in (0, 1)]
+    curved = [_make("random", scene, seed, duration_s=82.0, arc_prob=0.5, mean_speed=0.35, cruise_frac_min=0.3,
+                    **limits)
+              for seed in (0, 1)]
+    for traj in curved:
+        assert traj.params["n_arcs"] >= 1
+        pt = traj.sample(_dense_t(traj))
+        assert np.linalg.norm(pt.vel, axis=-1).max() <= limits["v_max"] * (1 + 1e-9)
+        assert np.linalg.norm(pt.acc, axis=-1).max() <= limits["a_max"] * (1 + 1e-6)
+        assert np.abs(pt.yaw_rate).max() <= limits["yaw_rate_max"] * (1 + 1e-6)
+        assert scene.is_free(pt.pos, 0.3).all()
+    assert all(t.params["n_arcs"] == 0 for t in straight)
+    # Straight legs turn only at the waypoints; the arcs hold a turn for most of their length.
+    assert min(map(_turning_fraction, curved)) > 2 * max(map(_turning_fraction, straight))
+
+
 def test_same_rng_seed_gives_the_same_trajectory(scenes):
     scene = scenes("office")
     t = np.linspace(0.0, 60.0, 777)
@@ -223,6 +252,9 @@ def test_sample_is_vectorised_over_any_shape_of_t(scenes):
     ("random", {"z_range": (2.0, 1.0)}, "z_range"),
     ("random", {"z_range": (2.9, 3.5)}, "altitude band"),
     ("circle", {"yaw_amplitude_rad": 3.0, "yaw_period_s": 2.0}, "yaw_rate_max"),
+    ("random", {"arc_prob": 1.5}, "arc_prob"),
+    ("random", {"arc_radius_range": (2.0, 0.5)}, "arc_radius_range"),
+    ("random", {"arc_angle_range": (0.0, 90.0)}, "arc_angle_range"),
 ])
 def test_bad_input_raises_value_error_naming_it(scenes, kind, params, match):
     with pytest.raises(ValueError, match=match):

@@ -188,6 +188,27 @@ def agile_jobs(seed: int = 0) -> list[FlightJob]:
     return jobs
 
 
+# The curved preset: random flights whose legs are often helical arcs (sustained turning at one speed, up to
+# more than a lap), at a little above the paper's pace. The paper preset's random flights fly straight legs
+# between waypoints, so no training flight turns for long; the canonical circles and figure-eights of the
+# test split do. These flights hold turns of 0.5-2 m radius (the circles': 0.7-2 m) for 90-450 deg, cruising
+# at 0.3-1 m/s; they are random flights (new arcs, radii, speeds, climbs and yaw each draw), not the
+# canonical paths. Not part of the paper's benchmark: its test split adds to, and never replaces, the
+# paper preset's. Units and limits in policies.trajectories.RandomFlightConfig.
+CURVED_TRAJECTORY = {"arc_prob": 0.5, "mean_speed": 0.35, "cruise_frac_min": 0.3}
+CURVED_PER_SCENE = 20  # random flights per scene (70:15:15 -> 14 / 3 / 3), as the paper preset's
+CURVED_S = PAPER_RANDOM_S  # s per flight
+
+
+def curved_jobs(seed: int = 0) -> list[FlightJob]:
+    """The jobs of `collect --preset curved` (5 scenes x 20 random flights x 82 s = 8,200 s, CURVED_TRAJECTORY)."""
+    return [FlightJob(scene, "random", seed + 1000 * si + i, CURVED_S, trajectory_params=dict(CURVED_TRAJECTORY))
+            for si, scene in enumerate(PAPER_SCENES) for i in range(CURVED_PER_SCENE)]
+
+
+PRESETS = {"paper": paper_jobs, "agile": agile_jobs, "curved": curved_jobs}  # collect --preset NAME
+
+
 def _is_done(path: Path, job: FlightJob) -> dict[str, Any] | None:
     """The manifest entry of an already complete file for this job, or None."""
     if not path.is_file():

@@ -46,9 +46,10 @@ def _nonnegative_float(text: str) -> float:
 
 
 def _collect_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", choices=["paper", "agile"],
+    p.add_argument("--preset", choices=["paper", "agile", "curved"],
                    help="paper: the paper-sized dataset (10,260 s, 5 scenes); agile: 8,200 s of random flights at "
-                        "the closed-loop policies' pace (0.55 m/s mean, up to 1.2 m/s; tio_gym.collect.AGILE_TRAJECTORY)")
+                        "the closed-loop policies' pace (0.55 m/s mean, up to 1.2 m/s; tio_gym.collect.AGILE_TRAJECTORY); "
+                        "curved: 8,200 s of random flights with helical arc legs (tio_gym.collect.CURVED_TRAJECTORY)")
     p.add_argument("--scene", help="scene name (empty_room, corridor, office, pantry, meeting_room, random)")
     p.add_argument("--trajectory", help="circle, figure_eight, square, line or random")
     p.add_argument("--sequences", type=_positive_int, default=1, help="number of flights (default 1)")
@@ -70,16 +71,16 @@ def _backend_args(p: argparse.ArgumentParser) -> None:
          _collect_args)
 def collect_cmd(args: argparse.Namespace) -> dict[str, Any]:
     from envs.simulation import SimConfig
-    from tio_gym.collect import agile_jobs, collect, paper_jobs, plan_jobs
+    from tio_gym.collect import PRESETS, collect, plan_jobs
 
     if args.preset:
         if args.scene or args.trajectory:
             raise ValueError(f"--preset {args.preset} fixes the scenes and trajectories; drop --scene/--trajectory")
-        jobs = (paper_jobs if args.preset == "paper" else agile_jobs)(args.seed)
+        jobs = PRESETS[args.preset](args.seed)
         out = args.out if args.out != "runs/collect" else f"data/{args.preset}"
     else:
         if not args.scene or not args.trajectory:
-            raise ValueError("collect needs --scene and --trajectory (or --preset paper|agile)")
+            raise ValueError("collect needs --scene and --trajectory (or --preset paper|agile|curved)")
         jobs = plan_jobs(args.scene, args.trajectory, args.sequences, args.seed, args.duration)
         out = args.out
     config = SimConfig()

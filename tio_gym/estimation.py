@@ -261,7 +261,7 @@ def _imu_calibration(summary: dict[str, Any]) -> str:
 def collect_command(folder: str) -> str:
     """The `tio-gym collect` line that re-makes a dataset folder named by the presets' convention (data/<preset>,
     further collections data/<preset>_s<first seed>), or a comment line for any other folder."""
-    m = re.fullmatch(r"data/(paper|agile)(?:_s(\d+))?", folder)
+    m = re.fullmatch(r"data/(paper|agile|curved)(?:_s(\d+))?", folder)
     if not m:
         return f"# {folder}: a further dataset folder, collected separately"
     seed = f" --seed {m.group(2)}" if m.group(2) else ""
