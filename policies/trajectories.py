@@ -223,7 +223,7 @@ class RandomFlightConfig:
     # Curved legs (0 = straight legs only, the paper preset's flights): the probability that a leg is a
     # helical arc tangent to the previous leg, flown at one cruise speed, instead of a straight line.
     arc_prob: float = 0.0
-    arc_radius_range: tuple[float, float] = (0.5, 2.0)  # m, arc radius (the canonical circles: 0.7-2 m)
+    arc_radius_range: tuple[float, float] = (0.5, 2.0)  # m, arc radius (the paper preset's test circles: 0.56-1.0 m)
     arc_angle_range: tuple[float, float] = (90.0, 450.0)  # deg, angle swept by one arc (> 360: over a lap)
 
     def __post_init__(self) -> None:

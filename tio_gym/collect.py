@@ -189,12 +189,13 @@ def agile_jobs(seed: int = 0) -> list[FlightJob]:
 
 
 # The curved preset: random flights whose legs are often helical arcs (sustained turning at one speed, up to
-# more than a lap), at a little above the paper's pace. The paper preset's random flights fly straight legs
+# more than a lap), a little above the paper's pace. The paper preset's random flights fly straight legs
 # between waypoints, so no training flight turns for long; the canonical circles and figure-eights of the
-# test split do. These flights hold turns of 0.5-2 m radius (the circles': 0.7-2 m) for 90-450 deg, cruising
-# at 0.3-1 m/s; they are random flights (new arcs, radii, speeds, climbs and yaw each draw), not the
-# canonical paths. Not part of the paper's benchmark: its test split adds to, and never replaces, the
-# paper preset's. Units and limits in policies.trajectories.RandomFlightConfig.
+# test split do (circles of 0.56-1.0 m radius at 0.5 m/s). These flights hold turns of 0.5-2 m radius for
+# 90-450 deg, cruising at 0.3-1 m/s; they are random flights (new arcs, radii, speeds, climbs and yaw each
+# draw), not the canonical paths. Measured (`collect --preset curved`, seed 0): 8,200 s, 2,909 m. Not part
+# of the paper's benchmark: its test split adds to, and never replaces, the paper preset's. Units and
+# limits in policies.trajectories.RandomFlightConfig.
 CURVED_TRAJECTORY = {"arc_prob": 0.5, "mean_speed": 0.35, "cruise_frac_min": 0.3}
 CURVED_PER_SCENE = 20  # random flights per scene (70:15:15 -> 14 / 3 / 3), as the paper preset's
 CURVED_S = PAPER_RANDOM_S  # s per flight
