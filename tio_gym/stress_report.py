@@ -89,10 +89,10 @@ def summarise(config: StressConfig, cells: list[Cell], done: dict[str, dict[str,
             for s in config.seeds:
                 eps = [e for scene in config.scenes for e in by[("closed", variant, d, s, scene)]["episodes"]]
                 per_seed.append(eps)
-            flat = [e for eps in per_seed for e in eps]
+            per_scene = {scene: episodes(variant, d, scene) for scene in config.scenes}
             # Scenes where every episode equals its clean one: the degradation changed nothing the loop saw.
             same = ([] if not d or "" not in config.closed_degradations else
-                    [scene for scene in config.scenes if episodes(variant, d, scene) == episodes(variant, "", scene)])
+                    [scene for scene, eps in per_scene.items() if eps == episodes(variant, "", scene)])
             rows.append({
                 "state_source": variant if variant in REFERENCE_SOURCES else "estimator", "variant": variant,
                 "degradation": d,
@@ -100,12 +100,12 @@ def summarise(config: StressConfig, cells: list[Cell], done: dict[str, dict[str,
                 "crash_pct": _stat([100.0 * np.mean([e["crashed"] for e in eps]) for eps in per_seed]),
                 "final_error_m": _stat([float(np.median([e["final_error_m"] for e in eps])) for eps in per_seed]),
                 "ate_m": _stat([float(np.mean([e["ate_m"] for e in eps])) for eps in per_seed]),
-                "episodes": len(flat),
+                "episodes": sum(len(eps) for eps in per_seed),
                 "same_as_clean_scenes": same,
                 "by_scene": {scene: {
-                    "success_pct": 100.0 * float(np.mean([e["success"] for e in episodes(variant, d, scene)])),
-                    "crash_pct": 100.0 * float(np.mean([e["crashed"] for e in episodes(variant, d, scene)]))}
-                    for scene in config.scenes}})
+                    "success_pct": 100.0 * float(np.mean([e["success"] for e in eps])),
+                    "crash_pct": 100.0 * float(np.mean([e["crashed"] for e in eps]))}
+                    for scene, eps in per_scene.items()}})
         out["closed"] = rows
     if "attention" in config.experiments:
         r = by[("attention", config.attention_variant, "", 0, "")]
