@@ -255,6 +255,9 @@ def _fly_args(p: argparse.ArgumentParser) -> None:
                         "(its model card)")
     p.add_argument("--max-speed", type=_positive_float, default=None,
                    help="the waypoint follower's horizontal speed cap in m/s (default 0.5)")
+    p.add_argument("--action-max-speed", type=_positive_float, default=None,
+                   help="velocity mode: the horizontal speed in m/s per axis an action of 1 commands (default 1.0); "
+                        "fly a PPO/SAC policy with the value it was trained with")
     p.add_argument("--velocity-tau-s", type=_nonnegative_float, default=0.0,
                    help="time constant in s of a low-pass on the estimator's frame-difference velocity "
                         "(default 0: none)")
@@ -279,7 +282,8 @@ def fly_cmd(args: argparse.Namespace) -> dict[str, Any]:
                  estimator_checkpoint=args.estimator_checkpoint, plots=args.plots,
                  estimator_runtime=args.estimator_runtime, max_tilt_deg=args.max_tilt_deg,
                  max_speed_mps=args.max_speed, velocity_tau_s=args.velocity_tau_s,
-                 reference_shaping=args.reference_shaping, velocity_filter=args.velocity_filter)
+                 reference_shaping=args.reference_shaping, velocity_filter=args.velocity_filter,
+                 action_max_speed_mps=args.action_max_speed)
     print(report.pop("table"))
     print(f"results.json, table.md and {len(report['plots'])} plots in {args.out}")
     return report
@@ -307,6 +311,9 @@ def _train_policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reference-shaping", action="store_true",
                    help="velocity actions through the onboard loop's bounded reference shaper (as fly's option): "
                         "fly the policy with it too")
+    p.add_argument("--action-max-speed", type=_positive_float, default=None,
+                   help="velocity mode: the horizontal speed in m/s per axis an action of 1 commands (default 1.0); "
+                        "fly the policy with the same value")
 
 
 @command("train-policy", "train a policy with stable-baselines3 (PPO or SAC) on batched envs", _train_policy_args)
@@ -316,12 +323,12 @@ def train_policy_cmd(args: argparse.Namespace) -> dict[str, Any]:
     env_kwargs: dict[str, Any] = {"state_source": args.state_source, "scene": args.scene,
                                   "degradation": args.degradation, "tof_obs": args.tof_obs,
                                   "action_mode": args.action_mode, "max_episode_steps": args.max_steps}
-    if args.estimator_runtime != "torch" or args.reference_shaping:
+    if args.estimator_runtime != "torch" or args.reference_shaping or args.action_max_speed is not None:
         from envs.flights import FlightConfig
-        from envs.onboard import ActionConfig
+        from tio_gym.fly import action_config
 
         env_kwargs["flight_config"] = FlightConfig(estimator_runtime=args.estimator_runtime,
-                                                   action=ActionConfig(reference_shaping=args.reference_shaping))
+                                                   action=action_config(args.reference_shaping, args.action_max_speed))
     task_params = _task_params(args.task_params)
     if task_params is not None:
         env_kwargs["task_params"] = task_params
@@ -340,7 +347,8 @@ def train_policy_cmd(args: argparse.Namespace) -> dict[str, Any]:
     s = train_policy(args.env, args.algo, args.steps, args.n_envs, args.seed, args.out, env_kwargs,
                      checkpoint_every=args.checkpoint_every, progress=True,
                      metadata={"command": command_line, "estimator_checkpoint": args.estimator_checkpoint,
-                               "reference_shaping": args.reference_shaping})
+                               "reference_shaping": args.reference_shaping,
+                               "action_max_speed_mps": args.action_max_speed})
     print(f"{args.algo} on {args.env} ({args.state_source}, {args.scene}): {s['num_timesteps']} steps in "
           f"{s['wall_s']:.1f} s ({s['steps_per_s']:.0f} env steps/s); policy {s['policy']}, "
           f"{len(s['checkpoints'])} checkpoints, TensorBoard logs in {s['tensorboard']}")

@@ -227,13 +227,21 @@ def _plot(ep: dict[str, Any], scene: Any, title: str, path: Path) -> Path:
     return path
 
 
+def action_config(reference_shaping: bool, max_speed_xy_mps: float | None) -> ActionConfig:
+    """The onboard loop's action scaling: the defaults, with the shaper and the horizontal scale as given."""
+    if max_speed_xy_mps is None:
+        return ActionConfig(reference_shaping=reference_shaping)
+    return ActionConfig(reference_shaping=reference_shaping, max_speed_xy_mps=max_speed_xy_mps)
+
+
 def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int = 10, scene: str = "empty_room",
         seed: int = 0, degradation: str = "", out_dir: str | os.PathLike = "runs/fly", *,
         max_episode_steps: int | None = None, task_params: dict | None = None,
         estimator_checkpoint: str | os.PathLike | None = None, model: Any = None, plots: int = 4,
         progress: bool = True, estimator_runtime: str = "torch", max_tilt_deg: float | None = None,
         max_speed_mps: float | None = None, velocity_tau_s: float = 0.0,
-        reference_shaping: bool = False, velocity_filter: VelocityFilterConfig | None = None) -> dict[str, Any]:
+        reference_shaping: bool = False, velocity_filter: VelocityFilterConfig | None = None,
+        action_max_speed_mps: float | None = None) -> dict[str, Any]:
     """Fly `episodes` episodes of `policy` in `env_id` and write the report (module docstring); returns it.
 
     model: a TIOFormer for the estimator state source (default: the shipped checkpoint, or the one at
@@ -245,7 +253,9 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
     estimator's frame-difference velocity (envs.flights.FlightConfig.velocity_tau_s; 0 = none);
     reference_shaping: pass velocity commands through the onboard loop's bounded reference shaper
     (envs.onboard.ActionConfig.reference_shaping); velocity_filter: the onboard loop's velocity filter
-    (envs.flights.FlightConfig.velocity_filter; None: the state source's own).
+    (envs.flights.FlightConfig.velocity_filter; None: the state source's own); action_max_speed_mps: the
+    velocity action's scale per horizontal axis [m/s] (envs.onboard.ActionConfig.max_speed_xy_mps; None keeps
+    its default 1.0): fly a PPO/SAC policy with the scale it was trained with.
     """
     from policies.explore import ReactiveExplorer
     from policies.rl import check_spaces
@@ -262,13 +272,14 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
         raise ValueError(f"max_speed_mps={max_speed_mps!r} is the waypoint follower's speed cap; policy {policy!r} "
                          "has none")
     follower = None if max_speed_mps is None else WaypointFollowerConfig(max_speed_xy_mps=max_speed_mps)
+    action = action_config(reference_shaping, action_max_speed_mps)
     tof_obs = kind == "explore" or (kind == "sb3" and sb3.observation_space.shape == (TOF_OBS_DIM,))
     env = make_env(env_id, scene=scene, state_source=state_source, degradation=degradation, tof_obs=tof_obs,
                max_episode_steps=max_episode_steps, task_params=task_params,
                model=_estimator_model(state_source, estimator_checkpoint, model),
                flight_config=FlightConfig(estimator_runtime=estimator_runtime, controller=controller,
                                           velocity_tau_s=velocity_tau_s, velocity_filter=velocity_filter,
-                                          action=ActionConfig(reference_shaping=reference_shaping)))
+                                          action=action))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     try:
@@ -297,6 +308,7 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
         "onboard": {"reference_shaping": reference_shaping, "max_tilt_deg": controller.max_tilt_deg,
                     "velocity_filter": dataclasses.asdict(env_filter), "velocity_tau_s": velocity_tau_s,
                     "estimator_runtime": estimator_runtime,
+                    "action_max_speed_xy_mps": action.max_speed_xy_mps,
                     "follower_max_speed_mps": None if kind != "waypoint" else actor.config.max_speed_xy_mps},
         "summary": _summary(records, task, wall), "episodes": records}
     names = []
