@@ -18,7 +18,13 @@ up; depth is perpendicular along each boresight) and commands, in the env's velo
   to keep `min_down_m` over whatever is below and `min_up_m` under whatever is above.
 
 A zone with no valid return (0 in the observation) counts as `max_range_m` away: surfaces that return
-nothing (black, glass at a slant, lost views) are invisible to this policy, as they are to the sensor.
+nothing (black, glass at a slant, lost views) are invisible to the grids, as they are to the sensor.
+Against the ones on the room's walls (the pantry's glazed partition and mirror) the explorer keeps a
+geofence: the walls of the room's interior box (the flight volume, static map knowledge like the task's
+free voxels), inset by `fence_inset_m`, count as one more obstacle, their distance along each horizontal
+view's boresight taken from the estimated pose. Without it, the five pantry episodes (seeds 0, 8, 9, 15, 17)
+in which the explorer crashed on the estimator crashed on ground truth too, each into the glass or the
+mirror (session 17): the cause is the sensing, not the estimate.
 The horizontal views use only their middle rows, so that the floor and ceiling seen at the edges of
 the 45 deg field of view do not read as obstacles; the path ahead is the middle columns of the front
 view too, so that a wall alongside, seen by the front view's edge columns, does not stop the drone.
@@ -35,8 +41,9 @@ import numpy as np
 
 from envs.flights import STATE_DIM, TOF_DIM
 from envs.onboard import ACTION_DIM, ActionConfig
+from envs.rotations import quat_to_yaw
 from envs.tof import VIEW_NAMES
-from policies.waypoint import OBS_TARGET, as_batch, flights_of
+from policies.waypoint import OBS_QUAT, OBS_TARGET, as_batch, flights_of
 
 FRONT, RIGHT, BACK, DOWN, LEFT, UP = (VIEW_NAMES.index(n) for n in ("front", "right", "back", "down", "left", "up"))
 
@@ -67,10 +74,22 @@ class ExplorerConfig:
     max_range_m: float = 4.0  # m, depth of an observation value 1.0 (envs.tof.ToFConfig.max_mm / 1000)
     view_half_fov_deg: float = 22.5  # deg, half the square FoV of each view (envs.tof.ToFConfig.fov_deg / 2)
     band_rows: tuple[int, int] = (2, 6)  # rows [lo, hi) of the horizontal views used (+-8.8 deg about boresight)
+    geofence: bool = True  # treat the room's interior box, inset by fence_inset_m, as an obstacle (module docstring)
+    # m, how far inside the room's walls the fence stands: room for the estimate's error (the TIO-Former's
+    # explore-length flights drift 0.1-0.4 m ATE, runs/fly16) before the walls' own stop range applies.
+    fence_inset_m: float = 0.2
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
+            if f.name == "geofence":
+                if not isinstance(v, bool):
+                    raise ValueError(f"ExplorerConfig.geofence={v!r}: expected True or False")
+                continue
+            if f.name == "fence_inset_m":
+                if isinstance(v, bool) or not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
+                    raise ValueError(f"ExplorerConfig.fence_inset_m={v!r}: expected a finite value >= 0")
+                continue
             if f.name == "band_rows":
                 ok = (isinstance(v, tuple) and len(v) == 2 and all(isinstance(r, int) for r in v)
                       and 0 <= v[0] < v[1] <= 8)
@@ -119,6 +138,32 @@ def clearances(obs: np.ndarray, config: ExplorerConfig) -> Clearances:
                       down=grids[:, DOWN].min(axis=(1, 2)), up=grids[:, UP].min(axis=(1, 2)))
 
 
+def _ray_to_box(p: np.ndarray, u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Distance [m] from points p (N, k) inside the box [lo, hi] (k,) along unit directions u (N, k) to its
+    boundary; from a point outside it, 0 along a direction that leads further out of it on some axis."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(u > 0.0, (hi - p) / u, np.where(u < 0.0, (lo - p) / u, np.inf))
+    return np.clip(t.min(axis=1), 0.0, None)
+
+
+def fence_clearances(k: Clearances, pos: np.ndarray, yaw: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> Clearances:
+    """k with each horizontal clearance capped by the distance along its view's boresight from the estimated
+    position pos (N, 3) [m] and heading yaw (N,) [rad] to the walls of the fence [lo, hi] (3,) [m] (module
+    docstring; only x and y are used). The front halves use the directions of their centres, a quarter of the
+    field of view off the boresight."""
+    xy, lo2, hi2 = pos[:, :2], lo[:2], hi[:2]
+
+    def along(angle: np.ndarray) -> np.ndarray:
+        return _ray_to_box(xy, np.stack([np.cos(angle), np.sin(angle)], axis=1), lo2, hi2)
+
+    quarter = math.radians(11.25)  # rad, a quarter of the 45 deg field of view (DESIGN section 4)
+    return Clearances(
+        front=np.minimum(k.front, along(yaw)), front_left=np.minimum(k.front_left, along(yaw + quarter)),
+        front_right=np.minimum(k.front_right, along(yaw - quarter)),
+        left=np.minimum(k.left, along(yaw + math.pi / 2)), right=np.minimum(k.right, along(yaw - math.pi / 2)),
+        back=np.minimum(k.back, along(yaw + math.pi)), down=k.down, up=k.up)
+
+
 class ReactiveExplorer:
     """ToF-reactive exploration in velocity action mode (module docstring), batched over N envs.
 
@@ -128,11 +173,22 @@ class ReactiveExplorer:
     Args:
         config: ranges and gains (ExplorerConfig()).
         action_config: the env's action scaling (envs.onboard.ActionConfig()); `from_env` reads it.
+        room: the room's interior (lo (3,), hi (3,)) [m, world] whose walls are the geofence; `from_env` reads
+            it from the scene. None (or `config.geofence` False) flies without one.
     """
 
-    def __init__(self, config: ExplorerConfig | None = None, action_config: ActionConfig | None = None) -> None:
+    def __init__(self, config: ExplorerConfig | None = None, action_config: ActionConfig | None = None,
+                 room: tuple[Any, Any] | None = None) -> None:
         self.config = config if config is not None else ExplorerConfig()
         self.action_config = action_config if action_config is not None else ActionConfig()
+        self.fence = None
+        if room is not None and self.config.geofence:
+            lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in room)
+            lo, hi = lo + self.config.fence_inset_m, hi - self.config.fence_inset_m
+            if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo[:2] < hi[:2])):
+                raise ValueError(f"room {room!r} inset by fence_inset_m={self.config.fence_inset_m} m leaves no "
+                                 "free volume: expected finite lo < hi per axis")
+            self.fence = (lo, hi)
         self._turn = np.zeros(0)  # per env: +1 turning left, -1 right, 0 not turning in place
 
     @classmethod
@@ -147,7 +203,9 @@ class ReactiveExplorer:
         base = config if config is not None else ExplorerConfig()
         max_range = flights.sim_config.tof.max_mm * 1e-3  # m
         half_fov = 0.5 * flights.sim_config.tof.fov_deg  # deg
-        return cls(dataclasses.replace(base, max_range_m=max_range, view_half_fov_deg=half_fov), flights.config.action)
+        scene = flights.scene
+        return cls(dataclasses.replace(base, max_range_m=max_range, view_half_fov_deg=half_fov), flights.config.action,
+                   room=(scene.bounds_lo, scene.bounds_hi))
 
     def reset(self, env_ids: Any = None) -> None:
         """Forget the turns in progress of env_ids (all when None)."""
@@ -171,6 +229,8 @@ class ReactiveExplorer:
     def _act(self, o: np.ndarray) -> np.ndarray:
         c, ac = self.config, self.action_config
         k = clearances(o, c)
+        if self.fence is not None:
+            k = fence_clearances(k, o[:, :3], quat_to_yaw(o[:, OBS_QUAT]), *self.fence)
         rel = o[:, OBS_TARGET]
 
         # Forward speed ramp and back-off.

@@ -1,5 +1,6 @@
 """Policies on the envs' observations, the SB3 glue, and the `fly` / `train-policy` commands."""
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -15,7 +16,7 @@ from envs.tasks import REACH_RADIUS_M
 from envs.tio_env import ExploreEnv, HoverEnv, WaypointsEnv
 from envs.tof import VIEW_NAMES
 from estimator import TIOFormer, TIOFormerConfig
-from policies.explore import ExplorerConfig, ReactiveExplorer
+from policies.explore import Clearances, ExplorerConfig, ReactiveExplorer, fence_clearances
 from policies.rl import TrainPolicyConfig, load_policy, train_policy
 from policies.waypoint import WaypointFollower, WaypointFollowerConfig
 from tio_gym.cli import main
@@ -128,6 +129,63 @@ def test_explorer_pushes_off_side_walls_and_keeps_floor_and_ceiling_clearance():
     assert blind[0] == pytest.approx(c.cruise_speed_mps)
 
 
+def _at(o: np.ndarray, x: float, y: float, yaw: float = 0.0) -> np.ndarray:
+    """o at estimated position (x, y) [m] with heading yaw [rad]."""
+    o = o.copy()
+    o[0], o[1] = x, y
+    o[6:10] = [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
+    return o
+
+
+ROOM = ((-2.0, -1.0, 0.0), (2.0, 1.0, 2.5))  # m, a 4 x 2 m room's interior
+
+
+def test_fence_clearances_are_the_distances_to_the_inset_walls_along_each_boresight():
+    far = Clearances(*(np.full(2, 9.0) for _ in range(8)))
+    lo, hi = np.array([-1.8, -0.8, 0.0]), np.array([1.8, 0.8, 2.5])  # ROOM inset by 0.2 m
+    k = fence_clearances(far, np.array([[0.0, 0.0, 1.0], [1.0, 0.5, 1.0]]), np.array([0.0, math.pi / 2]), lo, hi)
+    np.testing.assert_allclose(k.front, [1.8, 0.3])
+    np.testing.assert_allclose(k.back, [1.8, 1.3])
+    np.testing.assert_allclose(k.left, [0.8, 2.8])  # heading +y: the left is -x
+    np.testing.assert_allclose(k.right, [0.8, 0.8])
+    q = math.radians(11.25)  # the front halves' centres, a quarter of the 45 deg field of view off the boresight
+    np.testing.assert_allclose(k.front_left, [1.8 / math.cos(q), 0.3 / math.cos(q)])
+    np.testing.assert_allclose(k.front_right, [1.8 / math.cos(q), 0.3 / math.cos(q)])
+    assert np.all(k.down == 9.0) and np.all(k.up == 9.0)  # the fence is walls only
+    near = Clearances(*(np.full(2, 0.1) for _ in range(8)))  # what the grids see closer wins
+    assert all(np.all(getattr(fence_clearances(near, np.zeros((2, 3)), np.zeros(2), lo, hi), f) == 0.1)
+               for f in ("front", "left", "right", "back"))
+    outside = fence_clearances(far, np.array([[2.5, 0.0, 1.0]]), np.zeros(1), lo, hi)
+    # an estimate past the fence: blocked going further out, free to come back in
+    assert outside.front[0] == 0.0 and outside.back[0] == pytest.approx(4.3)
+
+
+def test_explorer_geofence_stops_it_at_a_wall_its_grids_do_not_see():
+    c = ExplorerConfig()
+    blind = _obs(**{name: 0.0 for name in VIEW_NAMES})  # no view returns anything (glass, black, lost)
+    fenced = ReactiveExplorer(c, room=ROOM)
+    a, _ = fenced.predict(np.stack([_at(blind, 0.0, 0.0), _at(blind, 1.5, 0.0), _at(blind, -1.5, 0.0, math.pi),
+                                    _at(blind, 0.0, 0.7)]))
+    assert a[0, 0] == pytest.approx(c.cruise_speed_mps)  # 1.8 m to the fence ahead: in the open
+    assert a[1, 0] < 0.0 and a[2, 0] < 0.0  # 0.3 m to the fence ahead (either heading): backs off
+    assert abs(a[1, 3]) == pytest.approx(c.yaw_rate_rad_s)  # and turns in place
+    assert a[3, 1] < 0.0  # 0.1 m to the fence on the left: pushed right
+    free, _ = ReactiveExplorer(c).predict(_at(blind, 1.5, 0.0))  # without a room the wall is invisible
+    assert free[0] == pytest.approx(c.cruise_speed_mps)
+    off, _ = ReactiveExplorer(dataclasses.replace(c, geofence=False), room=ROOM).predict(_at(blind, 1.5, 0.0))
+    assert off[0] == pytest.approx(c.cruise_speed_mps)
+
+
+def test_explorer_geofence_settings_are_validated():
+    with pytest.raises(ValueError, match="fence_inset_m"):
+        ExplorerConfig(fence_inset_m=-0.1)
+    with pytest.raises(ValueError, match="geofence"):
+        ExplorerConfig(geofence="yes")
+    with pytest.raises(ValueError, match="no free volume"):
+        ReactiveExplorer(room=((0.0, 0.0, 0.0), (0.3, 2.0, 2.0)))  # 0.3 m wide, inset 0.2 m from each wall
+    assert ReactiveExplorer(ExplorerConfig(fence_inset_m=0.0), room=ROOM).fence[1][0] == 2.0
+
+
 def test_explorer_needs_the_tof_grids():
     env = ExploreEnv(state_source="ground_truth")
     with pytest.raises(ValueError, match="tof_obs=True"):
@@ -201,6 +259,10 @@ def test_fly_max_speed_caps_the_follower_and_a_negative_velocity_tau_is_refused(
                **kw)["episodes"][0]
     # 0.3 m/s horizontal and the follower's 0.4 m/s vertical cap: at most 0.5 m/s, plus the loop's overshoot.
     assert slow["max_speed_mps"] < 0.6 and free["max_speed_mps"] > slow["max_speed_mps"] + 0.2, (slow, free)
+    scaled = fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "e",
+                 action_max_speed_mps=0.3, **kw)
+    # the env's action of 1 commands 0.3 m/s per horizontal axis: the follower's 0.5 m/s cap falls to it
+    assert scaled["onboard"]["action_max_speed_xy_mps"] == 0.3 and scaled["episodes"][0]["max_speed_mps"] < 0.6
     with pytest.raises(ValueError, match="max_speed_mps.*speed cap"):
         fly("tio_gym/Explore-v0", "explore", "ground_truth", 1, out_dir=tmp_path / "c", max_speed_mps=0.3, **kw)
     with pytest.raises(ValueError, match="velocity_tau_s"):
@@ -268,6 +330,9 @@ def test_train_policy_cli_passes_the_reference_shaper_and_runtime_to_the_envs(mo
     assert main(["train-policy", "--env", "tio_gym/Waypoints-v0", "--reference-shaping", "--estimator-runtime", "onnx",
                  "--out", str(tmp_path)]) == 0
     assert seen["flight_config"].action.reference_shaping and seen["flight_config"].estimator_runtime == "onnx"
+    seen.clear()
+    assert main(["train-policy", "--env", "tio_gym/Waypoints-v0", "--action-max-speed", "0.6", "--out", str(tmp_path)]) == 0
+    assert seen["flight_config"].action.max_speed_xy_mps == 0.6 and not seen["flight_config"].action.reference_shaping
     seen.clear()
     assert main(["train-policy", "--env", "tio_gym/Waypoints-v0", "--out", str(tmp_path)]) == 0
     assert "flight_config" not in seen  # the env's own defaults: unshaped, torch runtime
