@@ -146,17 +146,18 @@ def _ray_to_box(p: np.ndarray, u: np.ndarray, lo: np.ndarray, hi: np.ndarray) ->
     return np.clip(t.min(axis=1), 0.0, None)
 
 
-def fence_clearances(k: Clearances, pos: np.ndarray, yaw: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> Clearances:
+def fence_clearances(k: Clearances, pos: np.ndarray, yaw: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                     half_fov_deg: float = 22.5) -> Clearances:
     """k with each horizontal clearance capped by the distance along its view's boresight from the estimated
     position pos (N, 3) [m] and heading yaw (N,) [rad] to the walls of the fence [lo, hi] (3,) [m] (module
-    docstring; only x and y are used). The front halves use the directions of their centres, a quarter of the
-    field of view off the boresight."""
+    docstring; only x and y are used). The front halves use the directions of their centres, half of
+    half_fov_deg [deg] off the boresight."""
     xy, lo2, hi2 = pos[:, :2], lo[:2], hi[:2]
 
     def along(angle: np.ndarray) -> np.ndarray:
         return _ray_to_box(xy, np.stack([np.cos(angle), np.sin(angle)], axis=1), lo2, hi2)
 
-    quarter = math.radians(11.25)  # rad, a quarter of the 45 deg field of view (DESIGN section 4)
+    quarter = math.radians(0.5 * half_fov_deg)  # rad
     return Clearances(
         front=np.minimum(k.front, along(yaw)), front_left=np.minimum(k.front_left, along(yaw + quarter)),
         front_right=np.minimum(k.front_right, along(yaw - quarter)),
@@ -230,7 +231,7 @@ class ReactiveExplorer:
         c, ac = self.config, self.action_config
         k = clearances(o, c)
         if self.fence is not None:
-            k = fence_clearances(k, o[:, :3], quat_to_yaw(o[:, OBS_QUAT]), *self.fence)
+            k = fence_clearances(k, o[:, :3], quat_to_yaw(o[:, OBS_QUAT]), *self.fence, c.view_half_fov_deg)
         rel = o[:, OBS_TARGET]
 
         # Forward speed ramp and back-off.
