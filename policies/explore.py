@@ -69,7 +69,11 @@ class ExplorerConfig:
     max_speed_z_mps: float = 0.4  # m/s, vertical speed cap
     min_down_m: float = 0.5  # m, least clearance kept over what is below (down view)
     min_up_m: float = 0.5  # m, least clearance kept under what is above (up view)
-    altitude_min_m: float = 0.5  # m, lowest estimated height the target altitude is clamped to
+    # m, lowest estimated height the target altitude is clamped to. 1.2 (0.5 before session 17): above the desks'
+    # 4 cm partitions (tops at 1.08 m) and the tables with their thin legs and glass tops, which the grids see
+    # poorly; on the tuning seeds 100-119 it took the estimator's failures from 11 to 7 of 80 episodes over
+    # the four scenes (office 4 -> 2, pantry 2 -> 0, corridor and meeting room unchanged), coverage level.
+    altitude_min_m: float = 1.2
     altitude_max_m: float = 2.2  # m, highest
     max_range_m: float = 4.0  # m, depth of an observation value 1.0 (envs.tof.ToFConfig.max_mm / 1000)
     view_half_fov_deg: float = 22.5  # deg, half the square FoV of each view (envs.tof.ToFConfig.fov_deg / 2)

@@ -26,7 +26,7 @@ torch.set_num_threads(1)
 SHORT_COURSE = dict(count=2, min_leg_m=0.5, max_leg_m=0.8)  # two waypoints 0.5-0.8 m apart
 
 
-def _obs(rel=(0.0, 0.0, 0.0), z=1.0, **depth_m) -> np.ndarray:
+def _obs(rel=(0.0, 0.0, 0.0), z=1.5, **depth_m) -> np.ndarray:
     """A level, still observation at height z [m] with every view reading a flat depth_m[view] (default 3 m)."""
     o = np.zeros(13 + 384, dtype=np.float32)
     o[2], o[9] = z, 1.0
