@@ -192,7 +192,7 @@ class ReactiveExplorer:
             lo, hi = lo + self.config.fence_inset_m, hi - self.config.fence_inset_m
             if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo[:2] < hi[:2])):
                 raise ValueError(f"room {room!r} inset by fence_inset_m={self.config.fence_inset_m} m leaves no "
-                                 "free volume: expected finite lo < hi per axis")
+                                 "free volume: expected finite bounds with lo < hi on x and y")
             self.fence = (lo, hi)
         self._turn = np.zeros(0)  # per env: +1 turning left, -1 right, 0 not turning in place
 
