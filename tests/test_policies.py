@@ -12,6 +12,7 @@ import torch
 import tio_gym  # noqa: F401  (registers the ids)
 from envs.flights import FlightConfig
 from envs.onboard import ActionConfig
+from envs.rotations import yaw_to_quat
 from envs.tasks import REACH_RADIUS_M
 from envs.tio_env import ExploreEnv, HoverEnv, WaypointsEnv
 from envs.tof import VIEW_NAMES
@@ -133,7 +134,7 @@ def _at(o: np.ndarray, x: float, y: float, yaw: float = 0.0) -> np.ndarray:
     """o at estimated position (x, y) [m] with heading yaw [rad]."""
     o = o.copy()
     o[0], o[1] = x, y
-    o[6:10] = [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)]
+    o[6:10] = yaw_to_quat(yaw)
     return o
 
 
