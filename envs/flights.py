@@ -9,6 +9,11 @@ Per `advance`: every slot flagged for reset starts a new flight (frame 0), every
 applies its action and flies one ToF frame (40 physics steps); the frames are degraded; the state
 source takes them all in one update; then each slot's observation, reward and termination are formed
 (rewards and termination from the truth).
+
+A batch may fly several scenes (`scene` a sequence of names: slot i flies scene[i % len(scene)], for training
+one policy across rooms); its observation space is then the union of the scenes' bounds, while each slot's
+observation is clipped to its own scene's bounds, so slot i still observes exactly what a single env of its
+scene observes.
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 from gymnasium import spaces
@@ -95,16 +100,32 @@ class StepBatch:
     infos: list[dict[str, Any]]
 
 
-class FlightBatch:
-    """B flights of one task in one scene (module docstring). Arguments as the envs' (envs.tio_env)."""
+def scene_names(scene: str | Sequence[str]) -> tuple[str, ...]:
+    """The scene names of a batch's `scene` argument (one name or a non-empty sequence of distinct names);
+    ValueError naming an unknown one."""
+    names = (scene,) if isinstance(scene, str) else tuple(scene) if isinstance(scene, (list, tuple)) else None
+    if not names:
+        raise ValueError(f"scene={scene!r}: expected a scene name or a non-empty list of them")
+    for name in names:
+        if name not in SCENE_NAMES:
+            raise ValueError(f"unknown scene {name!r}; expected one of {', '.join(SCENE_NAMES)}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"scene={list(names)}: a scene is named twice")
+    return names
 
-    def __init__(self, num_envs: int, task: str, scene: str = "empty_room", state_source: str = "estimator",
+
+class FlightBatch:
+    """B flights of one task (module docstring). Arguments as the envs' (envs.tio_env); `scene` may also be a
+    sequence of scene names, at most num_envs of them, flown round-robin over the slots."""
+
+    def __init__(self, num_envs: int, task: str, scene: str | Sequence[str] = "empty_room", state_source: str = "estimator",
                  degradation: str | Degradation | None = "", action_mode: str = "velocity", tof_obs: bool = False,
                  max_episode_steps: int = 300, model: Any = None, scene_seed: int = 0,
                  scene_params: dict | None = None, task_params: dict | None = None,
                  flight_config: FlightConfig | None = None, sim_config: SimConfig | None = None) -> None:
-        if scene not in SCENE_NAMES:
-            raise ValueError(f"unknown scene {scene!r}; expected one of {', '.join(SCENE_NAMES)}")
+        scenes = scene_names(scene)
+        if len(scenes) > num_envs:
+            raise ValueError(f"{len(scenes)} scenes {list(scenes)} for {num_envs} env(s): each scene needs a slot")
         if state_source not in STATE_SOURCES:
             raise ValueError(f"unknown state_source {state_source!r}; expected one of {', '.join(STATE_SOURCES)}")
         if not isinstance(tof_obs, bool):
@@ -126,8 +147,8 @@ class FlightBatch:
         self.tasks = [make_task(task, task_params) for _ in range(num_envs)]
         self.sims: list[Simulation] = []
         try:
-            for _ in range(num_envs):
-                sim = Simulation(scene, scene_seed, self.sim_config, scene_params)
+            for i in range(num_envs):
+                sim = Simulation(scenes[i % len(scenes)], scene_seed, self.sim_config, scene_params)
                 self.sims.append(sim)
                 self.degradation.apply_to_scene(sim.scene)
             # The attitude filter calibrates over the simulation's still start-up period.
@@ -143,7 +164,7 @@ class FlightBatch:
         except Exception:
             self.close()
             raise
-        self.scene = self.sims[0].scene
+        self.scene = self.sims[0].scene  # slot 0's: the scene of a single-scene batch
         self.steps = np.zeros(num_envs, dtype=np.int64)
         self.frames: list[Frame | None] = [None] * num_envs
         self.true_path: list[list[np.ndarray]] = [[] for _ in range(num_envs)]
@@ -153,15 +174,21 @@ class FlightBatch:
 
     # -- spaces ----------------------------------------------------------------------------------
     def _observation_space(self) -> spaces.Box:
-        s, c = self.scene, self.config
+        """The union of the slots' observation bounds; each slot's own bounds are kept in _lo, _hi (B, obs_dim)."""
+        bounds = [self._scene_bounds(sim.scene) for sim in self.sims]
+        self._lo = np.stack([b[0] for b in bounds])
+        self._hi = np.stack([b[1] for b in bounds])
+        return spaces.Box(self._lo.min(axis=0), self._hi.max(axis=0), dtype=np.float32)
+
+    def _scene_bounds(self, s: Any) -> tuple[np.ndarray, np.ndarray]:
+        c = self.config
         reach = float(np.linalg.norm(s.size)) + c.diverge_m
         lo = np.concatenate([s.bounds_lo - c.diverge_m, np.full(3, -c.max_obs_speed_mps), -np.ones(4), np.full(3, -reach)])
         hi = np.concatenate([s.bounds_hi + c.diverge_m, np.full(3, c.max_obs_speed_mps), np.ones(4), np.full(3, reach)])
         if self.tof_obs:
             lo = np.concatenate([lo, np.zeros(TOF_DIM)])
             hi = np.concatenate([hi, np.ones(TOF_DIM)])
-        self._lo, self._hi = lo.astype(np.float32), hi.astype(np.float32)
-        return spaces.Box(self._lo, self._hi, dtype=np.float32)
+        return lo.astype(np.float32), hi.astype(np.float32)
 
     # -- flights ---------------------------------------------------------------------------------
     def _start(self, i: int, rng: np.random.Generator) -> Frame:
@@ -229,7 +256,7 @@ class FlightBatch:
                                     "est_error_m": err, "crashed": bool(self.sims[i].crashed)}
             if not fresh[i]:
                 r, done, task_info = self.tasks[i].step(f.truth.pos, est.pos[i])
-                s = self.scene
+                s = self.sims[i].scene
                 out = bool(np.any(f.truth.pos < s.bounds_lo) or np.any(f.truth.pos > s.bounds_hi))
                 diverged = err > self.config.diverge_m
                 failed = info["crashed"] or out or diverged
@@ -252,7 +279,7 @@ class FlightBatch:
             valid = (frame.status == STATUS_VALID) | (frame.status == STATUS_NEW)
             parts.append(np.where(valid, frame.range_mm / float(self.sim_config.tof.max_mm), 0.0).reshape(-1))
         obs = np.concatenate(parts).astype(np.float32)
-        return np.clip(obs, self._lo, self._hi)
+        return np.clip(obs, self._lo[i], self._hi[i])
 
     def close(self) -> None:
         for sim in getattr(self, "sims", []):

@@ -21,7 +21,9 @@ ENV_KWARGS = ("scene", "state_source", "degradation", "render_mode", "action_mod
 _ARGUMENTS = """
     ## Arguments
 
-    - `scene`: `empty_room` (default), `corridor`, `office`, `pantry`, `meeting_room`, `random`.
+    - `scene`: `empty_room` (default), `corridor`, `office`, `pantry`, `meeting_room`, `random`. The vector
+      envs also take a list of names, flown round-robin (env i flies scene[i % len(scene)]; the
+      observation bounds are then the union of the scenes').
     - `state_source`: `estimator` (default: the streaming TIO-Former on the drone's ToF and IMU),
       `ground_truth` (the true state at the frame time, the ceiling) or `imu_only` (strapdown dead
       reckoning, the floor).

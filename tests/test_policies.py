@@ -337,6 +337,11 @@ def test_train_policy_cli_passes_the_reference_shaper_and_runtime_to_the_envs(mo
     seen.clear()
     assert main(["train-policy", "--env", "tio_gym/Waypoints-v0", "--out", str(tmp_path)]) == 0
     assert "flight_config" not in seen  # the env's own defaults: unshaped, torch runtime
+    assert seen["scene"] == "empty_room"
+    seen.clear()
+    assert main(["train-policy", "--env", "tio_gym/Waypoints-v0", "--scene", "office, corridor", "--out",
+                 str(tmp_path)]) == 0
+    assert seen["scene"] == ["office", "corridor"]
 
 
 def test_load_policy_reads_the_zip_back_and_flies_it(trained_zip, tmp_path):
@@ -391,6 +396,8 @@ def test_train_policy_config_is_validated():
     (["fly", "--env", "tio_gym/Hover-v0", "--policy", "waypoint", "--task-params", "{count"], "--task-params"),
     (["train-policy", "--env", "tio_gym/Hover-v0", "--algo", "dqn"], "dqn"),
     (["train-policy", "--env", "Nope-v0", "--state-source", "ground_truth"], "Nope-v0"),
+    (["train-policy", "--env", "tio_gym/Hover-v0", "--state-source", "ground_truth", "--scene", "office,attic"],
+     "attic"),
 ])
 def test_bad_cli_values_give_one_line_errors_and_exit_2(argv, named, tmp_path, capsys):
     assert main(argv + ["--out", str(tmp_path)]) == 2

@@ -116,7 +116,38 @@ def test_sb3_vec_env_autoresets_in_the_same_step_like_single_envs():
     venv.close()
 
 
+def test_a_multi_scene_batch_flies_each_scene_as_its_single_env_does():
+    scenes, n, seed = ["corridor", "pantry"], 3, 4
+    vec = TioVectorEnv("waypoints", n, scene=scenes, state_source="ground_truth", max_episode_steps=5)
+    singles = [WaypointsEnv(scene=scenes[i % 2], state_source="ground_truth", max_episode_steps=5) for i in range(n)]
+    assert [sim.scene.name for sim in vec.flights.sims] == ["corridor", "pantry", "corridor"]
+    space = vec.single_observation_space  # the union of the two rooms
+    for e in singles:
+        assert np.all(space.low <= e.observation_space.low) and np.all(space.high >= e.observation_space.high)
+    assert space.high[0] == singles[0].observation_space.high[0] == 11.0  # corridor half-length 10 m + 1 m
+    assert space.high[1] == singles[1].observation_space.high[1] == 3.0  # pantry half-width 2 m + 1 m
+    obs, _ = vec.reset(seed=seed)
+    np.testing.assert_array_equal(obs, np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(singles)]))
+    for a in _actions(4, n, seed=1):
+        obs, rew, term, trunc, _ = vec.step(a)
+        for i, e in enumerate(singles):
+            o, r, te, tr, _ = e.step(a[i])
+            np.testing.assert_array_equal(obs[i], o)
+            assert rew[i] == r and (term[i], trunc[i]) == (te, tr)
+    vec.close()
+    for e in singles:
+        e.close()
+
+
 def test_vector_env_bad_input_raises():
+    with pytest.raises(ValueError, match="3 scenes .* for 2 env"):
+        TioVectorEnv("hover", 2, scene=["office", "corridor", "pantry"], state_source="ground_truth")
+    with pytest.raises(ValueError, match="unknown scene 'attic'"):
+        TioVectorEnv("hover", 2, scene=["office", "attic"], state_source="ground_truth")
+    with pytest.raises(ValueError, match="named twice"):
+        TioVectorEnv("hover", 2, scene=["office", "office"], state_source="ground_truth")
+    with pytest.raises(ValueError, match="non-empty list"):
+        TioVectorEnv("hover", 2, scene=[], state_source="ground_truth")
     with pytest.raises(ValueError, match="unknown task 'race'"):
         TioVectorEnv("race", 2, state_source="ground_truth")
     with pytest.raises(ValueError, match="num_envs=0"):

@@ -295,7 +295,8 @@ def _train_policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=_positive_int, default=200_000, help="env steps in total (default 200000)")
     p.add_argument("--n-envs", type=_positive_int, default=8, help="simulations in the batch (default 8)")
     p.add_argument("--state-source", default="estimator", help="estimator (default), ground_truth or imu_only")
-    p.add_argument("--scene", default="empty_room", help="scene name (default empty_room)")
+    p.add_argument("--scene", default="empty_room",
+                   help="scene name, or several comma-separated, flown round-robin over the envs (default empty_room)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--degradation", default="", help="DESIGN section 8 string")
     p.add_argument("--tof-obs", action="store_true", help="observe the six ToF grids too")
@@ -320,8 +321,9 @@ def _train_policy_args(p: argparse.ArgumentParser) -> None:
 def train_policy_cmd(args: argparse.Namespace) -> dict[str, Any]:
     from policies.rl import train_policy
 
-    env_kwargs: dict[str, Any] = {"state_source": args.state_source, "scene": args.scene,
-                                  "degradation": args.degradation, "tof_obs": args.tof_obs,
+    scenes = [name.strip() for name in args.scene.split(",")]
+    env_kwargs: dict[str, Any] = {"state_source": args.state_source,
+                                  "scene": scenes[0] if len(scenes) == 1 else scenes, "degradation": args.degradation, "tof_obs": args.tof_obs,
                                   "action_mode": args.action_mode, "max_episode_steps": args.max_steps}
     if args.estimator_runtime != "torch" or args.reference_shaping or args.action_max_speed is not None:
         from envs.flights import FlightConfig
