@@ -9,9 +9,10 @@ up; depth is perpendicular along each boresight) and commands, in the env's velo
   directions some view sees: six 45 deg views leave the diagonals between them blind (22.5-67.5 deg off
   each axis), so when the sideways part exceeds tan(half FoV) times the forward part, the forward speed is
   cut to |v_y| tan(half FoV) and the drone moves inside the side view's cone;
-- yaw: a turn in place while blocked (front under `stop_range_m`), held in one direction (towards the
-  more open side) until the front is clear past `clear_range_m`; otherwise a steer towards the more
-  open half of the front view when the front is within `slow_range_m`; otherwise a turn towards the
+- yaw: within `slow_range_m` of the front, a steer towards the more open side (the side view and front
+  half together), its side chosen on entering that zone and held until the front is clear past it; a
+  turn in place to that side while blocked (front under `stop_range_m`), held until the front is clear
+  past `clear_range_m`; otherwise a turn towards the
   observed target (the nearest voxel the drone's own map has not visited), but only when the view in
   that direction is clear, so it does not fight walls;
 - height: towards the target's altitude inside an altitude band of the estimated height, overridden
@@ -172,8 +173,8 @@ def fence_clearances(k: Clearances, pos: np.ndarray, yaw: np.ndarray, lo: np.nda
 class ReactiveExplorer:
     """ToF-reactive exploration in velocity action mode (module docstring), batched over N envs.
 
-    It keeps one number per env, the direction of a turn in place in progress; pass `episode_start`
-    (N,) to `predict` (as SB3 does) or call `reset()` when episodes start.
+    It keeps two numbers per env, the directions of the steer and of the turn in place in progress; pass
+    `episode_start` (N,) to `predict` (as SB3 does) or call `reset()` when episodes start.
 
     Args:
         config: ranges and gains (ExplorerConfig()).
@@ -195,6 +196,7 @@ class ReactiveExplorer:
                                  "free volume: expected finite bounds with lo < hi on x and y")
             self.fence = (lo, hi)
         self._turn = np.zeros(0)  # per env: +1 turning left, -1 right, 0 not turning in place
+        self._steer = np.zeros(0)  # per env: +1 steering left, -1 right, 0 front clear past slow_range_m
 
     @classmethod
     def from_env(cls, env: Any, config: ExplorerConfig | None = None) -> "ReactiveExplorer":
@@ -213,11 +215,12 @@ class ReactiveExplorer:
                    room=(scene.bounds_lo, scene.bounds_hi))
 
     def reset(self, env_ids: Any = None) -> None:
-        """Forget the turns in progress of env_ids (all when None)."""
+        """Forget the steers and turns in progress of env_ids (all when None)."""
         if env_ids is None:
-            self._turn = np.zeros(0)
+            self._turn, self._steer = np.zeros(0), np.zeros(0)
         elif len(self._turn):
             self._turn[np.asarray(env_ids)] = 0.0
+            self._steer[np.asarray(env_ids)] = 0.0
 
     def predict(self, obs: Any, state: Any = None, episode_start: Any = None,
                 deterministic: bool = True) -> tuple[np.ndarray, None]:
@@ -225,9 +228,11 @@ class ReactiveExplorer:
         o, single = as_batch(obs, STATE_DIM + TOF_DIM)
         n = len(o)
         if len(self._turn) != n:
-            self._turn = np.zeros(n)
+            self._turn, self._steer = np.zeros(n), np.zeros(n)
         if episode_start is not None:
-            self._turn[np.asarray(episode_start, dtype=bool).reshape(n)] = 0.0
+            started = np.asarray(episode_start, dtype=bool).reshape(n)
+            self._turn[started] = 0.0
+            self._steer[started] = 0.0
         a = np.clip(self._act(o), -1.0, 1.0).astype(np.float32)
         return (a[0] if single else a), None
 
@@ -252,17 +257,22 @@ class ReactiveExplorer:
 
         # Yaw: turn in place (with hysteresis), steer from the near front, or head for the target.
         open_left = np.where(k.left + k.front_left >= k.right + k.front_right, 1.0, -1.0)
+        # The steering side is chosen on entering the slow zone and held until the front is past slow_range_m:
+        # re-chosen every frame it chattered between left and right in a pocket whose two halves read alike,
+        # the drone creeping nowhere (office seed 10, session 18).
+        near = ramp < 1.0
+        self._steer = np.where(near & (self._steer == 0.0), open_left, np.where(near, self._steer, 0.0))
         starting = (self._turn == 0.0) & (k.front < c.stop_range_m)
-        self._turn = np.where(starting, open_left, self._turn)
+        self._turn = np.where(starting, self._steer, self._turn)
         self._turn = np.where(k.front > c.clear_range_m, 0.0, self._turn)
-        steer = np.where(k.front_left >= k.front_right, 1.0, -1.0) * (1.0 - ramp) * c.yaw_rate_rad_s
+        steer = self._steer * (1.0 - ramp) * c.yaw_rate_rad_s
         bearing = np.arctan2(rel[:, 1], rel[:, 0])  # rad, positive to the left
         dist_xy = np.linalg.norm(rel[:, :2], axis=1)
         toward = np.select([np.abs(bearing) <= math.pi / 4, bearing > 3 * math.pi / 4, bearing > math.pi / 4,
                             bearing < -3 * math.pi / 4], [k.front, k.back, k.left, k.back], default=k.right)
         seek = np.where(toward > np.minimum(dist_xy, c.slow_range_m), c.target_yaw_gain_per_s * bearing, 0.0)
         seek = np.clip(seek, -c.yaw_rate_rad_s, c.yaw_rate_rad_s)
-        yaw = np.where(self._turn != 0.0, self._turn * c.yaw_rate_rad_s, np.where(ramp < 1.0, steer, seek))
+        yaw = np.where(self._turn != 0.0, self._turn * c.yaw_rate_rad_s, np.where(near, steer, seek))
 
         # Height: to the target's altitude within the band, then the down/up clearances.
         z = o[:, 2]

@@ -115,7 +115,22 @@ def test_explorer_holds_its_turn_until_the_front_clears_past_clear_range():
     assert done[3] == pytest.approx(0.0)
     pol.predict(_obs(front=0.5, left=1.0))
     again, _ = pol.predict(_obs(front=1.0, left=3.0, right=1.0), episode_start=np.array([True]))
-    assert again[3] > 0.0  # a new episode forgets the right turn in place (a steering tie goes left)
+    assert again[3] > 0.0  # a new episode forgets the right turn in place: it steers to the open left
+
+
+def test_explorer_holds_its_steering_side_until_the_front_clears_past_slow_range():
+    c = ExplorerConfig()
+    pol = ReactiveExplorer(c)
+    left_open, right_open = _obs(front=1.0, left=1.0, right=0.9), _obs(front=1.0, left=0.9, right=1.0)
+    first, _ = pol.predict(left_open)  # within slow_range_m: steers to the more open left
+    assert first[3] > 0.0
+    held, _ = pol.predict(right_open)  # the right now reads more open, but the side is held: no chatter
+    assert held[3] == pytest.approx(first[3])
+    blocked, _ = pol.predict(_obs(front=0.5, left=0.9, right=1.0))  # blocked: turns in place to the same side
+    assert blocked[3] == pytest.approx(c.yaw_rate_rad_s)
+    pol.predict(_obs(front=3.0))  # clear past slow_range_m: the side is forgotten
+    again, _ = pol.predict(right_open)
+    assert again[3] < 0.0
 
 
 def test_explorer_pushes_off_side_walls_and_keeps_floor_and_ceiling_clearance():
