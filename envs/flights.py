@@ -33,7 +33,7 @@ from envs.onboard import ACTION_DIM, ActionConfig, OnboardLoop, VelocityFilterCo
 from envs.rotations import quat_to_yaw
 from envs.scenes import SCENE_NAMES
 from envs.simulation import Frame, SimConfig, Simulation
-from envs.state_source import ESTIMATOR_RUNTIMES, FrameBatch, make_state_source, STATE_SOURCES
+from envs.state_source import ESTIMATOR_ROTATIONS, ESTIMATOR_RUNTIMES, FrameBatch, make_state_source, STATE_SOURCES
 from envs.tasks import FLIGHT_BAND_M, check_band, make_task
 from envs.tof import STATUS_NEW, STATUS_VALID
 
@@ -62,6 +62,7 @@ class FlightConfig:
     max_obs_speed_mps: float = 5.0  # m/s, estimated velocities are clipped to this in the observation
     velocity_tau_s: float = 0.0  # s, low-pass on the estimator's frame-difference velocity (0 = none)
     estimator_runtime: str = "torch"  # torch | onnx | torchscript: where the estimator's model step runs (estimator.streaming)
+    estimator_rotation: str = "model"  # model | gyro: where the estimator's attitude increment comes from (estimator.streaming)
     action: ActionConfig = field(default_factory=ActionConfig)
     # The onboard cascade's gains and limits (envs.controller). Its max_tilt_deg bounds how hard the inner
     # loop banks: lower it to keep a closed loop inside the envelope the estimator was trained on (the
@@ -84,6 +85,9 @@ class FlightConfig:
             raise ValueError("FlightConfig.action and .controller must be ActionConfig and ControllerConfig instances")
         if self.velocity_filter is not None and not isinstance(self.velocity_filter, VelocityFilterConfig):
             raise ValueError("FlightConfig.velocity_filter must be a VelocityFilterConfig instance or None")
+        if self.estimator_rotation not in ESTIMATOR_ROTATIONS:
+            raise ValueError(f"FlightConfig.estimator_rotation={self.estimator_rotation!r}: expected one of "
+                             f"{', '.join(ESTIMATOR_ROTATIONS)}")
         if self.estimator_runtime not in ESTIMATOR_RUNTIMES:
             raise ValueError(f"FlightConfig.estimator_runtime={self.estimator_runtime!r}: expected one of "
                              f"{', '.join(ESTIMATOR_RUNTIMES)}")
@@ -160,7 +164,8 @@ class FlightBatch:
             self.appliers = [DegradationApplier(self.degradation, tof.min_mm, tof.max_mm) for _ in range(num_envs)]
             self.source = make_state_source(state_source, num_envs, model=model,
                                             velocity_tau_s=self.config.velocity_tau_s,
-                                            runtime=self.config.estimator_runtime)
+                                            runtime=self.config.estimator_runtime,
+                                            rotation=self.config.estimator_rotation)
         except Exception:
             self.close()
             raise

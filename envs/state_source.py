@@ -28,6 +28,8 @@ from envs.rotations import matrix_to_quat
 STATE_SOURCES = ("estimator", "ground_truth", "imu_only")
 # Where the estimator's model step runs: estimator.streaming.RUNTIMES, named here without importing torch.
 ESTIMATOR_RUNTIMES = ("torch", "onnx", "torchscript")
+# Where the estimator's attitude increment comes from: estimator.streaming.ROTATIONS, likewise.
+ESTIMATOR_ROTATIONS = ("model", "gyro")
 FRAME_DT_S = 1.0 / 15.0  # s, ToF frame period (DESIGN section 3)
 
 
@@ -125,19 +127,21 @@ class EstimatorSource(StateSource):
 
     model: a TIOFormer (eval mode); None loads the shipped checkpoint (estimator.load_pretrained).
     velocity_tau_s: time constant [s] of a first-order low-pass on the frame-difference velocity
-    (0 = the raw difference). runtime: ``torch``, ``onnx`` or ``torchscript`` (estimator.StreamingOdometry).
+    (0 = the raw difference). runtime: ``torch``, ``onnx`` or ``torchscript``; rotation: ``model`` or ``gyro``,
+    where the attitude increment comes from (estimator.StreamingOdometry).
     """
 
     name = "estimator"
 
-    def __init__(self, num_envs: int, model=None, velocity_tau_s: float = 0.0, runtime: str = "torch") -> None:
+    def __init__(self, num_envs: int, model=None, velocity_tau_s: float = 0.0, runtime: str = "torch",
+                 rotation: str = "model") -> None:
         super().__init__(num_envs)
         from estimator import StreamingOdometry, load_pretrained
 
         if not (math.isfinite(velocity_tau_s) and velocity_tau_s >= 0.0):
             raise ValueError(f"velocity_tau_s={velocity_tau_s!r}: expected a finite time constant >= 0 s")
         self.model = load_pretrained() if model is None else model
-        self.odometry = StreamingOdometry(self.model, num_envs, runtime=runtime)
+        self.odometry = StreamingOdometry(self.model, num_envs, runtime=runtime, rotation=rotation)
         self._alpha = FRAME_DT_S / (velocity_tau_s + FRAME_DT_S)
 
     def reset(self, pos: np.ndarray, quat: np.ndarray, vel: np.ndarray, env_ids: np.ndarray | None = None,
@@ -200,14 +204,15 @@ def _restore(odo, held: tuple, keep_new: np.ndarray) -> None:
 
 
 def make_state_source(name: str, num_envs: int, model=None, velocity_tau_s: float = 0.0,
-                      runtime: str = "torch") -> StateSource:
-    """The state source called `name` (one of STATE_SOURCES) for num_envs envs; `model`, `velocity_tau_s`
-    and `runtime` only matter for 'estimator'."""
+                      runtime: str = "torch", rotation: str = "model") -> StateSource:
+    """The state source called `name` (one of STATE_SOURCES) for num_envs envs; `model`, `velocity_tau_s`,
+    `runtime` and `rotation` only matter for 'estimator'."""
     if name == "ground_truth":
         return GroundTruthSource(num_envs)
     if name == "imu_only":
         return ImuOnlySource(num_envs)
     if name == "estimator":
-        return EstimatorSource(num_envs, model=model, velocity_tau_s=velocity_tau_s, runtime=runtime)
+        return EstimatorSource(num_envs, model=model, velocity_tau_s=velocity_tau_s, runtime=runtime,
+                               rotation=rotation)
     raise ValueError(f"unknown state_source {name!r}; expected one of {', '.join(STATE_SOURCES)}")
 

@@ -21,6 +21,13 @@ JIT, no extra dependency): the Python overhead of the eager module goes, the num
 The state has a fixed size whatever the flight's length: preprocessing grids, the model's bounded memory,
 the last IMU sample, the IMU offsets and the pose.
 
+With ``rotation="gyro"`` the attitude advances by the gyro window's own increment (estimator.strapdown's
+pre-integration of the calibrated rates, less the at-rest offsets whatever the model's ``imu_calibration``)
+instead of the model's delta_phi; the model's delta_p is integrated on that attitude. After the at-rest
+calibration the gyro's error is its white noise and bias walk (0.00011 rad/s of residual offset, about 0.4 deg
+of heading a minute, envs/imu.py), while the model's own heading drifted 6-8 deg in 40 s of exploring
+(session 18): every degree of heading error turns 1.7 % of the distance flown into position error.
+
 Invalid readings (no NaN or inf ever enters the state):
 - a non-finite range reads as no target (status 255, range 0), so it is imputed like any invalid zone;
 - a non-finite IMU value is replaced by the last finite value of the same channel (zero-order hold, within
@@ -42,6 +49,7 @@ from . import preprocess
 from .memory import MemoryState
 from .imu_calibration import IMU_AT_REST, imu_rest_offset, model_imu
 from .model import TIOFormer
+from .strapdown import gyro_delta_phi
 
 
 @dataclass
@@ -113,6 +121,9 @@ def _as_tensor(name: str, a, shape: tuple[int, ...]) -> torch.Tensor:
 
 
 RUNTIMES = ("torch", "onnx", "torchscript")
+# Where the attitude increment comes from: the model's delta_phi (the paper's Eq. 1) or the gyro window alone,
+# less the at-rest offsets (module docstring).
+ROTATIONS = ("model", "gyro")
 
 
 def frame_step(model: TIOFormer, range_m: torch.Tensor, a: torch.Tensor, imu: torch.Tensor,
@@ -190,15 +201,18 @@ class _OnnxStep:
 class StreamingOdometry:
     """Online odometry for `num_envs` streams with one batched model step per frame (see module docstring)."""
 
-    def __init__(self, model: TIOFormer, num_envs: int, runtime: str = "torch"):
+    def __init__(self, model: TIOFormer, num_envs: int, runtime: str = "torch", rotation: str = "model"):
         if not isinstance(model, TIOFormer):
             raise ValueError(f"model must be a TIOFormer, got {type(model).__name__}")
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         if runtime not in RUNTIMES:
             raise ValueError(f"runtime={runtime!r}; expected one of {RUNTIMES}")
+        if rotation not in ROTATIONS:
+            raise ValueError(f"rotation={rotation!r}; expected one of {ROTATIONS}")
         self.model = model.eval()
         self.runtime = runtime
+        self.rotation = rotation
         self.num_envs = b = int(num_envs)
         self._pos = np.zeros((b, 3))
         self._quat = np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (b, 1))
@@ -296,11 +310,16 @@ class StreamingOdometry:
             read = torch.as_tensor(imu_rest_offset(imu_t.cpu().numpy()), dtype=self._dtype, device=self._device)
             self._imu_offset = torch.where(new[:, None], read, self._imu_offset)
             self._calibrated = torch.ones_like(self._calibrated)
+        raw_imu = imu_t
         imu_t = model_imu(imu_t, self._imu_offset, self.model.config.imu_calibration)
 
+        had_prev = self._pre.has_prev.cpu().numpy()
         dp_t, dphi_t, alpha, self._mem, filled = self._step(range_m, a, imu_t, self._pre, self._mem)
         self._pre = preprocess.ImputeState(filled, a, torch.ones_like(self._pre.has_prev))
         dp, dphi = dp_t.to(torch.float64).cpu().numpy(), dphi_t.to(torch.float64).cpu().numpy()
+        if self.rotation == "gyro":  # the first frame after a reset keeps its zero increment
+            gyro = (raw_imu.to(torch.float64) - self._imu_offset.to(torch.float64)[:, None]).cpu().numpy()
+            dphi = np.where(had_prev[:, None], gyro_delta_phi(gyro), 0.0)
         self._pos, self._quat = integrate_np(self._pos, self._quat, dp, dphi)
         attn = None if alpha is None else alpha.to(torch.float64).cpu().numpy()
         return Estimate(self._pos.copy(), self._quat.copy(), dp, dphi, attn)

@@ -95,6 +95,23 @@ class _Spy:
         return self.loop(t, gyro, acc, truth)
 
 
+def test_gyro_rotation_holds_the_heading_of_a_turning_flight_to_the_calibrated_gyro():
+    from envs.rotations import quat_to_yaw
+
+    errors = {}
+    for rotation in ("model", "gyro"):
+        env = make_env(HoverEnv, "estimator", flight_config=FlightConfig(diverge_m=50.0, estimator_rotation=rotation))
+        env.reset(seed=2)
+        for _ in range(30):  # 2 s turning at up to 0.8 rad/s (the untrained model's own rotation is noise)
+            *_, info = env.step(np.array([0.0, 0.0, 0.0, 0.8], dtype=np.float32))
+        errors[rotation] = abs(float(np.angle(np.exp(1j * (quat_to_yaw(info["est_quat"]) - quat_to_yaw(info["gt_quat"]))))))
+        env.close()
+    assert errors["gyro"] < 0.005  # rad: the at-rest offset removed, the gyro's noise and the pre-integration left
+    assert errors["model"] > 10 * errors["gyro"]
+    with pytest.raises(ValueError, match="estimator_rotation='compass'"):
+        FlightConfig(estimator_rotation="compass")
+
+
 @pytest.mark.parametrize("compiled", ["onnx", "torchscript"])
 def test_compiled_estimator_runtimes_fly_the_episode_the_torch_runtime_flies(compiled):
     if compiled == "onnx":

@@ -4,7 +4,9 @@ import numpy as np
 
 from estimator.data import relative_motion
 from estimator.metrics import integrate
-from estimator.strapdown import FRAME_DT_S, GRAVITY_MPS2, strapdown
+import pytest
+
+from estimator.strapdown import FRAME_DT_S, GRAVITY_MPS2, gyro_delta_phi, strapdown
 
 
 def _rz(a):
@@ -95,3 +97,19 @@ def test_batched_call_equals_per_flight_calls():
     single = strapdown(imu[::-1], pos[0], rot[0], vel[0])
     np.testing.assert_allclose(batched["pos"][1], single["pos"], atol=1e-12)
     assert batched["delta_p"].shape == (2, n - 1, 3)
+
+
+def test_gyro_increments_are_the_true_attitude_increments_of_the_flight():
+    n = 61
+    taus, imu = _imu_windows(n)
+    pos, _, rot, _, _ = _flight(taus)
+    _, dphi = relative_motion(pos, rot)
+    got = gyro_delta_phi(imu)
+    assert got.shape == (n - 1, 3)
+    np.testing.assert_allclose(got, dphi, atol=1e-5)  # as strapdown's own attitude (same pre-integration)
+    np.testing.assert_allclose(got, strapdown(imu, pos[0], rot[0], np.zeros(3))["delta_phi"], atol=1e-12)
+    spin = np.zeros((8, 6))
+    spin[:, 2] = 1.5  # rad/s about z, constant: exactly 0.1 rad over the 1/15 s frame
+    np.testing.assert_allclose(gyro_delta_phi(spin), [0.0, 0.0, 1.5 * FRAME_DT_S], atol=1e-15)
+    with pytest.raises(ValueError, match="shape"):
+        gyro_delta_phi(np.zeros((8, 3)))

@@ -219,3 +219,39 @@ def test_the_envs_name_the_runtimes_the_estimator_has():
 def test_unknown_runtime_is_refused():
     with pytest.raises(ValueError, match="runtime='tensorrt'"):
         StreamingOdometry(small_model(), num_envs=1, runtime="tensorrt")
+    with pytest.raises(ValueError, match="rotation='compass'"):
+        StreamingOdometry(small_model(), num_envs=1, rotation="compass")
+
+
+def test_gyro_rotation_integrates_the_calibrated_gyro_and_the_models_translation():
+    from estimator.imu_calibration import imu_rest_offset
+
+    dp, w_model = 0.01, 0.02  # m and rad per frame from the model; the gyro says otherwise
+    model = constant_model((dp, 0.0, 0.0), (0.0, 0.0, w_model))
+    bias, rate = np.array([0.01, -0.02, 0.015]), 0.6  # rad/s turn-on offset; rad/s true yaw rate
+    rest = np.tile(np.r_[bias, 0.0, 0.0, 9.81], (1000, 1))[None]  # the start-up period's samples (1, n, 6)
+    imu = np.tile(np.r_[bias + [0.0, 0.0, rate], 0.0, 0.0, 9.81], (8, 1)).astype(np.float32)[None]
+    r, s, _ = frames(1, 31)
+    est = {}
+    for rotation in ("gyro", "model"):
+        odo = StreamingOdometry(model, 1, rotation=rotation)
+        odo.reset(np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]), imu_offset=imu_rest_offset(rest))
+        assert not odo.step(r[0], s[0], imu).delta_phi.any()  # the first frame after a reset: the reset pose
+        for k in range(1, 31):
+            est[rotation] = odo.step(r[k], s[k], imu)
+    step = rate / 15.0  # rad per frame, the window less the at-rest offset
+    g, m = est["gyro"], est["model"]
+    np.testing.assert_allclose(g.delta_phi[0], [0.0, 0.0, step], atol=1e-7)  # float32 window, float64 sums
+    np.testing.assert_allclose(g.delta_p, m.delta_p)  # the model's translation either way
+    assert 2 * np.arctan2(g.quat[0, 2], g.quat[0, 3]) == pytest.approx(30 * step, abs=1e-6)
+    assert 2 * np.arctan2(m.quat[0, 2], m.quat[0, 3]) == pytest.approx(30 * m.delta_phi[0, 2], abs=1e-9)
+    yaws = step * np.arange(30)  # p_t = p_{t-1} + R_{t-1} dp, on the gyro's attitude
+    want = g.delta_p[0, 0] * np.array([np.cos(yaws).sum(), np.sin(yaws).sum(), 0.0])
+    np.testing.assert_allclose(g.pos[0], want, atol=1e-6)
+
+
+def test_the_envs_name_the_rotations_the_estimator_has():
+    from envs.state_source import ESTIMATOR_ROTATIONS
+    from estimator.streaming import ROTATIONS
+
+    assert ESTIMATOR_ROTATIONS == ROTATIONS

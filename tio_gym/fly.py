@@ -241,7 +241,7 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
         progress: bool = True, estimator_runtime: str = "torch", max_tilt_deg: float | None = None,
         max_speed_mps: float | None = None, velocity_tau_s: float = 0.0,
         reference_shaping: bool = False, velocity_filter: VelocityFilterConfig | None = None,
-        action_max_speed_mps: float | None = None) -> dict[str, Any]:
+        action_max_speed_mps: float | None = None, estimator_rotation: str = "model") -> dict[str, Any]:
     """Fly `episodes` episodes of `policy` in `env_id` and write the report (module docstring); returns it.
 
     model: a TIOFormer for the estimator state source (default: the shipped checkpoint, or the one at
@@ -255,7 +255,8 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
     (envs.onboard.ActionConfig.reference_shaping); velocity_filter: the onboard loop's velocity filter
     (envs.flights.FlightConfig.velocity_filter; None: the state source's own); action_max_speed_mps: the
     velocity action's scale per horizontal axis [m/s] (envs.onboard.ActionConfig.max_speed_xy_mps; None keeps
-    its default 1.0): fly a PPO/SAC policy with the scale it was trained with.
+    its default 1.0): fly a PPO/SAC policy with the scale it was trained with; estimator_rotation: model or gyro,
+    where the estimator's attitude increment comes from (envs.flights.FlightConfig.estimator_rotation).
     """
     from policies.explore import ReactiveExplorer
     from policies.rl import check_spaces
@@ -277,7 +278,8 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
     env = make_env(env_id, scene=scene, state_source=state_source, degradation=degradation, tof_obs=tof_obs,
                max_episode_steps=max_episode_steps, task_params=task_params,
                model=_estimator_model(state_source, estimator_checkpoint, model),
-               flight_config=FlightConfig(estimator_runtime=estimator_runtime, controller=controller,
+               flight_config=FlightConfig(estimator_runtime=estimator_runtime, estimator_rotation=estimator_rotation,
+                                          controller=controller,
                                           velocity_tau_s=velocity_tau_s, velocity_filter=velocity_filter,
                                           action=action))
     out = Path(out_dir)
@@ -307,7 +309,7 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
         "task_params": task_params or {},
         "onboard": {"reference_shaping": reference_shaping, "max_tilt_deg": controller.max_tilt_deg,
                     "velocity_filter": dataclasses.asdict(env_filter), "velocity_tau_s": velocity_tau_s,
-                    "estimator_runtime": estimator_runtime,
+                    "estimator_runtime": estimator_runtime, "estimator_rotation": estimator_rotation,
                     "action_max_speed_xy_mps": action.max_speed_xy_mps,
                     "follower_max_speed_mps": None if kind != "waypoint" else actor.config.max_speed_xy_mps},
         "summary": _summary(records, task, wall), "episodes": records}
