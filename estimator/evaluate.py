@@ -18,7 +18,7 @@ from estimator.data import FlightSequence, segment_sequences
 from estimator.metrics import aggregate, conditional_agreement, increment_agreement, integrate, trajectory_metrics
 from estimator.imu_calibration import model_imu
 from estimator.model import GRAVITY_M_S2, TIOFormer
-from estimator.strapdown import FRAME_DT_S, strapdown
+from estimator.strapdown import FRAME_DT_S, gyro_delta_phi, strapdown
 
 Degrade = Callable[[np.ndarray, np.ndarray, np.random.Generator], tuple[np.ndarray, np.ndarray]]
 # Non-learned references: IMU strapdown dead reckoning, and "zero_motion" (the pose held at the start:
@@ -133,6 +133,7 @@ def evaluate(
     name: str | None = None,
     keep_trajectories: bool = True,
     ablate: str | None = None,
+    rotation: str = "model",
 ) -> dict:
     """Open-loop metrics of an estimator on test flights.
 
@@ -146,6 +147,9 @@ def evaluate(
         name: the method's name in the table row (default: ``"TIO-Former"`` or the estimator string).
         keep_trajectories: include the estimated and true positions of each segment.
         ablate: optional input ablation of the model (one of INPUT_ABLATIONS, :func:`ablate_inputs`).
+        rotation: ``"model"`` (the model's delta_phi) or ``"gyro"``: the attitude increments of the IMU windows
+            less the flight's at-rest offsets (estimator.strapdown.gyro_delta_phi), with the model's delta_p, as
+            estimator.StreamingOdometry's ``rotation="gyro"`` (model only).
 
     Returns:
         dict with ``per_sequence`` (metrics dict per segment, with ``name``, ``scene``, ``trajectory``),
@@ -166,6 +170,8 @@ def evaluate(
             raise ValueError("ToF degradations and input ablations apply to a model, not to the references")
     elif not isinstance(estimator, TIOFormer):
         raise ValueError(f"estimator must be a TIOFormer or one of {ESTIMATORS}, got {type(estimator).__name__}")
+    if rotation not in ("model", "gyro") or (rotation == "gyro" and isinstance(estimator, str)):
+        raise ValueError(f"rotation={rotation!r}: expected 'model', or 'gyro' for a model")
     if ablate is not None and ablate not in INPUT_ABLATIONS:
         raise ValueError(f"input ablation {ablate!r}; expected one of {INPUT_ABLATIONS}")
     segs = segment_sequences(test_seqs) if segment else list(test_seqs)
@@ -181,6 +187,8 @@ def evaluate(
                 dp = dphi = np.zeros((seg.num_frames - 1, 3))
         else:
             dp, dphi = predict_increments(estimator, seg, degrade, np.random.default_rng([seed, k]), ablate)
+            if rotation == "gyro":
+                dphi = gyro_delta_phi(seg.imu[1:] - np.asarray(seg.imu_offset, dtype=np.float64))
         rot_gt = seg.rot
         pred_dp.append(dp)
         target_dp, target_dphi = seg.targets()

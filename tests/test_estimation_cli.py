@@ -59,7 +59,8 @@ def test_eval_writes_the_main_table_with_dead_reckoning_and_each_checkpoint(smal
                  "--out", str(out), "--json", "--model-card"]) == 0
     report = json.loads((out / "results.json").read_text())
     methods = [r["method"] for r in report["rows"]]
-    assert methods == ["IMU dead reckoning", "zero motion (reference)", VARIANTS["naive"].label]
+    assert methods == ["IMU dead reckoning", "zero motion (reference)", VARIANTS["naive"].label,
+                       f"{VARIANTS['naive'].label}, gyro attitude"]  # the model's translation on the gyro's attitude
     for r in report["rows"]:
         assert r["num_sequences"] >= 1 and np.isfinite(r["ate_p"]) and r["ate_p"] > 0
     table = (out / "table.md").read_text()
@@ -83,7 +84,7 @@ def test_eval_writes_the_main_table_with_dead_reckoning_and_each_checkpoint(smal
     label = VARIANTS["naive"].label
     assert ablation["variant"] == "naive"
     assert [r["method"] for r in ablation["rows"]] == [label] + [f"{label}, {ABLATION_LABELS[m]}" for m in INPUT_ABLATIONS]
-    assert ablation["rows"][0] == report["rows"][-1]
+    assert ablation["rows"][0] == report["rows"][2]
     assert all(len(ablation["slope_1s"][r["method"]]) == 3 for r in ablation["rows"])
     assert "## What the fused model draws on" in card and f"| {label}, {ABLATION_LABELS['tof_static']} |" in card
 

@@ -237,6 +237,13 @@ def test_evaluate_segments_and_strapdown_baseline(flights):
     res_m = evaluate(TIOFormer(TINY), [long], name="tiny")
     assert res_m["row"]["num_sequences"] == len(bounds)
     assert res_m["trajectories"][0]["pos_est"].shape == res_m["trajectories"][0]["pos_gt"].shape
+    # The gyro's attitude: noise-free windows less the true at-rest offsets (zero: the fixture's frame 0 is not at
+    # rest) integrate to the true rotation whatever the untrained model says.
+    calibrated = dataclasses.replace(long, imu_offset=np.zeros(6))
+    res_g = evaluate(TIOFormer(TINY), [calibrated], name="tiny, gyro attitude", rotation="gyro")
+    assert res_g["aggregate"]["rpe_r_deg"] < 1e-3 < res_m["aggregate"]["rpe_r_deg"]
+    with pytest.raises(ValueError, match="rotation='gyro'"):
+        evaluate("strapdown", [long], rotation="gyro")
 
 
 def test_auxiliary_loss_weights_follow_the_curriculum():

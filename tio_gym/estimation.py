@@ -224,6 +224,8 @@ def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: 
             raise FileNotFoundError(f"no checkpoint {path}; train it with `tio-gym train-estimator --variant {n}`")
         models[n], _ = load_checkpoint(path)
         results[n] = evaluate(models[n], test, name=VARIANTS[n].label)
+    for n in [n for n in ("tio_former", "naive") if n in models]:  # the attitude of the calibrated gyro instead
+        results[f"{n}_gyro"] = evaluate(models[n], test, name=f"{VARIANTS[n].label}, gyro attitude", rotation="gyro")
     probe = next((n for n in sorted(names, key=lambda n: n != "tio_former")
                   if VARIANTS[n].model.inputs == "tof_imu"), None)
     ablation = None
@@ -361,6 +363,11 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
     lines += ["", "## Test split (open loop from the initial pose, 4-7 m segments)", "",
               f"{report['test_flights']} test flights (held-out random flights and every canonical path).", "",
               markdown_table(report["rows"]), ""]
+    if any(r["method"].endswith(", gyro attitude") for r in report["rows"]):
+        lines += ["A row '..., gyro attitude' is the same checkpoint with its delta_phi replaced by the attitude "
+                  "increments of the IMU windows less the flight's at-rest offsets (`estimator.strapdown.gyro_delta_phi`;"
+                  " `StreamingOdometry(rotation=\"gyro\")`, `tio-gym fly --estimator-rotation gyro`): the model's "
+                  "translation on the calibrated gyro's attitude, a deviation from the paper's Eq. 1.", ""]
     if "envelope" in report:
         e = report["envelope"]
         lines += ["The flights' envelope (every test frame; median / 99th percentile / maximum): true speed "
