@@ -18,7 +18,8 @@ from estimator.data import FlightSequence, segment_sequences
 from estimator.metrics import aggregate, conditional_agreement, increment_agreement, integrate, trajectory_metrics
 from estimator.imu_calibration import model_imu
 from estimator.model import GRAVITY_M_S2, TIOFormer
-from estimator.strapdown import FRAME_DT_S, gyro_delta_phi, strapdown
+from estimator.strapdown import FRAME_DT_S, strapdown
+from estimator.streaming import gyro_delta_phi
 
 Degrade = Callable[[np.ndarray, np.ndarray, np.random.Generator], tuple[np.ndarray, np.ndarray]]
 # Non-learned references: IMU strapdown dead reckoning, and "zero_motion" (the pose held at the start:
@@ -148,7 +149,7 @@ def evaluate(
         keep_trajectories: include the estimated and true positions of each segment.
         ablate: optional input ablation of the model (one of INPUT_ABLATIONS, :func:`ablate_inputs`).
         rotation: ``"model"`` (the model's delta_phi) or ``"gyro"``: the attitude increments of the IMU windows
-            less the flight's at-rest offsets (estimator.strapdown.gyro_delta_phi), with the model's delta_p, as
+            less the flight's at-rest offsets (estimator.streaming.gyro_delta_phi), with the model's delta_p, as
             estimator.StreamingOdometry's ``rotation="gyro"`` (model only).
 
     Returns:

@@ -31,26 +31,6 @@ GRAVITY_MPS2 = 9.81  # DESIGN section 3: gravity (0, 0, -9.81) m/s^2 in W
 FRAME_DT_S = 1.0 / 15.0  # DESIGN section 3: ToF frame period, the span of one IMU window [s]
 
 
-def _sub_rotations(gyro: torch.Tensor, h: float) -> torch.Tensor:
-    """Rotations (..., S-1, 3, 3) over the S-1 sub-intervals of length h [s] of gyro samples (..., S, 3) [rad/s]:
-    the rotation vector of a linearly varying rate, with its second-order coning term."""
-    w0, w1 = gyro[..., :-1, :], gyro[..., 1:, :]
-    return so3.exp_map(0.5 * (w0 + w1) * h + torch.cross(w0, w1, dim=-1) * (h * h / 12.0))
-
-
-def gyro_delta_phi(imu: np.ndarray, frame_dt: float = FRAME_DT_S) -> np.ndarray:
-    """The attitude increment delta_phi (..., 3) [rad] of each frame from its IMU window (..., S, 6) alone
-    (gyro columns, calibrated by the caller): the module docstring's attitude pre-integration, in float64."""
-    w = np.asarray(imu, dtype=np.float64)
-    if w.ndim < 2 or w.shape[-1] != 6 or w.shape[-2] < 2:
-        raise ValueError(f"imu must have shape (..., S, 6) with S >= 2 samples, got {w.shape}")
-    sub_r = _sub_rotations(torch.from_numpy(np.ascontiguousarray(w[..., :3])), frame_dt / (w.shape[-2] - 1))
-    d_r = sub_r[..., 0, :, :]
-    for k in range(1, sub_r.shape[-3]):
-        d_r = d_r @ sub_r[..., k, :, :]
-    return so3.log_map(d_r).numpy()
-
-
 def strapdown(
     imu: np.ndarray,
     p0: np.ndarray,
@@ -90,7 +70,9 @@ def strapdown(
     x = torch.from_numpy(np.ascontiguousarray(imu))
     gyro, acc = x[..., :3], x[..., 3:]
     h = frame_dt / (n_s - 1)
-    sub_r = _sub_rotations(gyro, h)  # (B, T, S-1, 3, 3)
+    w0, w1 = gyro[:, :, :-1], gyro[:, :, 1:]
+    # Rotation vector of a linearly varying rate over h, with the second-order coning term.
+    sub_r = so3.exp_map(0.5 * (w0 + w1) * h + torch.cross(w0, w1, dim=-1) * (h * h / 12.0))  # (B, T, S-1, 3, 3)
 
     # Pre-integration of each frame in its start body frame, vectorised over (B, T).
     d_r = torch.eye(3, dtype=torch.float64).expand(b, n_t, 3, 3)

@@ -22,8 +22,8 @@ The state has a fixed size whatever the flight's length: preprocessing grids, th
 the last IMU sample, the IMU offsets and the pose.
 
 With ``rotation="gyro"`` the attitude advances by the gyro window's own increment (estimator.strapdown's
-pre-integration of the calibrated rates, less the at-rest offsets whatever the model's ``imu_calibration``)
-instead of the model's delta_phi; the model's delta_p is integrated on that attitude. After the at-rest
+attitude pre-integration of the rates, less the at-rest offsets whatever the model's ``imu_calibration``)
+instead of the model's delta_phi (`gyro_delta_phi`); the model's delta_p is integrated on that attitude. After the at-rest
 calibration the gyro's error is its white noise and bias walk (0.00011 rad/s of residual offset, about 0.4 deg
 of heading a minute, envs/imu.py), while the model's own heading drifted 6-8 deg in 40 s of exploring
 (session 18): every degree of heading error turns 1.7 % of the distance flown into position error.
@@ -49,7 +49,7 @@ from . import preprocess
 from .memory import MemoryState
 from .imu_calibration import IMU_AT_REST, imu_rest_offset, model_imu
 from .model import TIOFormer
-from .strapdown import gyro_delta_phi
+from .strapdown import FRAME_DT_S
 
 
 @dataclass
@@ -78,14 +78,14 @@ def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
 
 def quat_multiply_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a * b of xyzw quaternions (..., 4) (rotation b applied first, in a's frame)."""
-    ax, ay, az, aw = np.moveaxis(a, -1, 0)
-    bx, by, bz, bw = np.moveaxis(b, -1, 0)
-    return np.stack([
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    ], axis=-1)
+    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
+    out[..., 0] = aw * bx + ax * bw + ay * bz - az * by
+    out[..., 1] = aw * by - ax * bz + ay * bw + az * bx
+    out[..., 2] = aw * bz + ax * by - ay * bx + az * bw
+    out[..., 3] = aw * bw - ax * bx - ay * by - az * bz
+    return out
 
 
 def rotvec_to_quat_np(phi: np.ndarray) -> np.ndarray:
@@ -95,6 +95,34 @@ def rotvec_to_quat_np(phi: np.ndarray) -> np.ndarray:
     # sin(theta/2)/theta, with its Taylor series near 0.
     k = np.where(small, 0.5 - theta**2 / 48.0, np.sin(0.5 * theta) / np.where(small, 1.0, theta))
     return np.concatenate([k * phi, np.cos(0.5 * theta)], axis=-1)
+
+
+def quat_to_rotvec_np(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) [rad], angle in [0, pi], of xyzw quaternions (..., 4), float64."""
+    q = np.where(q[..., 3:] < 0, -q, q)
+    v, w = q[..., :3], q[..., 3]
+    n = np.linalg.norm(v, axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = np.where(n > 1e-12, 2.0 * np.arctan2(n, w) / n, 2.0 / w)
+    return v * k[..., None]
+
+
+def gyro_delta_phi(imu: np.ndarray, frame_dt: float = FRAME_DT_S) -> np.ndarray:
+    """The attitude increment delta_phi (..., 3) [rad] of each frame from its IMU window (..., S, 6) alone (gyro
+    columns, calibrated by the caller), float64: the product over the S-1 sub-intervals of length h of
+    Exp(h (w_k + w_{k+1}) / 2 + h^2 (w_k x w_{k+1}) / 12), estimator.strapdown's attitude pre-integration, in
+    quaternions."""
+    w = np.asarray(imu, dtype=np.float64)
+    if w.ndim < 2 or w.shape[-1] != 6 or w.shape[-2] < 2:
+        raise ValueError(f"imu must have shape (..., S, 6) with S >= 2 samples, got {w.shape}")
+    h = frame_dt / (w.shape[-2] - 1)
+    w0, w1 = w[..., :-1, :3], w[..., 1:, :3]
+    cross = w0[..., [1, 2, 0]] * w1[..., [2, 0, 1]] - w0[..., [2, 0, 1]] * w1[..., [1, 2, 0]]
+    q = rotvec_to_quat_np(0.5 * (w0 + w1) * h + cross * (h * h / 12.0))  # (..., S-1, 4), in time order
+    while q.shape[-2] > 1:  # ordered pairwise products: log2(S-1) vectorised steps
+        odd = q[..., -1:, :] if q.shape[-2] % 2 else q[..., :0, :]
+        q = np.concatenate([quat_multiply_np(q[..., 0:-1:2, :], q[..., 1::2, :]), odd], axis=-2)
+    return quat_to_rotvec_np(q[..., 0, :])
 
 
 def integrate_np(pos: np.ndarray, quat: np.ndarray, dp: np.ndarray, dphi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -6,7 +6,8 @@ from estimator.data import relative_motion
 from estimator.metrics import integrate
 import pytest
 
-from estimator.strapdown import FRAME_DT_S, GRAVITY_MPS2, gyro_delta_phi, strapdown
+from estimator.strapdown import FRAME_DT_S, GRAVITY_MPS2, strapdown
+from estimator.streaming import gyro_delta_phi
 
 
 def _rz(a):

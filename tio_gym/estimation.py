@@ -365,7 +365,7 @@ def write_model_card(report: dict[str, Any], checkpoint_dir: str | os.PathLike =
               markdown_table(report["rows"]), ""]
     if any(r["method"].endswith(", gyro attitude") for r in report["rows"]):
         lines += ["A row '..., gyro attitude' is the same checkpoint with its delta_phi replaced by the attitude "
-                  "increments of the IMU windows less the flight's at-rest offsets (`estimator.strapdown.gyro_delta_phi`;"
+                  "increments of the IMU windows less the flight's at-rest offsets (`estimator.streaming.gyro_delta_phi`;"
                   " `StreamingOdometry(rotation=\"gyro\")`, `tio-gym fly --estimator-rotation gyro`): the model's "
                   "translation on the calibrated gyro's attitude, a deviation from the paper's Eq. 1.", ""]
     if "envelope" in report:
