@@ -28,8 +28,13 @@ from envs.rotations import matrix_to_quat
 STATE_SOURCES = ("estimator", "ground_truth", "imu_only")
 # Where the estimator's model step runs: estimator.streaming.RUNTIMES, named here without importing torch.
 ESTIMATOR_RUNTIMES = ("torch", "onnx", "torchscript")
-# Where the estimator's attitude increment comes from: estimator.streaming.ROTATIONS, likewise.
+# Where the estimator's attitude increment comes from: estimator.streaming.ROTATIONS, likewise. The envs fly on
+# the at-rest calibrated gyro's attitude with the model's translation by default (a departure from the paper's
+# Eq. 1, which integrates the model's delta_phi too): in 60 s of exploring the model's heading drifted up to
+# 8 deg and its estimate diverged in 20 % of the office episodes, the gyro's 0.7 deg and none
+# (runs/fly18, session 18). "model" gives the paper's integration back.
 ESTIMATOR_ROTATIONS = ("model", "gyro")
+DEFAULT_ESTIMATOR_ROTATION = "gyro"
 FRAME_DT_S = 1.0 / 15.0  # s, ToF frame period (DESIGN section 3)
 
 
@@ -134,7 +139,7 @@ class EstimatorSource(StateSource):
     name = "estimator"
 
     def __init__(self, num_envs: int, model=None, velocity_tau_s: float = 0.0, runtime: str = "torch",
-                 rotation: str = "model") -> None:
+                 rotation: str = DEFAULT_ESTIMATOR_ROTATION) -> None:
         super().__init__(num_envs)
         from estimator import StreamingOdometry, load_pretrained
 
@@ -204,7 +209,7 @@ def _restore(odo, held: tuple, keep_new: np.ndarray) -> None:
 
 
 def make_state_source(name: str, num_envs: int, model=None, velocity_tau_s: float = 0.0,
-                      runtime: str = "torch", rotation: str = "model") -> StateSource:
+                      runtime: str = "torch", rotation: str = DEFAULT_ESTIMATOR_ROTATION) -> StateSource:
     """The state source called `name` (one of STATE_SOURCES) for num_envs envs; `model`, `velocity_tau_s`,
     `runtime` and `rotation` only matter for 'estimator'."""
     if name == "ground_truth":

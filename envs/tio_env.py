@@ -24,9 +24,10 @@ _ARGUMENTS = """
     - `scene`: `empty_room` (default), `corridor`, `office`, `pantry`, `meeting_room`, `random`. The vector
       envs also take a list of names, flown round-robin (env i flies scene[i % len(scene)]; the
       observation bounds are then the union of the scenes').
-    - `state_source`: `estimator` (default: the streaming TIO-Former on the drone's ToF and IMU),
-      `ground_truth` (the true state at the frame time, the ceiling) or `imu_only` (strapdown dead
-      reckoning, the floor).
+    - `state_source`: `estimator` (default: the streaming TIO-Former on the drone's ToF and IMU; its
+      translation on the at-rest calibrated gyro's attitude unless `flight_config.estimator_rotation` is
+      `"model"`, the paper's integration), `ground_truth` (the true state at the frame time, the ceiling)
+      or `imu_only` (strapdown dead reckoning, the floor).
     - `degradation`: a DESIGN section 8 string, e.g. `"view_loss=2:random,pixel_loss=0.3:patch"`
       (envs.degradation); `""` (default) degrades nothing.
     - `render_mode`: `None` or `"rgb_array"` (chase view with the true path in green and the estimated

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from envs.state_source import ESTIMATOR_ROTATIONS, ESTIMATOR_RUNTIMES
+from envs.state_source import DEFAULT_ESTIMATOR_ROTATION, ESTIMATOR_ROTATIONS, ESTIMATOR_RUNTIMES
 from tio_gym.cli import command
 
 
@@ -249,9 +249,9 @@ def _fly_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plots", type=int, default=4, help="episodes to plot (default 4)")
     p.add_argument("--estimator-runtime", choices=list(ESTIMATOR_RUNTIMES), default="torch",
                    help="where the estimator's model step runs (default torch; torchscript and onnx are faster)")
-    p.add_argument("--estimator-rotation", choices=list(ESTIMATOR_ROTATIONS), default="model",
-                   help="where the estimator's attitude increment comes from: model (default, the paper's) or gyro "
-                        "(the at-rest calibrated gyro window; far less heading drift)")
+    p.add_argument("--estimator-rotation", choices=list(ESTIMATOR_ROTATIONS), default=DEFAULT_ESTIMATOR_ROTATION,
+                   help="where the estimator's attitude increment comes from: gyro (default: the at-rest calibrated "
+                        "gyro window, with the model's translation) or model (the paper's: the model's delta_phi)")
     p.add_argument("--max-tilt-deg", type=_positive_float, default=None,
                    help="the onboard loop's limit on the commanded tilt in degrees (default 35; the attitude "
                         "overshoots it by a few): lower keeps the flight nearer the estimator's training envelope "
@@ -312,9 +312,9 @@ def _train_policy_args(p: argparse.ArgumentParser) -> None:
                    help="TIO-Former checkpoint for --state-source estimator (default: the shipped one)")
     p.add_argument("--estimator-runtime", choices=list(ESTIMATOR_RUNTIMES), default="torch",
                    help="where the estimator's model step runs (default torch; torchscript and onnx are faster)")
-    p.add_argument("--estimator-rotation", choices=list(ESTIMATOR_ROTATIONS), default="model",
-                   help="where the estimator's attitude increment comes from: model (default, the paper's) or gyro "
-                        "(the at-rest calibrated gyro window; far less heading drift)")
+    p.add_argument("--estimator-rotation", choices=list(ESTIMATOR_ROTATIONS), default=DEFAULT_ESTIMATOR_ROTATION,
+                   help="where the estimator's attitude increment comes from: gyro (default: the at-rest calibrated "
+                        "gyro window, with the model's translation) or model (the paper's: the model's delta_phi)")
     p.add_argument("--reference-shaping", action="store_true",
                    help="velocity actions through the onboard loop's bounded reference shaper (as fly's option): "
                         "fly the policy with it too")
@@ -331,7 +331,7 @@ def train_policy_cmd(args: argparse.Namespace) -> dict[str, Any]:
     env_kwargs: dict[str, Any] = {"state_source": args.state_source, "scene": scenes[0] if len(scenes) == 1 else scenes,
                                   "degradation": args.degradation, "tof_obs": args.tof_obs,
                                   "action_mode": args.action_mode, "max_episode_steps": args.max_steps}
-    if args.estimator_runtime != "torch" or args.estimator_rotation != "model" or args.reference_shaping \
+    if args.estimator_runtime != "torch" or args.estimator_rotation != DEFAULT_ESTIMATOR_ROTATION or args.reference_shaping \
             or args.action_max_speed is not None:
         from envs.flights import FlightConfig
         from tio_gym.fly import action_config

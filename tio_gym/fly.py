@@ -33,7 +33,7 @@ from envs.flights import FlightConfig
 from envs.onboard import ActionConfig, VelocityFilterConfig
 from envs.registration import ENV_IDS
 from envs.rotations import quat_to_tilt
-from envs.state_source import FRAME_DT_S
+from envs.state_source import DEFAULT_ESTIMATOR_ROTATION, FRAME_DT_S
 from envs.tasks import REACH_RADIUS_M
 from estimator.metrics import ate_p, path_length
 from policies.rl import load_policy, task_of
@@ -241,7 +241,7 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
         progress: bool = True, estimator_runtime: str = "torch", max_tilt_deg: float | None = None,
         max_speed_mps: float | None = None, velocity_tau_s: float = 0.0,
         reference_shaping: bool = False, velocity_filter: VelocityFilterConfig | None = None,
-        action_max_speed_mps: float | None = None, estimator_rotation: str = "model") -> dict[str, Any]:
+        action_max_speed_mps: float | None = None, estimator_rotation: str = DEFAULT_ESTIMATOR_ROTATION) -> dict[str, Any]:
     """Fly `episodes` episodes of `policy` in `env_id` and write the report (module docstring); returns it.
 
     model: a TIOFormer for the estimator state source (default: the shipped checkpoint, or the one at
@@ -255,8 +255,8 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
     (envs.onboard.ActionConfig.reference_shaping); velocity_filter: the onboard loop's velocity filter
     (envs.flights.FlightConfig.velocity_filter; None: the state source's own); action_max_speed_mps: the
     velocity action's scale per horizontal axis [m/s] (envs.onboard.ActionConfig.max_speed_xy_mps; None keeps
-    its default 1.0): fly a PPO/SAC policy with the scale it was trained with; estimator_rotation: model or gyro,
-    where the estimator's attitude increment comes from (envs.flights.FlightConfig.estimator_rotation).
+    its default 1.0): fly a PPO/SAC policy with the scale it was trained with; estimator_rotation: gyro (default) or
+    model, where the estimator's attitude increment comes from (envs.flights.FlightConfig.estimator_rotation).
     """
     from policies.explore import ReactiveExplorer
     from policies.rl import check_spaces
