@@ -2,7 +2,7 @@
 
 One closed-loop waypoint episode in the office scene (tio_gym/Waypoints-v0, reset seed SEED), flown
 three times by the waypoint follower (policies.waypoint) with the same waypoints: on the shipped
-streaming TIO-Former estimate, on ground truth (the ceiling: a motion-capture lab) and on IMU dead
+streaming TIO-Former estimate (on the calibrated gyro's attitude, the envs' default), on ground truth (the ceiling: a motion-capture lab) and on IMU dead
 reckoning (the floor), each with the onboard loop's reference shaper on (envs.onboard.ActionConfig:
 acceleration 1.5 m/s^2, jerk 3 m/s^3, the collector's bounds), so that the flight stays inside the motion
 the estimator was trained on, and the onboard velocity filter each source flies with by default
@@ -89,7 +89,8 @@ def run_demo(out_dir: str | Path = "runs/demo") -> dict[str, Any]:
         "by the waypoint follower (0.5 m/s) three times with the same waypoints, velocity commands through the "
         "onboard reference shaper (1.5 m/s^2, 3 m/s^3). The policy and the onboard inner loop "
         "see only the named state estimate (for the two estimators, with the IMU-propagated velocity filter of "
-        "`envs.onboard`); outcomes come from the truth. An episode ends on a crash, on "
+        "`envs.onboard`; the TIO-Former's translation on the at-rest calibrated gyro's attitude, the envs' default, "
+        "`envs.state_source`); outcomes come from the truth. An episode ends on a crash, on "
         "leaving the room, when the estimate is more than 1 m off the truth, or at the time limit; success "
         "is every waypoint reached within 0.25 m.", "",
         table, "",
