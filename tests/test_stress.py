@@ -146,7 +146,8 @@ def test_sweep_file_with_unknown_keys_or_impossible_values_is_refused(tmp_path, 
                           ("closed_degradations: ['view_loss=2:sideways']", "sideways"),
                           ("seeds: 3", "expected a list"), ("- 1\n- 2", "expected a mapping"),
                           ("closed_reference_shaping: 1", "expected true or false"),
-                          ("closed_runtime: tensorrt", "closed_runtime='tensorrt'")):
+                          ("closed_runtime: tensorrt", "closed_runtime='tensorrt'"),
+                          ("closed_rotation: compass", "closed_rotation='compass'")):
         bad.write_text(text)
         with pytest.raises(ValueError, match=message):
             load_config(bad)
@@ -161,7 +162,7 @@ def test_closed_cells_fly_the_loop_their_config_names(dataset, checkpoints, monk
     import tio_gym.fly
     from tio_gym.stress import run_cell
 
-    cfg = _config(dataset, checkpoints, closed_reference_shaping=False, closed_runtime="torch")
+    cfg = _config(dataset, checkpoints, closed_reference_shaping=False, closed_runtime="torch", closed_rotation="model")
     closed = [c for c in plan(cfg) if c.experiment == "closed"]
     shaped = [c for c in plan(_config(dataset, checkpoints)) if c.experiment == "closed"]
     assert [c.key for c in closed] != [c.key for c in shaped]  # a resumed sweep never mixes the two loops
@@ -179,7 +180,8 @@ def test_closed_cells_fly_the_loop_their_config_names(dataset, checkpoints, monk
         estimator_cell = next(c for c in cells if c.variant == "tio_former")
         with pytest.raises(Stop):
             run_cell((estimator_cell, config))
-    assert [(f.action.reference_shaping, f.estimator_runtime) for f in seen] == [(False, "torch"), (True, "onnx")]
+    assert [(f.action.reference_shaping, f.estimator_runtime, f.estimator_rotation) for f in seen] == [
+        (False, "torch", "model"), (True, "onnx", "gyro")]
 
 
 @pytest.mark.parametrize("extra, message", [

@@ -42,7 +42,7 @@ import numpy as np
 
 from envs.degradation import PIXEL_LOSS_MODES, VIEW_LOSS_MODES, DegradationApplier, parse_degradation
 from envs.scenes import SCENE_NAMES
-from envs.state_source import ESTIMATOR_RUNTIMES
+from envs.state_source import DEFAULT_ESTIMATOR_ROTATION, ESTIMATOR_ROTATIONS, ESTIMATOR_RUNTIMES
 from estimator.data import FlightSequence
 from tio_gym.backend import check_backend, run_items
 from tio_gym.estimation import CHECKPOINT_DIR, VARIANTS
@@ -86,6 +86,8 @@ class StressConfig:
         closed_reference_shaping: the follower's velocity commands go through the onboard loop's reference
             shaper (envs.onboard.ActionConfig.reference_shaping), as `tio-gym fly --reference-shaping` flies it.
         closed_runtime: the closed-loop estimator's runtime (envs.flights.FlightConfig.estimator_runtime).
+        closed_rotation: where the closed-loop estimator's attitude comes from (envs.flights.FlightConfig.
+            estimator_rotation; the envs' default, the calibrated gyro's, or the model's).
         attention_variant: the checkpoint whose view attention is mapped ("" = off; needs cross-attention).
     """
 
@@ -109,6 +111,7 @@ class StressConfig:
     closed_max_steps: int | None = None
     closed_reference_shaping: bool = True
     closed_runtime: str = "onnx"
+    closed_rotation: str = DEFAULT_ESTIMATOR_ROTATION
     attention_variant: str = "tio_former"
 
     def __post_init__(self) -> None:
@@ -157,6 +160,9 @@ class StressConfig:
         if self.closed_runtime not in ESTIMATOR_RUNTIMES:
             raise ValueError(f"stress config closed_runtime={self.closed_runtime!r}; expected one of "
                              f"{', '.join(ESTIMATOR_RUNTIMES)}")
+        if self.closed_rotation not in ESTIMATOR_ROTATIONS:
+            raise ValueError(f"stress config closed_rotation={self.closed_rotation!r}; expected one of "
+                             f"{', '.join(ESTIMATOR_ROTATIONS)}")
         if self.closed_degradations and not self.scenes:
             raise ValueError("stress config: closed_degradations need at least one scene")
 
@@ -281,7 +287,7 @@ def plan(config: StressConfig) -> list[Cell]:
                 cells.extend(Cell("closed", ref, "", s, scene, ctx) for ref in config.closed_references)
                 cells.extend(Cell("closed", config.closed_variant, d, s, scene,
                                   ctx + (("checkpoint", ckpt[config.closed_variant]),
-                                         ("runtime", config.closed_runtime)))
+                                         ("runtime", config.closed_runtime), ("rotation", config.closed_rotation)))
                              for d in config.closed_degradations)
     if "views" in exps or "pixels" in exps:  # the zero-motion reference on the same segments
         cells.append(Cell("reference", "zero_motion", context=open_ctx))
@@ -351,7 +357,7 @@ def _closed_cell(cell: Cell, config: StressConfig) -> dict[str, Any]:
 
     ref = cell.variant in REFERENCE_SOURCES
     model = None if ref else _model(str(checkpoint_path(config, cell.variant)))
-    flight = FlightConfig(estimator_runtime=config.closed_runtime,
+    flight = FlightConfig(estimator_runtime=config.closed_runtime, estimator_rotation=config.closed_rotation,
                           action=ActionConfig(reference_shaping=config.closed_reference_shaping))
     env = make_env(CLOSED_ENV_ID, scene=cell.scene, state_source=cell.variant if ref else "estimator",
                    degradation=cell.degradation, max_episode_steps=config.closed_max_steps, model=model,
