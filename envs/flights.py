@@ -33,7 +33,8 @@ from envs.onboard import ACTION_DIM, ActionConfig, OnboardLoop, VelocityFilterCo
 from envs.rotations import quat_to_yaw
 from envs.scenes import SCENE_NAMES
 from envs.simulation import Frame, SimConfig, Simulation
-from envs.state_source import DEFAULT_ESTIMATOR_ROTATION, ESTIMATOR_ROTATIONS, ESTIMATOR_RUNTIMES, FrameBatch, make_state_source, STATE_SOURCES
+from envs.state_source import (DEFAULT_ESTIMATOR_ROTATION, ESTIMATOR_ROTATIONS, ESTIMATOR_RUNTIMES,
+                                FrameBatch, make_state_source, STATE_SOURCES)
 from envs.tasks import FLIGHT_BAND_M, check_band, make_task
 from envs.tof import STATUS_NEW, STATUS_VALID
 
@@ -62,7 +63,8 @@ class FlightConfig:
     max_obs_speed_mps: float = 5.0  # m/s, estimated velocities are clipped to this in the observation
     velocity_tau_s: float = 0.0  # s, low-pass on the estimator's frame-difference velocity (0 = none)
     estimator_runtime: str = "torch"  # torch | onnx | torchscript: where the estimator's model step runs (estimator.streaming)
-    # model | gyro: where the estimator's attitude increment comes from (estimator.streaming; gyro by default, envs.state_source)
+    # model | gyro: where the estimator's attitude increment comes from (estimator.streaming; gyro by default,
+    # envs.state_source)
     estimator_rotation: str = DEFAULT_ESTIMATOR_ROTATION
     action: ActionConfig = field(default_factory=ActionConfig)
     # The onboard cascade's gains and limits (envs.controller). Its max_tilt_deg bounds how hard the inner

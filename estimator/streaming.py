@@ -21,12 +21,14 @@ JIT, no extra dependency): the Python overhead of the eager module goes, the num
 The state has a fixed size whatever the flight's length: preprocessing grids, the model's bounded memory,
 the last IMU sample, the IMU offsets and the pose.
 
-With ``rotation="gyro"`` the attitude advances by the gyro window's own increment (estimator.strapdown's
-attitude pre-integration of the rates, less the at-rest offsets whatever the model's ``imu_calibration``)
-instead of the model's delta_phi (`gyro_delta_phi`); the model's delta_p is integrated on that attitude. After the at-rest
-calibration the gyro's error is its white noise and bias walk (0.00011 rad/s of residual offset, about 0.4 deg
-of heading a minute, envs/imu.py), while the model's own heading drifted 6-8 deg in 40 s of exploring
-(session 18): every degree of heading error turns 1.7 % of the distance flown into position error.
+With ``rotation="gyro"`` the attitude advances by the gyro window's own increment (`gyro_delta_phi`:
+estimator.strapdown's attitude pre-integration of the rates less the at-rest offsets, whatever the model's
+``imu_calibration``) instead of the model's delta_phi, and the model's delta_p is integrated on that attitude
+(an env whose model increment is not finite then keeps its position and still turns with the gyro). After the
+at-rest calibration the gyro errs by its white noise and residual offset (0.00011 rad/s, about 0.4 deg of
+heading a minute, estimator/imu_calibration.py), while the model's heading drifted 7.9 deg in 27 s of
+exploring the office (seed 3, session 18): every degree of heading error turns 1.7 % of the distance flown
+into position error.
 
 Invalid readings (no NaN or inf ever enters the state):
 - a non-finite range reads as no target (status 255, range 0), so it is imputed like any invalid zone;

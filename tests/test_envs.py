@@ -104,7 +104,8 @@ def test_gyro_rotation_holds_the_heading_of_a_turning_flight_to_the_calibrated_g
         env.reset(seed=2)
         for _ in range(30):  # 2 s turning at up to 0.8 rad/s (the untrained model's own rotation is noise)
             *_, info = env.step(np.array([0.0, 0.0, 0.0, 0.8], dtype=np.float32))
-        errors[rotation] = abs(float(np.angle(np.exp(1j * (quat_to_yaw(info["est_quat"]) - quat_to_yaw(info["gt_quat"]))))))
+        yaw_error = quat_to_yaw(info["est_quat"]) - quat_to_yaw(info["gt_quat"])
+        errors[rotation] = abs(float(np.angle(np.exp(1j * yaw_error))))
         env.close()
     assert errors["gyro"] < 0.005  # rad: the at-rest offset removed, the gyro's noise and the pre-integration left
     assert errors["model"] > 10 * errors["gyro"]

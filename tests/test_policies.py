@@ -350,7 +350,8 @@ def test_train_policy_cli_passes_the_reference_shaper_and_runtime_to_the_envs(mo
     assert main(["train-policy", "--env", "tio_gym/Waypoints-v0", "--action-max-speed", "0.6", "--out", str(tmp_path)]) == 0
     assert seen["flight_config"].action.max_speed_xy_mps == 0.6 and not seen["flight_config"].action.reference_shaping
     seen.clear()
-    assert main(["train-policy", "--env", "tio_gym/Waypoints-v0", "--estimator-rotation", "model", "--out", str(tmp_path)]) == 0
+    assert main(["train-policy", "--env", "tio_gym/Waypoints-v0", "--estimator-rotation", "model",
+                 "--out", str(tmp_path)]) == 0
     assert seen["flight_config"].estimator_rotation == "model"  # the paper's integration (the default is gyro)
     seen.clear()
     assert main(["train-policy", "--env", "tio_gym/Waypoints-v0", "--out", str(tmp_path)]) == 0

@@ -331,8 +331,8 @@ def train_policy_cmd(args: argparse.Namespace) -> dict[str, Any]:
     env_kwargs: dict[str, Any] = {"state_source": args.state_source, "scene": scenes[0] if len(scenes) == 1 else scenes,
                                   "degradation": args.degradation, "tof_obs": args.tof_obs,
                                   "action_mode": args.action_mode, "max_episode_steps": args.max_steps}
-    if args.estimator_runtime != "torch" or args.estimator_rotation != DEFAULT_ESTIMATOR_ROTATION or args.reference_shaping \
-            or args.action_max_speed is not None:
+    if args.estimator_runtime != "torch" or args.estimator_rotation != DEFAULT_ESTIMATOR_ROTATION \
+            or args.reference_shaping or args.action_max_speed is not None:
         from envs.flights import FlightConfig
         from tio_gym.fly import action_config
 

@@ -2,8 +2,8 @@
 
 One closed-loop waypoint episode in the office scene (tio_gym/Waypoints-v0, reset seed SEED), flown
 three times by the waypoint follower (policies.waypoint) with the same waypoints: on the shipped
-streaming TIO-Former estimate (on the calibrated gyro's attitude, the envs' default), on ground truth (the ceiling: a motion-capture lab) and on IMU dead
-reckoning (the floor), each with the onboard loop's reference shaper on (envs.onboard.ActionConfig:
+streaming TIO-Former estimate (on the calibrated gyro's attitude, the envs' default), on ground
+truth (the ceiling: a motion-capture lab) and on IMU dead reckoning (the floor), each with the onboard loop's reference shaper on (envs.onboard.ActionConfig:
 acceleration 1.5 m/s^2, jerk 3 m/s^3, the collector's bounds), so that the flight stays inside the motion
 the estimator was trained on, and the onboard velocity filter each source flies with by default
 (envs.flights.SOURCE_VELOCITY_FILTERS). The policy and the onboard inner loop see only the chosen estimate; success,

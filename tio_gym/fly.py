@@ -241,7 +241,8 @@ def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int
         progress: bool = True, estimator_runtime: str = "torch", max_tilt_deg: float | None = None,
         max_speed_mps: float | None = None, velocity_tau_s: float = 0.0,
         reference_shaping: bool = False, velocity_filter: VelocityFilterConfig | None = None,
-        action_max_speed_mps: float | None = None, estimator_rotation: str = DEFAULT_ESTIMATOR_ROTATION) -> dict[str, Any]:
+        action_max_speed_mps: float | None = None,
+        estimator_rotation: str = DEFAULT_ESTIMATOR_ROTATION) -> dict[str, Any]:
     """Fly `episodes` episodes of `policy` in `env_id` and write the report (module docstring); returns it.
 
     model: a TIOFormer for the estimator state source (default: the shipped checkpoint, or the one at

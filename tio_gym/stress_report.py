@@ -181,7 +181,8 @@ def report_markdown(config: StressConfig, summary: dict[str, Any]) -> str:
         lines += ["## Closed loop: the waypoint follower on the estimate", "",
                   f"`{CLOSED_ENV_ID}`, scenes {', '.join(config.scenes)}, {config.closed_episodes} episode(s) per "
                   f"scene and seed, reference shaping {'on' if config.closed_reference_shaping else 'off'}, "
-                  f"estimator runtime {config.closed_runtime}, attitude from the {config.closed_rotation}. Success: every waypoint reached within 0.25 m "
+                  f"estimator runtime {config.closed_runtime}, attitude from the {config.closed_rotation}. "
+                  "Success: every waypoint reached within 0.25 m "
                   "(true position).", "",
                   "| state source | degradation | success (%) | crash (%) | median final error (m) | ATE of the "
                   "estimate (m) | episodes |", "| --- | --- | --- | --- | --- | --- | --- |"]
