@@ -125,7 +125,8 @@ class FlightBatch:
     """B flights of one task (module docstring). Arguments as the envs' (envs.tio_env); `scene` may also be a
     sequence of scene names, at most num_envs of them, flown round-robin over the slots."""
 
-    def __init__(self, num_envs: int, task: str, scene: str | Sequence[str] = "empty_room", state_source: str = "estimator",
+    def __init__(self, num_envs: int, task: str, scene: str | Sequence[str] = "empty_room",
+                 state_source: str = "estimator",
                  degradation: str | Degradation | None = "", action_mode: str = "velocity", tof_obs: bool = False,
                  max_episode_steps: int = 300, model: Any = None, scene_seed: int = 0,
                  scene_params: dict | None = None, task_params: dict | None = None,

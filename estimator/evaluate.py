@@ -19,7 +19,7 @@ from estimator.metrics import aggregate, conditional_agreement, increment_agreem
 from estimator.imu_calibration import model_imu
 from estimator.model import GRAVITY_M_S2, TIOFormer
 from estimator.strapdown import FRAME_DT_S, strapdown
-from estimator.streaming import gyro_delta_phi
+from estimator.streaming import ROTATIONS, gyro_delta_phi
 
 Degrade = Callable[[np.ndarray, np.ndarray, np.random.Generator], tuple[np.ndarray, np.ndarray]]
 # Non-learned references: IMU strapdown dead reckoning, and "zero_motion" (the pose held at the start:
@@ -171,7 +171,7 @@ def evaluate(
             raise ValueError("ToF degradations and input ablations apply to a model, not to the references")
     elif not isinstance(estimator, TIOFormer):
         raise ValueError(f"estimator must be a TIOFormer or one of {ESTIMATORS}, got {type(estimator).__name__}")
-    if rotation not in ("model", "gyro") or (rotation == "gyro" and isinstance(estimator, str)):
+    if rotation not in ROTATIONS or (rotation == "gyro" and isinstance(estimator, str)):
         raise ValueError(f"rotation={rotation!r}: expected 'model', or 'gyro' for a model")
     if ablate is not None and ablate not in INPUT_ABLATIONS:
         raise ValueError(f"input ablation {ablate!r}; expected one of {INPUT_ABLATIONS}")

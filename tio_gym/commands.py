@@ -234,6 +234,12 @@ def _task_params(text: str | None) -> dict[str, Any] | None:
     return value
 
 
+def _estimator_rotation_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--estimator-rotation", choices=list(ESTIMATOR_ROTATIONS), default=DEFAULT_ESTIMATOR_ROTATION,
+                   help="where the estimator's attitude increment comes from: gyro (default: the at-rest calibrated "
+                        "gyro window, with the model's translation) or model (the paper's: the model's delta_phi)")
+
+
 def _fly_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--env", required=True, help="tio_gym/Hover-v0, tio_gym/Waypoints-v0 or tio_gym/Explore-v0")
     p.add_argument("--policy", required=True, help="waypoint, explore or the path of a stable-baselines3 .zip")
@@ -249,9 +255,7 @@ def _fly_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plots", type=int, default=4, help="episodes to plot (default 4)")
     p.add_argument("--estimator-runtime", choices=list(ESTIMATOR_RUNTIMES), default="torch",
                    help="where the estimator's model step runs (default torch; torchscript and onnx are faster)")
-    p.add_argument("--estimator-rotation", choices=list(ESTIMATOR_ROTATIONS), default=DEFAULT_ESTIMATOR_ROTATION,
-                   help="where the estimator's attitude increment comes from: gyro (default: the at-rest calibrated "
-                        "gyro window, with the model's translation) or model (the paper's: the model's delta_phi)")
+    _estimator_rotation_arg(p)
     p.add_argument("--max-tilt-deg", type=_positive_float, default=None,
                    help="the onboard loop's limit on the commanded tilt in degrees (default 35; the attitude "
                         "overshoots it by a few): lower keeps the flight nearer the estimator's training envelope "
@@ -312,9 +316,7 @@ def _train_policy_args(p: argparse.ArgumentParser) -> None:
                    help="TIO-Former checkpoint for --state-source estimator (default: the shipped one)")
     p.add_argument("--estimator-runtime", choices=list(ESTIMATOR_RUNTIMES), default="torch",
                    help="where the estimator's model step runs (default torch; torchscript and onnx are faster)")
-    p.add_argument("--estimator-rotation", choices=list(ESTIMATOR_ROTATIONS), default=DEFAULT_ESTIMATOR_ROTATION,
-                   help="where the estimator's attitude increment comes from: gyro (default: the at-rest calibrated "
-                        "gyro window, with the model's translation) or model (the paper's: the model's delta_phi)")
+    _estimator_rotation_arg(p)
     p.add_argument("--reference-shaping", action="store_true",
                    help="velocity actions through the onboard loop's bounded reference shaper (as fly's option): "
                         "fly the policy with it too")
