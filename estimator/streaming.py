@@ -343,13 +343,13 @@ class StreamingOdometry:
         raw_imu = imu_t
         imu_t = model_imu(imu_t, self._imu_offset, self.model.config.imu_calibration)
 
-        had_prev = self._pre.has_prev.cpu().numpy()
-        dp_t, dphi_t, alpha, self._mem, filled = self._step(range_m, a, imu_t, self._pre, self._mem)
-        self._pre = preprocess.ImputeState(filled, a, torch.ones_like(self._pre.has_prev))
+        pre = self._pre
+        dp_t, dphi_t, alpha, self._mem, filled = self._step(range_m, a, imu_t, pre, self._mem)
+        self._pre = preprocess.ImputeState(filled, a, torch.ones_like(pre.has_prev))
         dp, dphi = dp_t.to(torch.float64).cpu().numpy(), dphi_t.to(torch.float64).cpu().numpy()
         if self.rotation == "gyro":  # the first frame after a reset keeps its zero increment
             gyro = (raw_imu.to(torch.float64) - self._imu_offset.to(torch.float64)[:, None]).cpu().numpy()
-            dphi = np.where(had_prev[:, None], gyro_delta_phi(gyro), 0.0)
+            dphi = np.where(pre.has_prev.cpu().numpy()[:, None], gyro_delta_phi(gyro), 0.0)
         self._pos, self._quat = integrate_np(self._pos, self._quat, dp, dphi)
         attn = None if alpha is None else alpha.to(torch.float64).cpu().numpy()
         return Estimate(self._pos.copy(), self._quat.copy(), dp, dphi, attn)
