@@ -7,13 +7,16 @@ The graph is one streaming step with the memory as explicit inputs and outputs:
 Shapes are fixed for the given batch (default 1) unless dynamic_batch=True. The pose integration stays
 outside the graph, on the host, and by default so does the preprocessing (imputation, gated difference).
 
-With ``preprocessing=True`` the graph is the whole of estimator.streaming.frame_step: it starts one stage
-earlier, from the reliability-masked ranges, holds the causal imputation and the gated difference as well,
-and guards the state (an env without a previous frame or with a non-finite increment gets zero deltas and
-keeps its memory):
-    inputs  range_m (B, 6, 8, 8) [m], A (B, 6, 8, 8), imu (B, 8, 6), in_prev_filled (B, 6, 8, 8) [m],
-            in_prev_A (B, 6, 8, 8), in_has_prev (B,) bool, then the state tensors in_<name>
-    outputs delta_p, delta_phi, out_prev_filled (the imputed grids of this frame), then out_<name>
+With ``preprocessing=True`` the graph is the whole of estimator.streaming.frame_step: it starts from the
+sensor's readings, holds the reliability mask, the model's IMU calibration, the causal imputation and the gated
+difference as well, and guards the state (an env without a previous frame or with a non-finite increment gets
+zero deltas and keeps its memory):
+    inputs  range_mm (B, 6, 8, 8) [mm] and status (B, 6, 8, 8) codes, both float (non-finite: no target),
+            imu (B, 8, 6) as measured, imu_offset (B, 6) (read only by a model calibrated at rest; the exporter
+            drops it otherwise), in_prev_filled (B, 6, 8, 8) [m], in_prev_A (B, 6, 8, 8), in_has_prev (B,)
+            bool, then the state tensors in_<name>
+    outputs delta_p, delta_phi, out_prev_filled (the imputed grids of this frame), out_prev_A, out_has_prev,
+            then out_<name>
 the form StreamingOdometry's onnx and torchscript runtimes run, one call per frame.
 """
 
@@ -37,8 +40,8 @@ OPSET = 17
 class StepGraph(nn.Module):
     """The streaming step with the memory as explicit tensors, the form ONNX export and the TorchScript
     runtime trace: (x, imu, [view_valid], *state) -> (delta_p, delta_phi, *next state), or with
-    ``preprocessing`` (range_m, A, imu, prev_filled, prev_A, has_prev, *state) -> (delta_p, delta_phi,
-    filled, *next state) (module docstring)."""
+    ``preprocessing`` (range_mm, status, imu, imu_offset, prev_filled, prev_A, has_prev, *state) -> (delta_p,
+    delta_phi, filled, A, has_prev, *next state) (module docstring)."""
 
     def __init__(self, model: TIOFormer, names: tuple[str, ...], preprocessing: bool = False):
         super().__init__()
@@ -47,11 +50,11 @@ class StepGraph(nn.Module):
 
     def forward(self, *inputs):
         if self.preprocessing:
-            range_m, a, imu, prev_filled, prev_a, has_prev = inputs[:6]
-            memory = MemoryState(dict(zip(self.names, inputs[6:])))
-            dp, dphi, _, new, filled = frame_step(self.model, range_m, a, imu,
-                                                  ImputeState(prev_filled, prev_a, has_prev), memory)
-            return (dp, dphi, filled) + tuple(new[n] for n in self.names)
+            range_mm, status, imu, imu_offset, prev_filled, prev_a, has_prev = inputs[:7]
+            memory = MemoryState(dict(zip(self.names, inputs[7:])))
+            dp, dphi, _, new, pre = frame_step(self.model, range_mm, status, imu, imu_offset,
+                                               ImputeState(prev_filled, prev_a, has_prev), memory)
+            return (dp, dphi, pre.prev_filled, pre.prev_A, pre.has_prev) + tuple(new[n] for n in self.names)
         x, imu = inputs[:2]
         view_valid, state = (inputs[2], inputs[3:]) if self.masked else (None, inputs[2:])
         dp, dphi, _, new = self.model._step(x, imu, MemoryState(dict(zip(self.names, state))), view_valid)
@@ -78,9 +81,10 @@ def step_signature(model: TIOFormer, batch_size: int, preprocessing: bool = Fals
     memory = tuple(state[n] for n in names)
     if preprocessing:
         has_prev = torch.zeros(batch_size, dtype=torch.bool, device=p.device)
-        args = (grid, grid.clone(), imu, grid.clone(), grid.clone(), has_prev) + memory
-        inputs = ["range_m", "A", "imu", "in_prev_filled", "in_prev_A", "in_has_prev"]
-        outputs = ["delta_p", "delta_phi", "out_prev_filled"]
+        offset = torch.zeros(batch_size, 6, device=p.device)
+        args = (grid, grid.clone(), imu, offset, grid.clone(), grid.clone(), has_prev) + memory
+        inputs = ["range_mm", "status", "imu", "imu_offset", "in_prev_filled", "in_prev_A", "in_has_prev"]
+        outputs = ["delta_p", "delta_phi", "out_prev_filled", "out_prev_A", "out_has_prev"]
     else:
         x = torch.zeros(batch_size, 6, 3, 8, 8, device=p.device)
         extra = (torch.ones(batch_size, 6, dtype=torch.bool, device=p.device),) if _extra_inputs(model) else ()

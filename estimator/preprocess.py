@@ -80,23 +80,27 @@ def raw_to_metric(range_mm, status) -> tuple[torch.Tensor, torch.Tensor]:
     status = torch.as_tensor(np.asarray(status) if not isinstance(status, torch.Tensor) else status)
     if range_mm.shape != status.shape:
         raise ValueError(f"range_mm shape {tuple(range_mm.shape)} != status shape {tuple(status.shape)}")
-    r = range_mm.to(torch.float32)
-    finite = torch.isfinite(r)
-    r = torch.where(finite, r, torch.zeros_like(r)) * MM_TO_M
-    st = torch.where(finite, status.to(torch.int64), torch.full_like(status, STATUS_NO_TARGET, dtype=torch.int64))
-    return r, reliability(r, st)
+    return metric_reliability(range_mm.to(torch.float32), status)
+
+
+def metric_reliability(range_mm: torch.Tensor, status: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """`raw_to_metric` on tensors without conversion or checks (traced into the streaming graphs):
+    range_mm float [mm], status codes (integer or float; a non-finite code is no target), same shape.
+    A non-finite range reads 0 m, which the window of Eq. 2 excludes (A = 0)."""
+    r = torch.where(torch.isfinite(range_mm), range_mm, torch.zeros_like(range_mm)) * MM_TO_M
+    return r, reliability(r, status)
 
 
 def reliability(range_m: torch.Tensor, status: torch.Tensor) -> torch.Tensor:
-    """Reliability mask A (Eq. 2), same shape and float dtype as range_m [m]; status: integer codes."""
+    """Reliability mask A (Eq. 2), same shape and float dtype as range_m [m]; status: integer codes, or floats
+    holding them (compared as they are: a NaN code is no code, A = 0)."""
     if not isinstance(range_m, torch.Tensor) or not isinstance(status, torch.Tensor):
         raise ValueError("reliability expects torch tensors for range_m and status")
     if range_m.shape != status.shape:
         raise ValueError(f"range_m shape {tuple(range_m.shape)} != status shape {tuple(status.shape)}")
     dtype = range_m.dtype if range_m.is_floating_point() else torch.float32
     in_window = (range_m >= RANGE_MIN_M) & (range_m <= RANGE_MAX_M)  # False for NaN
-    s = status.to(torch.int64)
-    w = torch.where(s == STATUS_VALID, 1.0, torch.where(s == STATUS_NEW, WEIGHT_NEW, 0.0)).to(dtype)
+    w = torch.where(status == STATUS_VALID, 1.0, torch.where(status == STATUS_NEW, WEIGHT_NEW, 0.0)).to(dtype)
     return w * in_window.to(dtype)
 
 

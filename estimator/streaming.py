@@ -11,11 +11,11 @@ The first step after a reset of an env only fills its previous frame and returns
 For a model with ``imu_calibration="at_rest"`` that first frame's IMU window, taken at rest, also gives the
 env's IMU offsets (estimator.imu_calibration), removed from every later window until the next reset;
 ``reset(..., imu_offset=...)`` gives them instead, for a stream that starts mid-flight.
-The per-frame work after the input handling (`frame_step`: imputation, gated difference, model step and the
-state guard below) is one call. With ``runtime="onnx"`` it runs in ONNX Runtime (the estimator.export
-graph with preprocessing=True for this batch size, one thread) instead of PyTorch: the same numbers up to
-float32 rounding, several times faster on a CPU, without the view attention (``Estimate.view_attn`` is
-None). ``runtime="torchscript"`` runs the same traced graph as a frozen TorchScript module (PyTorch's own
+The per-frame work after the input handling (`frame_step`: reliability mask, IMU calibration, imputation, gated
+difference, model step and the state guard below) is one call. With ``runtime="onnx"`` it runs in ONNX Runtime
+(the estimator.export graph with preprocessing=True for this batch size, one thread) instead of PyTorch: the same
+numbers up to float32 rounding, several times faster on a CPU, without the view attention (``Estimate.view_attn``
+is None). ``runtime="torchscript"`` runs the same traced graph as a frozen TorchScript module (PyTorch's own
 JIT, no extra dependency): the Python overhead of the eager module goes, the numbers are again those of
 ``torch`` up to float32 rounding, and the view attention is again not returned.
 The state has a fixed size whatever the flight's length: preprocessing grids, the model's bounded memory,
@@ -66,28 +66,23 @@ class Estimate:
     view_attn: np.ndarray | None = None
 
 
-def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) from xyzw quaternions (..., 4), float64."""
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    r = np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], axis=-1)
-    return r.reshape(q.shape[:-1] + (3, 3))
+# xyzw Hamilton products as 4x4 matrices: a * b = quat_left_np(a) @ b = quat_right_np(b) @ a. A whole product
+# is one fancy index and one multiply, and chains of them are matmuls: a fraction of the per-component numpy calls
+# on the few quaternions of a streaming step (measured: integrate_np 86 -> 38 us, gyro_delta_phi 128 -> 61 us).
+_QUAT_IDX = np.array([[3, 2, 1, 0], [2, 3, 0, 1], [1, 0, 3, 2], [0, 1, 2, 3]])
+_QUAT_LEFT_SIGN = np.array([[1.0, -1.0, 1.0, 1.0], [1.0, 1.0, -1.0, 1.0], [-1.0, 1.0, 1.0, 1.0], [-1.0, -1.0, -1.0, 1.0]])
+_QUAT_RIGHT_SIGN = np.array([[1.0, 1.0, -1.0, 1.0], [-1.0, 1.0, 1.0, 1.0], [1.0, -1.0, 1.0, 1.0], [-1.0, -1.0, -1.0, 1.0]])
+_QUAT_CONJ = np.array([-1.0, -1.0, -1.0, 1.0])
 
 
-def quat_multiply_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a * b of xyzw quaternions (..., 4) (rotation b applied first, in a's frame)."""
-    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
-    out[..., 0] = aw * bx + ax * bw + ay * bz - az * by
-    out[..., 1] = aw * by - ax * bz + ay * bw + az * bx
-    out[..., 2] = aw * bz + ax * by - ay * bx + az * bw
-    out[..., 3] = aw * bw - ax * bx - ay * by - az * bz
-    return out
+def quat_left_np(a: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) matrices L(a) with a * b = L(a) @ b for xyzw quaternions a (..., 4)."""
+    return a[..., _QUAT_IDX] * _QUAT_LEFT_SIGN
+
+
+def quat_right_np(b: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) matrices R(b) with a * b = R(b) @ a for xyzw quaternions b (..., 4)."""
+    return b[..., _QUAT_IDX] * _QUAT_RIGHT_SIGN
 
 
 def rotvec_to_quat_np(phi: np.ndarray) -> np.ndarray:
@@ -121,16 +116,20 @@ def gyro_delta_phi(imu: np.ndarray, frame_dt: float = FRAME_DT_S) -> np.ndarray:
     w0, w1 = w[..., :-1, :3], w[..., 1:, :3]
     cross = w0[..., [1, 2, 0]] * w1[..., [2, 0, 1]] - w0[..., [2, 0, 1]] * w1[..., [1, 2, 0]]
     q = rotvec_to_quat_np(0.5 * (w0 + w1) * h + cross * (h * h / 12.0))  # (..., S-1, 4), in time order
-    while q.shape[-2] > 1:  # ordered pairwise products: log2(S-1) vectorised steps
-        odd = q[..., -1:, :] if q.shape[-2] % 2 else q[..., :0, :]
-        q = np.concatenate([quat_multiply_np(q[..., 0:-1:2, :], q[..., 1::2, :]), odd], axis=-2)
-    return quat_to_rotvec_np(q[..., 0, :])
+    left = quat_left_np(q[..., :-1, :])
+    prod = left[..., 0, :, :]
+    for k in range(1, left.shape[-3]):  # L(q_0) L(q_1) ... L(q_{S-3}), in time order
+        prod = prod @ left[..., k, :, :]
+    return quat_to_rotvec_np((prod @ q[..., -1, :, None])[..., 0])
 
 
 def integrate_np(pos: np.ndarray, quat: np.ndarray, dp: np.ndarray, dphi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 1 in float64: p_t = p_{t-1} + R_{t-1} dp, q_t = q_{t-1} * Exp(dphi) (normalised, w >= 0)."""
-    pos = pos + np.einsum("...ij,...j->...i", quat_to_matrix_np(quat), dp)
-    q = quat_multiply_np(quat, rotvec_to_quat_np(dphi))
+    unit = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
+    left = quat_left_np(unit)
+    rot = (left @ quat_right_np(unit * _QUAT_CONJ))[..., :3, :3]  # R_{t-1}: v -> q v q*
+    pos = pos + (rot @ dp[..., None])[..., 0]
+    q = (left @ rotvec_to_quat_np(dphi)[..., None])[..., 0]
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     return pos, np.where(q[..., 3:] < 0, -q, q)
 
@@ -156,23 +155,26 @@ RUNTIMES = ("torch", "onnx", "torchscript")
 ROTATIONS = ("model", "gyro")
 
 
-def frame_step(model: TIOFormer, range_m: torch.Tensor, a: torch.Tensor, imu: torch.Tensor,
-               pre: preprocess.ImputeState, mem: MemoryState):
-    """One frame for every env after the host-side input handling: the causal preprocessing, the model step
-    and the guard of the module docstring (an env without a previous frame, or whose increment is not
-    finite, gets zero deltas and keeps its memory).
+def frame_step(model: TIOFormer, range_mm: torch.Tensor, status: torch.Tensor, imu: torch.Tensor,
+               imu_offset: torch.Tensor, pre: preprocess.ImputeState, mem: MemoryState):
+    """One frame for every env after the host-side input handling: the reliability mask (Eq. 2), the IMU
+    calibration of the model, the causal preprocessing, the model step and the guard of the module docstring
+    (an env without a previous frame, or whose increment is not finite, gets zero deltas and keeps its memory).
 
-    range_m, a: (B, 6, 8, 8) reliability-masked ranges [m] and weights; imu (B, 8, 6) as the model takes it.
-    Returns (delta_p (B, 3) [m], delta_phi (B, 3) [rad], view_attn or None, next memory, the imputed grids of
-    this frame (B, 6, 8, 8) [m]). Eager for runtime="torch"; the other runtimes run its trace
+    range_mm: (B, 6, 8, 8) float [mm] (non-finite: no target); status: (B, 6, 8, 8) codes (integer or float,
+    non-finite: no target); imu: (B, 8, 6) finite windows as measured; imu_offset: (B, 6) the envs' at-rest
+    offsets (estimator.imu_calibration). Returns (delta_p (B, 3) [m], delta_phi (B, 3) [rad], view_attn or None,
+    next memory, next preprocessing state). Eager for runtime="torch"; the other runtimes run its trace
     (estimator.export.StepGraph with preprocessing=True).
     """
+    range_m, a = preprocess.metric_reliability(range_mm, status)
+    imu = model_imu(imu, imu_offset, model.config.imu_calibration)
     x, new_pre = preprocess.preprocess_step(range_m, a, pre)
     dp, dphi, alpha, new_mem = model._step(x, imu, mem, preprocess.view_validity(a))
     ok = pre.has_prev & torch.isfinite(dp).all(-1) & torch.isfinite(dphi).all(-1)
     okc = ok.unsqueeze(-1)
     dp, dphi = torch.where(okc, dp, torch.zeros_like(dp)), torch.where(okc, dphi, torch.zeros_like(dphi))
-    return dp, dphi, alpha, new_mem.where(ok, mem), new_pre.prev_filled
+    return dp, dphi, alpha, new_mem.where(ok, mem), new_pre
 
 
 class _TorchScriptStep:
@@ -194,9 +196,10 @@ class _TorchScriptStep:
             traced = torch.jit.trace(StepGraph(model.eval(), self.names, preprocessing=True), args, check_trace=False)
             self.graph = torch.jit.optimize_for_inference(torch.jit.freeze(traced.eval()))
 
-    def __call__(self, range_m, a, imu, pre: preprocess.ImputeState, mem: MemoryState):
-        out = self.graph(range_m, a, imu, pre.prev_filled, pre.prev_A, pre.has_prev, *(mem[n] for n in self.names))
-        return out[0], out[1], None, MemoryState(dict(zip(self.names, out[3:]))), out[2]
+    def __call__(self, range_mm, status, imu, imu_offset, pre: preprocess.ImputeState, mem: MemoryState):
+        out = self.graph(range_mm, status, imu, imu_offset, pre.prev_filled, pre.prev_A, pre.has_prev,
+                         *(mem[n] for n in self.names))
+        return out[0], out[1], None, MemoryState(dict(zip(self.names, out[5:]))), preprocess.ImputeState(*out[2:5])
 
 
 class _OnnxStep:
@@ -219,13 +222,16 @@ class _OnnxStep:
         with tempfile.TemporaryDirectory() as tmp:  # the session keeps the graph in memory
             path = export_onnx(model.cpu(), Path(tmp) / "step.onnx", batch_size=batch_size, preprocessing=True)
             self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        # The exporter drops inputs the graph does not read (imu_offset of a model without IMU calibration).
+        self._inputs = frozenset(i.name for i in self.session.get_inputs())
 
-    def __call__(self, range_m, a, imu, pre: preprocess.ImputeState, mem: MemoryState):
-        inputs = {"range_m": range_m, "A": a, "imu": imu, "in_prev_filled": pre.prev_filled, "in_prev_A": pre.prev_A,
-                  "in_has_prev": pre.has_prev} | {f"in_{n}": mem[n] for n in self.names}
-        feeds = {k: np.ascontiguousarray(v.numpy()) for k, v in inputs.items()}
-        out = [torch.from_numpy(o) for o in self.session.run(None, feeds)]
-        return out[0], out[1], None, MemoryState(dict(zip(self.names, out[3:]))), out[2]
+    def __call__(self, range_mm, status, imu, imu_offset, pre: preprocess.ImputeState, mem: MemoryState):
+        inputs = {"range_mm": range_mm, "status": status, "imu": imu, "imu_offset": imu_offset,
+                  "in_prev_filled": pre.prev_filled, "in_prev_A": pre.prev_A, "in_has_prev": pre.has_prev} \
+            | {f"in_{n}": mem[n] for n in self.names}
+        out = self.session.run(None, {k: v.numpy() for k, v in inputs.items() if k in self._inputs})
+        out = [torch.from_numpy(o) for o in out]
+        return out[0], out[1], None, MemoryState(dict(zip(self.names, out[5:]))), preprocess.ImputeState(*out[2:5])
 
 
 class StreamingOdometry:
@@ -330,25 +336,19 @@ class StreamingOdometry:
         r = _as_tensor("range_mm", range_mm, (b, 6, 8, 8))
         s = _as_tensor("status", status, (b, 6, 8, 8))
         imu_t = _as_tensor("imu", imu, (b, 8, 6)).to(self._device, self._dtype)
-        if s.is_floating_point():
-            s = torch.where(torch.isfinite(s), s, torch.full_like(s, preprocess.STATUS_NO_TARGET))
-        range_m, a = preprocess.raw_to_metric(r, s.to(torch.int64))
-        range_m, a = range_m.to(self._device, self._dtype), a.to(self._device, self._dtype)
         imu_t = self._clean_imu(imu_t)
         new = ~self._calibrated
         if bool(new.any()):  # the first window after a reset, at rest: the env's IMU offsets
             read = torch.as_tensor(imu_rest_offset(imu_t.cpu().numpy()), dtype=self._dtype, device=self._device)
             self._imu_offset = torch.where(new[:, None], read, self._imu_offset)
             self._calibrated = torch.ones_like(self._calibrated)
-        raw_imu = imu_t
-        imu_t = model_imu(imu_t, self._imu_offset, self.model.config.imu_calibration)
 
         pre = self._pre
-        dp_t, dphi_t, alpha, self._mem, filled = self._step(range_m, a, imu_t, pre, self._mem)
-        self._pre = preprocess.ImputeState(filled, a, torch.ones_like(pre.has_prev))
+        dp_t, dphi_t, alpha, self._mem, self._pre = self._step(
+            r.to(self._device, self._dtype), s.to(self._device, self._dtype), imu_t, self._imu_offset, pre, self._mem)
         dp, dphi = dp_t.to(torch.float64).cpu().numpy(), dphi_t.to(torch.float64).cpu().numpy()
         if self.rotation == "gyro":  # the first frame after a reset keeps its zero increment
-            gyro = (raw_imu.to(torch.float64) - self._imu_offset.to(torch.float64)[:, None]).cpu().numpy()
+            gyro = (imu_t.to(torch.float64) - self._imu_offset.to(torch.float64)[:, None]).cpu().numpy()
             dphi = np.where(pre.has_prev.cpu().numpy()[:, None], gyro_delta_phi(gyro), 0.0)
         self._pos, self._quat = integrate_np(self._pos, self._quat, dp, dphi)
         attn = None if alpha is None else alpha.to(torch.float64).cpu().numpy()

@@ -19,6 +19,14 @@ def test_reliability_follows_eq2_bounds_and_status_weights():
     assert a.tolist() == [0.0, 1.0, 1.0, 1.0, 0.0, 0.5, 0.0, 0.0, 0.0]
 
 
+def test_reliability_reads_float_codes_and_a_nan_code_as_no_target():
+    d = torch.full((5,), 2.0)
+    s = torch.tensor([0.0, 10.0, 255.0, float("nan"), float("inf")])
+    assert pp.reliability(d, s).tolist() == [1.0, 0.5, 0.0, 0.0, 0.0]
+    r, a = pp.metric_reliability(torch.tensor([1500.0, float("inf"), float("nan")]), torch.zeros(3))
+    assert r.tolist() == pytest.approx([1.5, 0.0, 0.0]) and a.tolist() == [1.0, 0.0, 0.0]
+
+
 def test_raw_to_metric_converts_millimetres_and_rejects_non_finite():
     r_mm = np.full((1, 6, 8, 8), 1234, dtype=np.uint16)
     st = np.zeros((1, 6, 8, 8), dtype=np.uint8)
