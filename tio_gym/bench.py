@@ -126,7 +126,27 @@ def estimator_step_latency(steps: int = 5000) -> list[Figure]:
     figs.append(Figure("ONNX Runtime step P95 (1 thread)", res["ort_step_ms_p95"], "ms", "<= 0.5 ms",
                        res["ort_step_ms_p95"] <= 0.5,
                        f"{steps} steps: mean {res['ort_step_ms_mean']:.3f} ms; model step only (no preprocessing)"))
+    figs.append(weight_read_floor(model))
     return figs
+
+
+def weight_read_floor(model: Any, reps: int = 500) -> Figure:
+    """The time one core takes to read every weight matrix of `model` once, as the matrix-vector products of
+    a batch-1 step do (numpy float32, each matrix times one vector, in parameter order; median of `reps`
+    passes): a floor under any float32 runtime's step, whose weights exceed a core's L2 cache."""
+    mats = [p.detach().cpu().float().numpy().reshape(p.shape[0], -1) for p in model.parameters() if p.dim() >= 2]
+    vecs = [np.ones(m.shape[1], dtype=np.float32) for m in mats]
+    nbytes = sum(m.nbytes for m in mats)
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        for m, v in zip(mats, vecs):
+            m @ v
+        times.append(time.perf_counter() - t0)
+    ms = 1e3 * float(np.median(times))
+    return Figure("weight read floor of a batch-1 step (1 core)", ms, "ms", "reported", True,
+                  f"{len(mats)} weight matrices, {nbytes / 2**20:.2f} MiB float32, read once each: "
+                  f"{nbytes / (ms * 1e-3) / 1e9:.1f} GB/s")
 
 
 def estimator_memory_bound(long_steps: int = 10_000) -> list[Figure]:
