@@ -67,6 +67,7 @@ def summarise(config: StressConfig, cells: list[Cell], done: dict[str, dict[str,
         out["views_headline"] = {
             v: {"fusion": VARIANTS[v].model.fusion,
                 "mean_rel_ate_pct": float(np.mean([r["rel_ate_pct"]["mean"] for r in t["rows"][1:]])),
+                "mean_ate_increase_m": float(np.mean([r["ate_p"]["mean"] - t["clean_ate_p"] for r in t["rows"][1:]])),
                 "mean_failure_pct": float(np.mean([r["failure_pct"]["mean"] for r in t["rows"][1:]]))}
             for v, t in out["views"].items()}
     if "pixels" in out:
@@ -157,7 +158,7 @@ def report_markdown(config: StressConfig, summary: dict[str, Any]) -> str:
                          f"{'-' if paper is None else f'{paper:.0f}'} | {h['mean_failure_pct']:.1f} |")
         ref_ate = summary["reference"]["ate_p"] if "reference" in summary else None
         clean = {v: t["clean_ate_p"] for v, t in summary["views"].items()}
-        lines += ["", _views_verdict(head, clean, ref_ate), ""]
+        lines += ["", _views_verdict(head, clean, ref_ate), "", _views_absolute(head, summary["views"]), ""]
         if "reference" in summary:
             ref = summary["reference"]["ate_p"]
             lines += ["Clean ATE against holding still: " + "; ".join(
@@ -246,6 +247,20 @@ def _views_verdict(head: dict[str, dict[str, float]], clean: dict[str, float], r
                        "little ToF information to lose; its small increase reflects what it has not learnt, "
                        "not robustness.")
     return text + "The direction agrees with the paper."
+
+
+def _views_absolute(head: dict[str, dict[str, float]], views: dict[str, dict[str, Any]]) -> str:
+    """The lost-view comparison in metres: a relative increase divides by each model's own clean ATE, so the
+    model with the lower clean ATE shows a larger relative increase for the same metres lost."""
+    ca = [v for v, h in head.items() if h["fusion"] == "cross_attention"]
+    cc = [v for v, h in head.items() if h["fusion"] == "concat"]
+    if not (ca and cc):
+        return ""
+    rows_a, rows_c = views[ca[0]]["rows"][1:], views[cc[0]]["rows"][1:]
+    lower = sum(ra["ate_p"]["mean"] < rc["ate_p"]["mean"] for ra, rc in zip(rows_a, rows_c))
+    return (f"In metres: the cross-attention model's ATE is the lower in {lower} of {len(rows_a)} degraded cells "
+            f"(mode x K); its mean ATE increase is {100 * head[ca[0]]['mean_ate_increase_m']:.1f} cm against "
+            f"{100 * head[cc[0]]['mean_ate_increase_m']:.1f} cm for concatenation.")
 
 
 def _pixels_verdict(head: dict[str, dict[str, Any]], clean: dict[str, float], reference: float | None) -> str:
