@@ -159,53 +159,17 @@ class EstimatorSource(StateSource):
         self.odometry.reset(self.estimate.pos[ids], self.estimate.quat[ids], env_ids=ids, imu_offset=offset)
 
     def update(self, frames: FrameBatch, fresh: np.ndarray, active: np.ndarray | None = None) -> StateEstimate:
-        odo = self.odometry
-        held = None if active is None or np.all(active) else _snapshot(odo)
-        prev = self.estimate.pos.copy()
-        est = odo.step(frames.range_mm, frames.status, frames.imu)
-        if held is not None:
-            _restore(odo, held, np.asarray(active, dtype=bool))
-            est_pos, est_quat = odo._pos.copy(), odo._quat.copy()
-        else:
-            est_pos, est_quat = est.pos, est.quat
         m = np.ones(self.num_envs, dtype=bool) if active is None else np.asarray(active, dtype=bool)
+        prev = self.estimate.pos.copy()
+        est = self.odometry.step(frames.range_mm, frames.status, frames.imu, active=m)
         fresh = np.asarray(fresh, dtype=bool)
-        vel = (est_pos - prev) / FRAME_DT_S
+        vel = (est.pos - prev) / FRAME_DT_S
         vel = self._alpha * vel + (1.0 - self._alpha) * self.estimate.vel
         step = m & ~fresh
         self.estimate.vel[step] = vel[step]
-        self.estimate.pos[m] = est_pos[m]
-        self.estimate.quat[m] = est_quat[m]
+        self.estimate.pos[m] = est.pos[m]
+        self.estimate.quat[m] = est.quat[m]
         return self._copy()
-
-
-def _snapshot(odo) -> tuple:
-    """The per-env streaming state of a StreamingOdometry (references: its step replaces, never mutates)."""
-    return (odo._pos.copy(), odo._quat.copy(), odo._pre, odo._mem, odo._last_imu, odo._imu_offset, odo._calibrated)
-
-
-def _restore(odo, held: tuple, keep_new: np.ndarray) -> None:
-    """Put back the snapshot's state for the envs where keep_new is False.
-
-    StreamingOdometry.step advances every env; the SB3 adapter's same-step reset needs the reset envs'
-    first step alone. Until StreamingOdometry takes env_ids in step, this is the one place that touches
-    its internals (covered by tests/test_vector_env.py)."""
-    import torch
-
-    from estimator.preprocess import ImputeState
-
-    pos, quat, pre, mem, last_imu, imu_offset, calibrated = held
-    k = torch.as_tensor(keep_new)
-    odo._pos = np.where(keep_new[:, None], odo._pos, pos)
-    odo._quat = np.where(keep_new[:, None], odo._quat, quat)
-    new = odo._pre
-    grid = k.reshape(-1, 1, 1, 1)
-    odo._pre = ImputeState(torch.where(grid, new.prev_filled, pre.prev_filled), torch.where(grid, new.prev_A, pre.prev_A),
-                           torch.where(k, new.has_prev, pre.has_prev))
-    odo._mem = odo._mem.where(k, mem)
-    odo._last_imu = torch.where(k[:, None], odo._last_imu, last_imu)
-    odo._imu_offset = torch.where(k[:, None], odo._imu_offset, imu_offset)
-    odo._calibrated = torch.where(k, odo._calibrated, calibrated)
 
 
 def make_state_source(name: str, num_envs: int, model=None, velocity_tau_s: float = 0.0,

@@ -3,6 +3,7 @@
     odo = StreamingOdometry(model, num_envs=B)
     odo.reset(pos, quat, env_ids=None)     # known pose at the first frame (at rest)
     est = odo.step(range_mm, status, imu)  # (B,6,8,8), (B,6,8,8), (B,8,6); numpy or torch
+    est = odo.step(..., active=mask)       # (B,) bool: the other envs hold their state (a same-step reset)
     est.pos, est.quat, est.delta_p, est.delta_phi   # float64 numpy, (B,3), (B,4) xyzw, body increments
 
 Each step runs the causal preprocessing (estimator.preprocess), one batched model step for all envs and the
@@ -330,9 +331,21 @@ class StreamingOdometry:
         return torch.stack(rows, dim=1)
 
     @torch.no_grad()
-    def step(self, range_mm, status, imu) -> Estimate:
-        """Advance every env by one ToF frame; range_mm [mm], status codes (B, 6, 8, 8), imu (B, 8, 6)."""
+    def step(self, range_mm, status, imu, active=None) -> Estimate:
+        """Advance every env by one ToF frame; range_mm [mm], status codes (B, 6, 8, 8), imu (B, 8, 6).
+
+        active: optional (B,) bool; an env not active keeps its whole state (pose, previous frame, memory, IMU
+        hold and offsets) as if this step had not happened, and its row of the estimate holds that pose with
+        zero increments (the inputs of its row are still checked and computed over, then dropped)."""
         b = self.num_envs
+        keep = None
+        if active is not None:
+            keep = np.asarray(active.cpu() if isinstance(active, torch.Tensor) else active)
+            if keep.shape != (b,) or keep.dtype != bool:
+                raise ValueError(f"active must be a ({b},) bool array, got {keep.dtype} {keep.shape}")
+            if keep.all():
+                keep = None
+        held = (self._pos, self._quat, self._pre, self._mem, self._last_imu, self._imu_offset, self._calibrated)
         r = _as_tensor("range_mm", range_mm, (b, 6, 8, 8))
         s = _as_tensor("status", status, (b, 6, 8, 8))
         imu_t = _as_tensor("imu", imu, (b, 8, 6)).to(self._device, self._dtype)
@@ -351,8 +364,28 @@ class StreamingOdometry:
             gyro = (imu_t.to(torch.float64) - self._imu_offset.to(torch.float64)[:, None]).cpu().numpy()
             dphi = np.where(pre.has_prev.cpu().numpy()[:, None], gyro_delta_phi(gyro), 0.0)
         self._pos, self._quat = integrate_np(self._pos, self._quat, dp, dphi)
+        if keep is not None:
+            dp, dphi = np.where(keep[:, None], dp, 0.0), np.where(keep[:, None], dphi, 0.0)
+            self._hold(keep, held)
         attn = None if alpha is None else alpha.to(torch.float64).cpu().numpy()
         return Estimate(self._pos.copy(), self._quat.copy(), dp, dphi, attn)
+
+    def _hold(self, keep: np.ndarray, held: tuple) -> None:
+        """Put back the state from before this step (`held`, references: a step replaces the state, never
+        mutates it) for the envs where keep is False."""
+        pos, quat, pre, mem, last_imu, imu_offset, calibrated = held
+        k = torch.as_tensor(keep, device=self._device)
+        grid = k.reshape(-1, 1, 1, 1)
+        self._pos = np.where(keep[:, None], self._pos, pos)
+        self._quat = np.where(keep[:, None], self._quat, quat)
+        new = self._pre
+        self._pre = preprocess.ImputeState(torch.where(grid, new.prev_filled, pre.prev_filled),
+                                           torch.where(grid, new.prev_A, pre.prev_A),
+                                           torch.where(k, new.has_prev, pre.has_prev))
+        self._mem = self._mem.where(k, mem)
+        self._last_imu = torch.where(k[:, None], self._last_imu, last_imu)
+        self._imu_offset = torch.where(k[:, None], self._imu_offset, imu_offset)
+        self._calibrated = torch.where(k, self._calibrated, calibrated)
 
     def state_nbytes(self) -> int:
         """Bytes held by the streaming state (constant over a flight)."""

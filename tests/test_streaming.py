@@ -157,6 +157,33 @@ def test_per_env_reset_restarts_only_that_env():
             np.testing.assert_array_equal(est.pos[1], [3.0, 3.0, 3.0])
 
 
+@pytest.mark.parametrize("rotation", ["model", "gyro"])
+def test_an_inactive_env_keeps_its_state_as_if_the_step_had_not_happened(rotation):
+    m = small_model(imu_calibration="at_rest")
+    r, s, imu = frames(2, 12, seed=3)
+    imu[7, 1, 0, 0] = np.nan  # held from the last sample env 1 saw: frame 4, not the skipped 5 and 6
+    odo = StreamingOdometry(m, num_envs=2, rotation=rotation)
+    solo = StreamingOdometry(m, num_envs=1, rotation=rotation)
+    start = np.array([[0.0, 0.0, 0.0, 1.0]])
+    odo.reset(np.zeros((2, 3)), np.tile(start, (2, 1)))
+    solo.reset(np.zeros((1, 3)), start)
+    held = np.zeros(3)
+    for k in range(12):
+        active = np.array([True, k not in (0, 5, 6)])  # env 1 skips its first frame (the calibration) too
+        est = odo.step(r[k], s[k], imu[k], active=active)
+        if active[1]:
+            ref = solo.step(r[k, 1:], s[k, 1:], imu[k, 1:])
+            np.testing.assert_allclose(est.pos[1], ref.pos[0], atol=1e-6)
+            np.testing.assert_allclose(est.delta_p[1], ref.delta_p[0], atol=1e-6)
+        else:
+            assert not est.delta_p[1].any() and not est.delta_phi[1].any()
+            np.testing.assert_array_equal(est.pos[1], held)
+        held = est.pos[1].copy()
+    assert np.abs(est.pos[1]).max() > 0
+    with pytest.raises(ValueError, match="active"):
+        odo.step(r[0], s[0], imu[0], active=np.array([1, 0]))
+
+
 def test_numpy_and_torch_inputs_give_the_same_estimate_and_state_is_fixed_size():
     m = small_model()
     r, s, imu = frames(1, 40)

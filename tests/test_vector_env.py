@@ -35,7 +35,7 @@ def test_vector_env_matches_n_single_envs_across_an_autoreset():
     singles = [WaypointsEnv(model=model, max_episode_steps=4, **KW) for _ in range(n)]
     calls = []
     step = vec.flights.source.odometry.step
-    vec.flights.source.odometry.step = lambda *a: calls.append(1) or step(*a)
+    vec.flights.source.odometry.step = lambda *a, **kw: calls.append(1) or step(*a, **kw)
     obs, _ = vec.reset(seed=seed)
     ref = [e.reset(seed=seed + i)[0] for i, e in enumerate(singles)]
     np.testing.assert_allclose(obs, np.stack(ref), atol=TOL)
