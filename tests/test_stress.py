@@ -36,9 +36,9 @@ def dataset(tmp_path_factory) -> Path:
 def checkpoints(tmp_path_factory) -> Path:
     """Small untrained models with each needed variant's fusion (plumbing, not accuracy)."""
     folder = tmp_path_factory.mktemp("ckpts")
-    for seed, name in enumerate(("tio_former", "concat", "no_aug", "concat_no_aug")):
+    for seed, name in enumerate(("tio_former", "concat", "no_aug", "concat_no_aug", "imu_only")):
         torch.manual_seed(seed)
-        cfg = TIOFormerConfig(fusion=VARIANTS[name].model.fusion, **SMALL)
+        cfg = TIOFormerConfig(fusion=VARIANTS[name].model.fusion, inputs=VARIANTS[name].model.inputs, **SMALL)
         save_checkpoint(folder / f"{name}.pt", TIOFormer(cfg).eval())
     return folder
 
@@ -96,6 +96,7 @@ def test_sweep_writes_report_results_and_figures_with_counts(dataset, checkpoint
     assert "57 %" in report  # the paper's figure stands beside ours
     assert "Under `no_return=glass` every episode in empty_room is identical to its clean episode" in report
     assert s["reference"]["segments"] == n_segs and "holding the initial pose (zero motion)" in report
+    assert s["reference_imu"]["segments"] == n_segs and "The learned IMU-only model (`imu_only`)" in report
     for png in ("views.png", "pixels.png", "closed.png", "attention.png"):
         assert (out / png).stat().st_size > 1000
     assert json.loads((out / "results.json").read_text())["run"]["cells"] == len(plan(cfg))
@@ -221,3 +222,6 @@ def test_paper_verdicts_say_when_the_simulation_agrees_disagrees_or_cannot_tell(
     assert "stays under the bound" in text and "diverges (as the paper)" in text and "holding still" not in text
     text = _pixels_verdict(px, {"tio_former": 0.97, "no_aug": 0.5}, 1.0)
     assert "no better than holding still (tio_former 0.970 m" in text
+    calm = dict(px, no_aug=dict(px["no_aug"], ate_ratio=stat(2.0), failure_pct=stat(1.0)))
+    text = _pixels_verdict(calm, {"tio_former": 0.5, "no_aug": 0.5}, 1.0, imu_only=0.9)
+    assert "does not diverge here" in text and "It ends at 1.000 m, against 0.900 m" in text and "1.80x" in text

@@ -55,6 +55,9 @@ FRAME_DT_S = 1.0 / 15.0  # s, ToF frame period (DESIGN section 3)
 CLOSED_ENV_ID = "tio_gym/Waypoints-v0"
 EXPERIMENTS = ("views", "pixels", "closed", "attention")
 REFERENCE_SOURCES = ("ground_truth", "imu_only")  # closed-loop state sources that need no checkpoint
+# The open-loop references beside zero motion: the learned IMU-only model, the level a fused model falls back
+# towards when it loses its ToF (run when the checkpoint folder holds it).
+IMU_REFERENCE = "imu_only"
 
 
 def _tuple(value: Any, name: str) -> tuple:
@@ -291,6 +294,9 @@ def plan(config: StressConfig) -> list[Cell]:
                              for d in config.closed_degradations)
     if "views" in exps or "pixels" in exps:  # the zero-motion reference on the same segments
         cells.append(Cell("reference", "zero_motion", context=open_ctx))
+        imu_only = Path(config.checkpoints) / f"{IMU_REFERENCE}.pt"
+        if imu_only.is_file():  # and the learned IMU-only model, where the folder holds it
+            cells.append(Cell("reference", IMU_REFERENCE, context=open_ctx + (("checkpoint", _sha1(imu_only)),)))
     if "attention" in exps:
         cells.append(Cell("attention", config.attention_variant, "", 0,
                           context=open_ctx + (("checkpoint", ckpt[config.attention_variant]),)))

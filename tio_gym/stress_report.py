@@ -12,12 +12,13 @@ import numpy as np
 from envs.degradation import VIEW_LOSS_MODES
 from tio_gym.estimation import VARIANTS
 from tio_gym.stress import (
-    ATTENTION_MIN_SPEED_M_S, CLOSED_ENV_ID, REFERENCE_SOURCES, VIEW_NAMES, Cell, StressConfig,
+    ATTENTION_MIN_SPEED_M_S, CLOSED_ENV_ID, IMU_REFERENCE, REFERENCE_SOURCES, VIEW_NAMES, Cell, StressConfig,
 )
 
 # The paper's figures the sweep is compared against (Experiments: directional degradation, controlled missing).
 PAPER_VIEW_LOSS_REL_ATE_PCT = {"cross_attention": 57.0, "concat": 152.0}  # mean over 1-5 lost views
 PAPER_MAX_AUG_ATE_RATIO_AT_70 = 2.5  # the augmented model stays below this multiple of its clean ATE
+PAPER_TIO_ATE_M, PAPER_AIRIO_ATE_M = 0.118, 0.351  # m, the paper's main table: TIO-Former and AirIO (IMU) ATE_p
 # A model whose clean ATE is not below this fraction of the zero-motion ATE has learnt too little motion for
 # its robustness to mean anything (our threshold: 10 % better than holding still).
 NO_MOTION_LEARNT_FRAC = 0.9
@@ -59,10 +60,11 @@ def summarise(config: StressConfig, cells: list[Cell], done: dict[str, dict[str,
                              "segments": len(per[0]["ate_p"])})
             table[v] = {"label": VARIANTS[v].label, "clean_ate_p": ate0, "rows": rows}
         out[exp] = table
-    if ("reference", "zero_motion", "", 0, "") in by:
-        ref = by[("reference", "zero_motion", "", 0, "")]
-        out["reference"] = {"ate_p": float(np.mean(ref["ate_p"])), "failure_pct": 100.0 * float(np.mean(ref["failed"])),
-                            "segments": len(ref["ate_p"])}
+    for name, key in (("zero_motion", "reference"), (IMU_REFERENCE, "reference_imu")):
+        if ("reference", name, "", 0, "") in by:
+            ref = by[("reference", name, "", 0, "")]
+            out[key] = {"ate_p": float(np.mean(ref["ate_p"])), "failure_pct": 100.0 * float(np.mean(ref["failed"])),
+                        "segments": len(ref["ate_p"])}
     if "views" in out:
         out["views_headline"] = {
             v: {"fusion": VARIANTS[v].model.fusion,
@@ -137,6 +139,11 @@ def report_markdown(config: StressConfig, summary: dict[str, Any]) -> str:
                   f"{r['failure_pct']:.1f} % failures on these {r['segments']} segments. An estimator near that "
                   "figure has learnt little of the motion from its ToF, and losing ToF cannot cost it much: read "
                   "the relative increases below against each model's clean ATE.", ""]
+    if "reference_imu" in summary:
+        r = summary["reference_imu"]
+        lines += [f"The learned IMU-only model (`{IMU_REFERENCE}`) scores ATE_p {r['ate_p']:.3f} m and "
+                  f"{r['failure_pct']:.1f} % failures on them: the level a fused model falls back towards as it "
+                  "loses its ToF.", ""]
     if "views" in summary:
         lines += ["## Lost views (open loop)", "",
                   "Relative ATE increase against the clean run (ATE_K / ATE_clean - 1) and the failure rate.", ""]
@@ -177,7 +184,9 @@ def report_markdown(config: StressConfig, summary: dict[str, Any]) -> str:
                              f"{_pm(r['failure_pct'])} | {r['segments']} x {r['ate_p']['n']} |")
         ref_ate = summary["reference"]["ate_p"] if "reference" in summary else None
         clean = {v: t["clean_ate_p"] for v, t in summary["pixels"].items()}
-        lines += ["", _pixels_verdict(summary["pixels_headline"], clean, ref_ate), "", "![pixels](pixels.png)", ""]
+        imu_ate = summary["reference_imu"]["ate_p"] if "reference_imu" in summary else None
+        lines += ["", _pixels_verdict(summary["pixels_headline"], clean, ref_ate, imu_ate), "",
+                  "![pixels](pixels.png)", ""]
     if "closed" in summary:
         lines += ["## Closed loop: the waypoint follower on the estimate", "",
                   f"`{CLOSED_ENV_ID}`, scenes {', '.join(config.scenes)}, {config.closed_episodes} episode(s) per "
@@ -263,9 +272,11 @@ def _views_absolute(head: dict[str, dict[str, float]], views: dict[str, dict[str
             f"{100 * head[cc[0]]['mean_ate_increase_m']:.1f} cm for concatenation.")
 
 
-def _pixels_verdict(head: dict[str, dict[str, Any]], clean: dict[str, float], reference: float | None) -> str:
+def _pixels_verdict(head: dict[str, dict[str, Any]], clean: dict[str, float], reference: float | None,
+                    imu_only: float | None = None) -> str:
     """The paper comparison of the missing-pixel sweep, one sentence per fusion with an augmented and an
-    unaugmented variant (`clean`, `reference` as in _views_verdict)."""
+    unaugmented variant (`clean`, `reference` as in _views_verdict; `imu_only` the learned IMU-only model's
+    ATE [m] on the same segments, None when not run)."""
     limit = PAPER_MAX_AUG_ATE_RATIO_AT_70
     top = next(iter(head.values()))["ratio"]
     text = (f"The paper: at 70 % missing pixels the augmented model keeps ATE under {limit}x its clean value "
@@ -290,6 +301,13 @@ def _pixels_verdict(head: dict[str, dict[str, Any]], clean: dict[str, float], re
         text += ("; the unaugmented one diverges (as the paper)." if diverged else
                  f"; **the unaugmented one does not diverge here** (ATE under {limit}x clean, failure under 50 %), "
                  "unlike the paper.")
+        if not diverged and imu_only is not None:
+            text += (f" It ends at {r['ate_ratio']['mean'] * clean[raw[0]]:.3f} m, against {imu_only:.3f} m for the "
+                     f"learned IMU-only model, which is itself {imu_only / clean[raw[0]]:.2f}x the unaugmented model's "
+                     f"clean ATE: a model that loses its ToF falls back towards the IMU-only level, and with this "
+                     f"simulator's IMU that level lies under the {limit}x bound (the paper's own learned IMU "
+                     f"baseline, AirIO {PAPER_AIRIO_ATE_M} m, is {PAPER_AIRIO_ATE_M / PAPER_TIO_ATE_M:.1f}x its "
+                     f"TIO-Former's {PAPER_TIO_ATE_M} m).")
         weak = [v for v in (aug[0], raw[0]) if reference is not None and clean[v] >= NO_MOTION_LEARNT_FRAC * reference]
         if weak:
             text += (" These figures say little where a model's clean ATE is no better than holding still ("
