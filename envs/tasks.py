@@ -186,6 +186,7 @@ class ExploreTask(Task):
         self.free = free.reshape(tuple(self._shape))
         self.centres = centres.reshape(tuple(self._shape) + (3,))
         self.num_free = int(free.sum())
+        self.num_free_columns = int(self.free.any(axis=2).sum())  # floor-plan cells with a free voxel above
         if self.num_free == 0:
             raise ValueError(f"scene {scene.name!r} has no free {v} m voxel with margin {self.config.margin_m} m")
 
@@ -200,6 +201,7 @@ class ExploreTask(Task):
             self._grid(scene)
             self._scene_name = scene.name
         self.visited = np.zeros_like(self.free)  # by the true position (reward, coverage)
+        self.visited_columns = np.zeros(self.free.shape[:2], dtype=bool)  # floor-plan cells of visited voxels
         self.believed = np.zeros_like(self.free)  # by the estimated position (the onboard map, observation)
         self.step(np.asarray(start, dtype=np.float64), np.asarray(est_start, dtype=np.float64))
 
@@ -215,12 +217,14 @@ class ExploreTask(Task):
         v = self._voxel(true_pos)
         if v is not None and self.free[v] and not self.visited[v]:
             self.visited[v] = True
+            self.visited_columns[v[:2]] = True
             reward = self.config.visit_reward
         b = self._voxel(est_pos)
         if b is not None:
             self.believed[b] = True
         coverage = float(self.visited.sum()) / self.num_free
-        return reward, False, {"coverage": coverage}
+        plan = float(self.visited_columns.sum()) / self.num_free_columns
+        return reward, False, {"coverage": coverage, "plan_coverage": plan}
 
 
 def make_task(name: str, params: dict | None = None) -> Task:

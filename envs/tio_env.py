@@ -195,7 +195,8 @@ class ExploreEnv(TioEnv):
     ## Rewards
 
     +1 per newly visited voxel (true position); minus 10 on a crash, leaving the room or a diverged
-    estimate. `info["coverage"]` is the visited fraction of the free voxels.
+    estimate. `info["coverage"]` is the visited fraction of the free voxels, `info["plan_coverage"]` that of
+    the floor plan (the 0.5 m cells with a free voxel above them, visited at any height).
 """ + _STARTING_STATE.format(extra="") + _EPISODE_END.format(extra="", steps=900, seconds=60) + _ARGUMENTS
     task = "explore"
     default_max_episode_steps = 900

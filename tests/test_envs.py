@@ -267,6 +267,21 @@ def test_explore_rewards_new_voxels_once():
     assert task.visited.sum() == start_cov + 1 and 0 < task.step(p, p)[2]["coverage"] < 1
 
 
+def test_floor_plan_coverage_counts_columns_visited_at_any_height():
+    env = make_env(ExploreEnv, "ground_truth")
+    env.reset(seed=0)
+    task: ExploreTask = env.flights.tasks[0]
+    cols = task.free.sum(axis=2)
+    i, j = np.argwhere((cols >= 2) & ~task.visited_columns)[0]  # a column not visited yet, two free voxels high
+    low, high = task.centres[i, j][task.free[i, j]][:2]
+    before = task.step(low, low)[2]
+    plan = task.step(low, low)[2]["plan_coverage"]
+    after_high = task.step(high, high)[2]
+    assert after_high["coverage"] > before["coverage"]  # a new voxel...
+    assert after_high["plan_coverage"] == plan  # ...in a column already visited
+    assert plan == pytest.approx(task.visited_columns.sum() / task.num_free_columns) and 0 < plan < 1
+
+
 def test_rgb_array_render_draws_true_and_estimated_paths():
     env = make_env(HoverEnv, "imu_only", render_mode="rgb_array")
     env.reset(seed=1)

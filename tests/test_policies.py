@@ -292,7 +292,7 @@ def test_fly_explore_on_the_estimator_reports_coverage_and_a_nonzero_ate(tmp_pat
     res = fly("tio_gym/Explore-v0", "explore", "estimator", 1, out_dir=tmp_path, max_episode_steps=10, model=small,
               plots=0, progress=False)
     ep = res["episodes"][0]
-    assert 0.0 < ep["coverage"] <= 1.0 and "coverage_mean" in res["summary"]
+    assert 0.0 < ep["coverage"] <= 1.0 and 0.0 < ep["plan_coverage"] <= 1.0 and "plan_coverage_mean" in res["summary"]
     assert ep["ate_m"] > 0.0 and ep["final_error_m"] is None  # an untrained model drifts; explore has no target
 
 

@@ -10,9 +10,9 @@ Hover, true final error under 0.25 m and no failure (crash, out of the room, div
 Explore, the episode flown to its time limit: no crash, never out of the room, the estimate never diverged
 (an episode the estimate cut short has explored nothing). Every episode also reports the true final error to the
 current target, the ATE of the estimate against the truth over the episode (RMSE, no alignment,
-estimator.metrics.ate_p) and, for Explore, the coverage. Writes OUT/results.json (with the onboard settings
-it flew: reference shaping, tilt limit, velocity filter, the follower's speed cap), OUT/table.md and
-top-view plots of the true and estimated paths for the first few episodes.
+estimator.metrics.ate_p) and, for Explore, the coverage (of the free voxels and of the floor plan). Writes
+OUT/results.json (with the onboard settings it flew: reference shaping, tilt limit, velocity filter, the
+follower's speed cap), OUT/table.md and top-view plots of the true and estimated paths for the first few episodes.
 """
 
 from __future__ import annotations
@@ -116,6 +116,7 @@ def fly_episode(env: Any, actor: Any, seed: int, task: str) -> dict[str, Any]:
         rec["waypoints"] = int(len(marks))
     if task == "explore":
         rec["coverage"] = float(info["coverage"])
+        rec["plan_coverage"] = float(info["plan_coverage"])
     return {"record": rec, "gt": gt, "est": est, "marks": marks}
 
 
@@ -142,6 +143,7 @@ def _summary(records: list[dict[str, Any]], task: str, wall_s: float) -> dict[st
         s["waypoints_reached_mean"] = _mean([r["waypoints_reached"] for r in records])
     if task == "explore":
         s["coverage_mean"] = _mean([r["coverage"] for r in records])
+        s["plan_coverage_mean"] = _mean([r["plan_coverage"] for r in records])
     return s
 
 
@@ -158,12 +160,9 @@ def _fmt(v: Any, digits: int = 3) -> str:
 def markdown_table(report: dict[str, Any]) -> str:
     """Per-episode rows and the aggregate of a fly report."""
     task = report["task"]
-    extra = {"waypoints": ("waypoints_reached", "waypoints"), "explore": ("coverage", "coverage"),
-             "hover": None}[task]
+    extra = {"waypoints": ["waypoints"], "explore": ["coverage", "floor-plan coverage"], "hover": []}[task]
     head = ["episode", "seed", "steps", "success", "crash", "final err (m)", "ATE (m)", "max speed (m/s)",
-            "max tilt (deg)"]
-    if extra:
-        head.append(extra[1])
+            "max tilt (deg)"] + extra
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for k, r in enumerate(report["episodes"]):
         cells = [str(k), str(r["seed"]), str(r["steps"]), _fmt(r["success"]), _fmt(r["crashed"]),
@@ -171,7 +170,7 @@ def markdown_table(report: dict[str, Any]) -> str:
         if task == "waypoints":
             cells.append(f"{r['waypoints_reached']}/{r['waypoints']}")
         elif task == "explore":
-            cells.append(_fmt(r["coverage"]))
+            cells += [_fmt(r["coverage"]), _fmt(r["plan_coverage"])]
         lines.append("| " + " | ".join(cells) + " |")
     s = report["summary"]
     lines.append("")
@@ -181,7 +180,8 @@ def markdown_table(report: dict[str, Any]) -> str:
                  f"final error {_fmt(s['final_error_m_mean'])} m mean, ATE {_fmt(s['ate_m_mean'])} m mean, "
                  f"true speed up to {_fmt(s['max_speed_mps_mean'], 2)} m/s and tilt up to "
                  f"{_fmt(s['max_tilt_deg_mean'], 1)} deg (episode maxima, mean)"
-                 + (f", coverage {_fmt(s['coverage_mean'])} mean" if task == "explore" else "")
+                 + (f", coverage {_fmt(s['coverage_mean'])} mean (floor plan {_fmt(s['plan_coverage_mean'])})"
+                    if task == "explore" else "")
                  + f" over {s['episodes']} episodes; {s['env_steps_per_s']:.0f} env steps/s "
                    f"({s['realtime_factor']:.1f}x real time).")
     return "\n".join(lines)
