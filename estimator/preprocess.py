@@ -58,6 +58,12 @@ class ImputeState:
     prev_A: torch.Tensor
     has_prev: torch.Tensor
 
+    def where(self, keep_new: torch.Tensor, old: "ImputeState") -> "ImputeState":
+        """Per env: this state where keep_new (B,) is True, else `old`'s (as MemoryState.where)."""
+        grid = keep_new.reshape(-1, 1, 1, 1)
+        return ImputeState(torch.where(grid, self.prev_filled, old.prev_filled),
+                           torch.where(grid, self.prev_A, old.prev_A), torch.where(keep_new, self.has_prev, old.has_prev))
+
 
 # Name used in the shared contract (/tmp/tio_spec.md); same class.
 ImputationState = ImputeState

@@ -345,7 +345,8 @@ class StreamingOdometry:
                 raise ValueError(f"active must be a ({b},) bool array, got {keep.dtype} {keep.shape}")
             if keep.all():
                 keep = None
-        held = (self._pos, self._quat, self._pre, self._mem, self._last_imu, self._imu_offset, self._calibrated)
+        held = None if keep is None else (self._pos, self._quat, self._pre, self._mem, self._last_imu,
+                                          self._imu_offset, self._calibrated)
         r = _as_tensor("range_mm", range_mm, (b, 6, 8, 8))
         s = _as_tensor("status", status, (b, 6, 8, 8))
         imu_t = _as_tensor("imu", imu, (b, 8, 6)).to(self._device, self._dtype)
@@ -375,13 +376,9 @@ class StreamingOdometry:
         mutates it) for the envs where keep is False."""
         pos, quat, pre, mem, last_imu, imu_offset, calibrated = held
         k = torch.as_tensor(keep, device=self._device)
-        grid = k.reshape(-1, 1, 1, 1)
         self._pos = np.where(keep[:, None], self._pos, pos)
         self._quat = np.where(keep[:, None], self._quat, quat)
-        new = self._pre
-        self._pre = preprocess.ImputeState(torch.where(grid, new.prev_filled, pre.prev_filled),
-                                           torch.where(grid, new.prev_A, pre.prev_A),
-                                           torch.where(k, new.has_prev, pre.has_prev))
+        self._pre = self._pre.where(k, pre)
         self._mem = self._mem.where(k, mem)
         self._last_imu = torch.where(k[:, None], self._last_imu, last_imu)
         self._imu_offset = torch.where(k[:, None], self._imu_offset, imu_offset)
