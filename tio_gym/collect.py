@@ -1,9 +1,11 @@
-"""The data-collection harness: fly trajectories on ground truth (as a motion-capture lab would), or let the
-reactive explorer fly them in closed loop (``explore``), and record each flight into the HDF5 format of
-docs/design.md section 6, in parallel and resumably."""
+"""The data-collection harness: fly trajectories on ground truth (as a motion-capture lab would), or let a policy
+fly them in closed loop on ground truth (``explore``: the reactive explorer; ``policy:PATH``: a stable-baselines3
+policy .zip with its flight settings), and record each flight into the HDF5 format of docs/design.md section 6,
+in parallel and resumably."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -26,8 +28,58 @@ from tio_gym.dataset import (
 
 MAX_ATTEMPTS = 4  # new trajectory draws per flight before a crash is reported as a failure
 # Flights flown in closed loop by a policy instead of along a generated path: "explore", the reactive explorer
-# (policies.explore.ReactiveExplorer) in tio_gym/Explore-v0 on ground truth.
+# (policies.explore.ReactiveExplorer) in tio_gym/Explore-v0 on ground truth; and "policy:<name>", a
+# stable-baselines3 policy (policies.rl.load_policy) on ground truth in the env of the task it was trained for
+# (policy_env_id), its path in the job's trajectory_params["policy_path"] (plan_jobs takes "policy:PATH").
 CLOSED_LOOP_KINDS = ("explore",)
+POLICY_PREFIX = "policy:"
+
+
+def is_policy_trajectory(trajectory: str) -> bool:
+    """Whether a trajectory names a policy's flights (``policy:<name>``)."""
+    return trajectory.startswith(POLICY_PREFIX) and len(trajectory) > len(POLICY_PREFIX)
+
+
+def policy_env_id(policy: str | os.PathLike) -> str:
+    """The tio-gym env id a policy .zip flies: the ``env_id`` of the policy.json that train-policy writes beside
+    its policy.zip, else the task its name gives as train-policy --ship names it (<algo>_<task>_<state source>.zip,
+    e.g. ppo_waypoints_ground_truth.zip); ValueError naming both conventions otherwise."""
+    from envs.registration import ENV_IDS
+    from policies.rl import ALGOS, META_FILE, task_of
+
+    path = Path(policy)
+    meta = path.with_name(META_FILE)
+    if path.name == "policy.zip" and meta.is_file():
+        try:
+            env_id = json.loads(meta.read_text()).get("env_id")
+        except (ValueError, AttributeError) as e:
+            raise ValueError(f"{meta}: not train-policy's policy.json ({e})") from None
+        task_of(env_id)  # ValueError naming the ids for an unknown one
+        return env_id
+    by_task = {task_of(env_id): env_id for env_id in ENV_IDS}
+    parts = path.stem.split("_")
+    if len(parts) >= 3 and parts[0] in ALGOS and parts[1] in by_task:
+        return by_task[parts[1]]
+    raise ValueError(f"cannot tell which env policy {path} flies: name it <algo>_<task>_<state source>.zip with the "
+                     f"task one of {', '.join(by_task)}, or keep train-policy's {META_FILE} beside its policy.zip")
+
+
+def policy_trajectory(spec: str) -> tuple[str, dict[str, Any]]:
+    """The trajectory name (``policy:<name>``, the .zip's stem) and trajectory_params of a ``policy:PATH``
+    trajectory; FileNotFoundError or ValueError for a missing file, one that is not a .zip, a sidecar that does not
+    read (policies.rl.read_policy_flight) or a policy whose env cannot be told (policy_env_id)."""
+    from policies.rl import read_policy_flight
+
+    if not is_policy_trajectory(spec):
+        raise ValueError(f"trajectory {spec!r}: expected {POLICY_PREFIX}PATH, PATH a policy .zip")
+    path = Path(spec[len(POLICY_PREFIX):])
+    if path.suffix != ".zip":
+        raise ValueError(f"trajectory {spec!r}: {path} is not a stable-baselines3 policy .zip")
+    if not path.is_file():
+        raise FileNotFoundError(f"trajectory {spec!r}: policy file {path} does not exist")
+    read_policy_flight(path)
+    policy_env_id(path)
+    return POLICY_PREFIX + path.stem, {"policy_path": str(path)}
 
 
 @dataclass(frozen=True)
@@ -44,9 +96,13 @@ class FlightJob:
     def __post_init__(self) -> None:
         if self.scene not in SCENE_NAMES:
             raise ValueError(f"unknown scene {self.scene!r}; expected one of {', '.join(SCENE_NAMES)}")
-        if self.trajectory not in TRAJECTORY_KINDS + CLOSED_LOOP_KINDS:
+        if is_policy_trajectory(self.trajectory):
+            if not isinstance(self.trajectory_params.get("policy_path"), str):
+                raise ValueError(f"trajectory {self.trajectory!r} needs the policy's path in "
+                                 "trajectory_params['policy_path'] (plan_jobs takes policy:PATH)")
+        elif self.trajectory not in TRAJECTORY_KINDS + CLOSED_LOOP_KINDS:
             raise ValueError(f"unknown trajectory {self.trajectory!r}; expected one of "
-                             f"{', '.join(TRAJECTORY_KINDS + CLOSED_LOOP_KINDS)}")
+                             f"{', '.join(TRAJECTORY_KINDS + CLOSED_LOOP_KINDS)} or {POLICY_PREFIX}PATH")
         if not (self.duration_s > 0 and math.isfinite(self.duration_s)):
             raise ValueError(f"duration_s must be positive, got {self.duration_s}")
         if self.seed < 0:
@@ -54,7 +110,8 @@ class FlightJob:
 
     @property
     def file(self) -> str:
-        return f"{self.scene}_{self.trajectory}_{self.seed:06d}.h5"
+        """The sequence file's name (a policy's ``policy:<name>`` as ``policy-<name>``: no colon in file names)."""
+        return f"{self.scene}_{self.trajectory.replace(':', '-')}_{self.seed:06d}.h5"
 
 
 class FlightCrashed(RuntimeError):
@@ -65,6 +122,8 @@ def fly(job: FlightJob, config: SimConfig) -> FlightRecord:
     """Fly one job on ground truth and return its record (raises FlightCrashed if all attempts crash)."""
     if job.trajectory in CLOSED_LOOP_KINDS:
         return fly_explore(job, config)
+    if is_policy_trajectory(job.trajectory):
+        return fly_policy(job, config)
     last_error = ""
     for attempt in range(MAX_ATTEMPTS):
         with Simulation(job.scene, job.seed, config, job.scene_params) as sim:
@@ -122,33 +181,88 @@ def fly_explore(job: FlightJob, config: SimConfig) -> FlightRecord:
     from envs.tio_env import ExploreEnv
     from policies.explore import ReactiveExplorer
 
+    def make(steps: int) -> tuple[Any, Any]:
+        env = ExploreEnv(scene=job.scene, state_source="ground_truth", tof_obs=True, max_episode_steps=steps,
+                         scene_seed=job.seed, scene_params=job.scene_params or None, sim_config=config)
+        return env, ReactiveExplorer.from_env(env)
+
+    def params(actor: Any, info: dict[str, Any], total: float) -> dict[str, Any]:
+        return {"policy": "explore", "state_source": "ground_truth",
+                "explorer": _jsonable(dataclasses.asdict(actor.config)),
+                "coverage": float(info["coverage"]), "plan_coverage": float(info["plan_coverage"])}
+
+    return fly_closed_loop(job, config, make, params)
+
+
+def fly_policy(job: FlightJob, config: SimConfig) -> FlightRecord:
+    """Fly one job with the stable-baselines3 policy at ``job.trajectory_params["policy_path"]`` on ground truth, in
+    the env of its task (policy_env_id) with the flight settings of its sidecar (policies.rl.read_policy_flight),
+    for `job.duration_s` [s] or until the task is done (a Waypoints policy that reaches every waypoint), and return
+    its record (raises FlightCrashed if every attempt fails: a crash, out of the room). The trajectory_params
+    attribute holds the policy's path, name, SHA-256 and flight settings, its env, the episode's return and the
+    task's final figures."""
+    import dataclasses
+
+    from policies.rl import check_spaces, load_policy
+    from tio_gym.fly import TOF_OBS_DIM, make_env
+
+    path = Path(job.trajectory_params["policy_path"])
+    env_id = policy_env_id(path)
+    model = load_policy(path)
+    tof_obs = model.observation_space.shape == (TOF_OBS_DIM,)
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+
+    def make(steps: int) -> tuple[Any, Any]:
+        env = make_env(env_id, scene=job.scene, state_source="ground_truth", tof_obs=tof_obs, max_episode_steps=steps,
+                       scene_seed=job.seed, scene_params=job.scene_params or None, sim_config=config,
+                       flight_config=model.flight.flight_config())
+        check_spaces(model, env, name=f"policy {path}")
+        return env, model
+
+    def params(actor: Any, info: dict[str, Any], total: float) -> dict[str, Any]:
+        final = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in info.items()
+                 if isinstance(v, (bool, int, float, np.generic))}
+        return {"policy": path.stem, "policy_path": str(path), "policy_sha256": digest, "env_id": env_id,
+                "state_source": "ground_truth", "flight": dataclasses.asdict(model.flight), "tof_obs": tof_obs,
+                "return": total, "final": final}
+
+    return fly_closed_loop(job, config, make, params)
+
+
+def fly_closed_loop(job: FlightJob, config: SimConfig, make: Any, params: Any) -> FlightRecord:
+    """Fly one job in closed loop: ``make(steps)`` gives a tio-gym env of one flight limited to `steps` frames
+    and its actor (``predict(obs, deterministic=True)``); the episode runs from ``reset(seed=rng_seed(job,
+    attempt))`` to its truncation or the task's end, and ``params(actor, final info, return)`` gives what goes
+    into trajectory_params beside the job's own. Raises FlightCrashed when every attempt fails (a crash, out of
+    the room, a diverged estimate)."""
     steps = int(round(job.duration_s * config.tof_hz))
     last_error = ""
     for attempt in range(MAX_ATTEMPTS):
-        env = ExploreEnv(scene=job.scene, state_source="ground_truth", tof_obs=True, max_episode_steps=steps,
-                         scene_seed=job.seed, scene_params=job.scene_params or None, sim_config=config)
+        env, actor = make(steps)
         try:
-            flights = env.flights
+            flights = env.unwrapped.flights
             flights.record = True
-            actor = ReactiveExplorer.from_env(env)
             obs, info = env.reset(seed=rng_seed(job, attempt))
+            if hasattr(actor, "reset"):
+                actor.reset()
             frames = [flights.frames[0]]
             terminated = truncated = False
+            total = 0.0
             while not (terminated or truncated):
                 action, _ = actor.predict(obs, deterministic=True)
-                obs, _, terminated, truncated, info = env.step(action)
+                obs, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32).reshape(4))
+                total += float(reward)
                 frames.append(flights.frames[0])
-            if not terminated:
-                params = {"policy": "explore", "state_source": "ground_truth",
-                          "explorer": _jsonable(dataclasses.asdict(actor.config)),
-                          "coverage": float(info["coverage"]), "plan_coverage": float(info["plan_coverage"]),
-                          **job.trajectory_params}
-                return flight_record(flights.sims[0], frames, job, config, attempt, params)
-            last_error = ("crashed" if info["crashed"] else "left the room" if info["out_of_bounds"] else
+            failed = {k: bool(info.get(k, False)) for k in ("crashed", "out_of_bounds", "diverged")}
+            if not any(failed.values()):
+                return flight_record(flights.sims[0], frames, job, config, attempt,
+                                     {**params(actor, info, total), **job.trajectory_params})
+            last_error = ("crashed" if failed["crashed"] else "left the room" if failed["out_of_bounds"] else
                           "diverged") + f" after {len(frames) - 1} frames (attempt {attempt})"
         finally:
             env.close()
-    raise FlightCrashed(f"{job.file}: every one of {MAX_ATTEMPTS} explore flights ended early; last: {last_error}")
+    raise FlightCrashed(f"{job.file}: every one of {MAX_ATTEMPTS} {job.trajectory} flights ended early; "
+                        f"last: {last_error}")
 
 
 def flight_record(sim: Simulation, frames: list[Any], job: FlightJob, config: SimConfig, attempt: int,
@@ -190,10 +304,14 @@ def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
 
 def plan_jobs(scene: str, trajectory: str, sequences: int, seed: int, duration_s: float,
               scene_params: dict[str, Any] | None = None) -> list[FlightJob]:
-    """`sequences` flights with seeds seed, seed+1, ..."""
+    """`sequences` flights with seeds seed, seed+1, ...; trajectory a kind or ``policy:PATH`` (policy_trajectory)."""
     if sequences < 1:
         raise ValueError(f"--sequences must be >= 1, got {sequences}")
-    return [FlightJob(scene, trajectory, seed + i, duration_s, dict(scene_params or {})) for i in range(sequences)]
+    params: dict[str, Any] = {}
+    if trajectory.startswith(POLICY_PREFIX):
+        trajectory, params = policy_trajectory(trajectory)
+    return [FlightJob(scene, trajectory, seed + i, duration_s, dict(scene_params or {}), dict(params))
+            for i in range(sequences)]
 
 
 # The paper-sized preset: >= 10,000 s over the four named scenes plus procedural rooms, 20 % canonical

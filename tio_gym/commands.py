@@ -16,7 +16,7 @@ from policies.rl import ALGOS
 from policies.trajectories import TRAJECTORY_KINDS
 from tio_gym.bench import BENCHES
 from tio_gym.command_registry import command
-from tio_gym.collect import CLOSED_LOOP_KINDS
+from tio_gym.collect import CLOSED_LOOP_KINDS, POLICY_PREFIX
 
 
 class _Names(Sequence[str]):
@@ -89,15 +89,25 @@ def _nonnegative_float(text: str) -> float:
     return _finite_float(text, zero_ok=True)
 
 
+def _collect_trajectory(text: str) -> str:
+    if text in TRAJECTORY_KINDS + CLOSED_LOOP_KINDS or text.startswith(POLICY_PREFIX):
+        return text
+    raise argparse.ArgumentTypeError(f"invalid choice: {text!r} (expected one of "
+                                     f"{', '.join(TRAJECTORY_KINDS + CLOSED_LOOP_KINDS)} or {POLICY_PREFIX}PATH)")
+
+
 def _collect_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=["paper", "agile", "curved"],
                    help="paper: the paper-sized dataset (10,260 s, 5 scenes); agile: 8,200 s of random flights at "
                         "the closed-loop policies' pace (0.55 m/s mean, up to 1.2 m/s; tio_gym.collect.AGILE_TRAJECTORY); "
                         "curved: 8,200 s of random flights with helical arc legs (tio_gym.collect.CURVED_TRAJECTORY)")
     p.add_argument("--scene", choices=SCENE_NAMES, help="scene name")
-    p.add_argument("--trajectory", choices=TRAJECTORY_KINDS + CLOSED_LOOP_KINDS,
-                   help="flight path, or explore: flights flown by the reactive explorer (policies.explore) on "
-                        "ground truth")
+    p.add_argument("--trajectory", type=_collect_trajectory, metavar="KIND|policy:PATH",
+                   help=f"flight path ({', '.join(TRAJECTORY_KINDS)}), or flights flown in closed loop on ground "
+                        "truth: explore, the reactive explorer (policies.explore); policy:PATH, the stable-baselines3 "
+                        "policy .zip at PATH with its .flight.json settings, in the env of the task its name or its "
+                        "policy.json gives (tio_gym.collect.policy_env_id); a Waypoints policy's flight ends when "
+                        "it has reached every waypoint")
     p.add_argument("--sequences", type=_positive_int, default=1, help="number of flights (default 1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first flight (default 0)")
     p.add_argument("--duration", type=float, default=60.0, help="seconds per flight (default 60)")
