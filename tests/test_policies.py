@@ -21,7 +21,7 @@ from policies.explore import Clearances, ExplorerConfig, ReactiveExplorer, fence
 from policies.rl import TrainPolicyConfig, load_policy, train_policy
 from policies.waypoint import WaypointFollower, WaypointFollowerConfig
 from tio_gym.cli import main
-from tio_gym.fly import fly
+from tio_gym.fly import FlyConfig, fly
 
 torch.set_num_threads(1)
 SHORT_COURSE = dict(count=2, min_leg_m=0.5, max_leg_m=0.8)  # two waypoints 0.5-0.8 m apart
@@ -253,45 +253,44 @@ def test_fly_cli_writes_results_table_and_plots(tmp_path):
 
 
 def test_fly_max_tilt_bounds_how_hard_the_onboard_loop_banks(tmp_path):
-    kw = dict(max_episode_steps=150, task_params=SHORT_COURSE, plots=0, progress=False, seed=3)
-    free = fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "a", reference_shaping=False,
-               **kw)["episodes"][0]
-    held = fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "b", max_tilt_deg=6.0,
-               reference_shaping=False, **kw)["episodes"][0]
-    shaped = fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "d",
-                 **kw)["episodes"][0]  # the follower's default
+    base = FlyConfig("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, max_episode_steps=150,
+                     task_params=SHORT_COURSE, plots=0, seed=3)
+    free = fly(dataclasses.replace(base, out_dir=tmp_path / "a", reference_shaping=False),
+               progress=False)["episodes"][0]
+    held = fly(dataclasses.replace(base, out_dir=tmp_path / "b", max_tilt_deg=6.0, reference_shaping=False),
+               progress=False)["episodes"][0]
+    # the follower's default: shaped
+    shaped = fly(dataclasses.replace(base, out_dir=tmp_path / "d"), progress=False)["episodes"][0]
     assert free["max_tilt_deg"] > 15.0  # the default 35 deg limit lets the cascade bank hard
     # The limit bounds the commanded thrust direction; the attitude loop overshoots it by a few degrees.
     assert held["max_tilt_deg"] < 12.0 and held["success"]  # a gentler flight still reaches the course
     assert shaped["max_tilt_deg"] < 12.0 and shaped["success"]  # so does a shaped one
     with pytest.raises(ValueError, match="max_tilt_deg"):
-        fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "c", max_tilt_deg=95.0, **kw)
+        dataclasses.replace(base, max_tilt_deg=95.0)
 
 
 def test_fly_max_speed_caps_the_follower_and_a_negative_velocity_tau_is_refused(tmp_path):
-    kw = dict(max_episode_steps=150, task_params=SHORT_COURSE, plots=0, progress=False, seed=3, reference_shaping=False)
-    slow = fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "a", max_speed_mps=0.3,
-               **kw)["episodes"][0]
-    free = fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "b", max_speed_mps=0.9,
-               **kw)["episodes"][0]
+    base = FlyConfig("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, max_episode_steps=150,
+                     task_params=SHORT_COURSE, plots=0, seed=3, reference_shaping=False)
+    slow = fly(dataclasses.replace(base, out_dir=tmp_path / "a", max_speed_mps=0.3), progress=False)["episodes"][0]
+    free = fly(dataclasses.replace(base, out_dir=tmp_path / "b", max_speed_mps=0.9), progress=False)["episodes"][0]
     # 0.3 m/s horizontal and the follower's 0.4 m/s vertical cap: at most 0.5 m/s, plus the loop's overshoot.
     assert slow["max_speed_mps"] < 0.6 and free["max_speed_mps"] > slow["max_speed_mps"] + 0.2, (slow, free)
-    scaled = fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "e",
-                 action_max_speed_mps=0.3, **kw)
+    scaled = fly(dataclasses.replace(base, out_dir=tmp_path / "e", action_max_speed_mps=0.3), progress=False)
     # the env's action of 1 commands 0.3 m/s per horizontal axis: the follower's 0.5 m/s cap falls to it
     assert scaled["onboard"]["action_max_speed_xy_mps"] == 0.3 and scaled["episodes"][0]["max_speed_mps"] < 0.6
     with pytest.raises(ValueError, match="max_speed_mps.*speed cap"):
-        fly("tio_gym/Explore-v0", "explore", "ground_truth", 1, out_dir=tmp_path / "c", max_speed_mps=0.3, **kw)
+        dataclasses.replace(base, env_id="tio_gym/Explore-v0", policy="explore", max_speed_mps=0.3)
     with pytest.raises(ValueError, match="velocity_tau_s"):
-        fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "d", velocity_tau_s=-1.0, **kw)
+        dataclasses.replace(base, velocity_tau_s=-1.0)
 
 
 def test_fly_explore_on_the_estimator_reports_coverage_and_a_nonzero_ate(tmp_path):
     torch.manual_seed(0)
     small = TIOFormer(TIOFormerConfig(d_model=32, cnn_channels=(8, 8, 16), imu_channels=(8, 16, 16), view_ff=32,
                                       temporal_ff=48, summary_hidden=32, head_hidden=32, temporal_layers=2)).eval()
-    res = fly("tio_gym/Explore-v0", "explore", "estimator", 1, out_dir=tmp_path, max_episode_steps=10, model=small,
-              plots=0, progress=False)
+    res = fly(FlyConfig("tio_gym/Explore-v0", "explore", "estimator", 1, out_dir=tmp_path, max_episode_steps=10,
+                        plots=0), model=small, progress=False)
     ep = res["episodes"][0]
     assert 0.0 < ep["coverage"] <= 1.0 and 0.0 < ep["plan_coverage"] <= 1.0 and "plan_coverage_mean" in res["summary"]
     assert ep["ate_m"] > 0.0 and ep["final_error_m"] is None  # an untrained model drifts; explore has no target
@@ -302,8 +301,8 @@ def test_fly_starts_an_episode_after_a_crash_uncrashed(tmp_path):
     # episode 0 (seed 0, empty room); episode 1 must start clean.
     from envs.onboard import VelocityFilterConfig
 
-    res = fly("tio_gym/Waypoints-v0", "waypoint", "imu_only", 2, out_dir=tmp_path, max_episode_steps=40, plots=0,
-              progress=False, velocity_filter=VelocityFilterConfig(imu_propagation=False))
+    res = fly(FlyConfig("tio_gym/Waypoints-v0", "waypoint", "imu_only", 2, out_dir=tmp_path, max_episode_steps=40,
+                        plots=0, velocity_filter=VelocityFilterConfig(imu_propagation=False)), progress=False)
     first, second = res["episodes"]
     assert first["crashed"] and second["steps"] > 1
 
@@ -375,8 +374,8 @@ def test_load_policy_reads_the_zip_back_and_flies_it(trained_zip, tmp_path):
     action, _ = model.predict(obs, deterministic=True)
     env.close()
     assert action.shape == (4,) and np.all(np.abs(action) <= 1.0)
-    res = fly("tio_gym/Hover-v0", str(trained_zip / "policy.zip"), "ground_truth", 1, out_dir=tmp_path,
-              max_episode_steps=5, plots=0, progress=False)
+    res = fly(FlyConfig("tio_gym/Hover-v0", str(trained_zip / "policy.zip"), "ground_truth", 1, out_dir=tmp_path,
+                        max_episode_steps=5, plots=0), progress=False)
     assert res["episodes"][0]["steps"] == 5
 
 

@@ -9,10 +9,10 @@ import pytest
 
 from policies.rl import PolicyFlight, flight_sidecar, load_policy, read_policy_flight, write_policy_flight
 from tio_gym.cli import main
-from tio_gym.fly import fly
+from tio_gym.fly import FlyConfig, fly
 
 PRETRAINED = Path(__file__).resolve().parent.parent / "policies" / "pretrained"
-KW = dict(max_episode_steps=3, plots=0, progress=False)
+KW = dict(max_episode_steps=3, plots=0)
 
 
 @pytest.fixture
@@ -34,14 +34,16 @@ def test_every_shipped_policy_carries_its_flight_settings():
 
 
 def test_fly_applies_the_sidecar_where_no_setting_is_given(policy, tmp_path):
-    onboard = fly("tio_gym/Waypoints-v0", str(policy), "ground_truth", 1, out_dir=tmp_path / "a", **KW)["onboard"]
+    onboard = fly(FlyConfig("tio_gym/Waypoints-v0", str(policy), "ground_truth", 1, out_dir=tmp_path / "a", **KW),
+                  progress=False)["onboard"]
     assert (onboard["action_max_speed_xy_mps"], onboard["reference_shaping"], onboard["estimator_rotation"]) == (
         0.4, True, "model")
 
 
 def test_an_explicit_setting_wins_over_the_sidecar(policy, tmp_path):
-    onboard = fly("tio_gym/Waypoints-v0", str(policy), "ground_truth", 1, out_dir=tmp_path / "a", **KW,
-                  action_max_speed_mps=0.8, reference_shaping=False, estimator_rotation="gyro")["onboard"]
+    onboard = fly(FlyConfig("tio_gym/Waypoints-v0", str(policy), "ground_truth", 1, out_dir=tmp_path / "a", **KW,
+                            action_max_speed_mps=0.8, reference_shaping=False, estimator_rotation="gyro"),
+                  progress=False)["onboard"]
     assert (onboard["action_max_speed_xy_mps"], onboard["reference_shaping"], onboard["estimator_rotation"]) == (
         0.8, False, "gyro")
     out = tmp_path / "cli"
@@ -54,10 +56,10 @@ def test_an_explicit_setting_wins_over_the_sidecar(policy, tmp_path):
 
 
 def test_the_waypoint_follower_flies_shaped_unless_told_not_to(tmp_path):
-    assert fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "a", **KW)["onboard"][
-        "reference_shaping"] is True
-    assert fly("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "b", reference_shaping=False,
-               **KW)["onboard"]["reference_shaping"] is False
+    assert fly(FlyConfig("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "a", **KW),
+               progress=False)["onboard"]["reference_shaping"] is True
+    assert fly(FlyConfig("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, out_dir=tmp_path / "b",
+                         reference_shaping=False, **KW), progress=False)["onboard"]["reference_shaping"] is False
 
 
 def test_load_policy_attaches_the_flight_settings_and_their_env_config(policy):

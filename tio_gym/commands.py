@@ -62,6 +62,13 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _nonnegative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
 def _finite_float(text: str, zero_ok: bool) -> float:
     try:
         value = float(text)
@@ -415,7 +422,7 @@ def _fly_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task-params", default=None, help="the task's config fields as JSON, e.g. '{\"count\": 2}'")
     p.add_argument("--estimator-checkpoint", default=None,
                    help="TIO-Former checkpoint for --state-source estimator (default: the shipped one)")
-    p.add_argument("--plots", type=int, default=4, help="episodes to plot (default 4)")
+    p.add_argument("--plots", type=_nonnegative_int, default=4, help="episodes to plot (default 4)")
     p.add_argument("--estimator-runtime", choices=list(ESTIMATOR_RUNTIMES), default=DEFAULT_ESTIMATOR_RUNTIME,
                    help="where the estimator's model step runs (default %(default)s: onnx, the fastest, when the "
                         "onnx extra is installed, else torch, eager PyTorch)")
@@ -447,19 +454,27 @@ def _fly_args(p: argparse.ArgumentParser) -> None:
                         "OUT/trajectories/<episode>_true.tum and <episode>_estimate.tum")
 
 
+def fly_config(args: argparse.Namespace) -> Any:
+    """The tio_gym.fly.FlyConfig of fly's flags (ValueError naming the bad one)."""
+    from tio_gym.fly import FlyConfig
+
+    return FlyConfig(env_id=args.env, policy=args.policy, state_source=args.state_source, episodes=args.episodes,
+                     scene=args.scene, seed=args.seed, degradation=args.degradation, out_dir=args.out,
+                     max_episode_steps=args.max_steps, task_params=_task_params(args.task_params),
+                     estimator_checkpoint=args.estimator_checkpoint, plots=args.plots,
+                     estimator_runtime=args.estimator_runtime, estimator_rotation=args.estimator_rotation,
+                     max_tilt_deg=args.max_tilt_deg, max_speed_mps=args.max_speed,
+                     action_max_speed_mps=args.action_max_speed, velocity_tau_s=args.velocity_tau_s,
+                     reference_shaping=args.reference_shaping, velocity_filter=args.velocity_filter,
+                     save_trajectories=args.save_trajectories, realism=args.realism)
+
+
 @command("fly", "closed-loop episodes of a policy in an env: success, crashes, true error, ATE, coverage",
          _fly_args)
 def fly_cmd(args: argparse.Namespace) -> dict[str, Any]:
     from tio_gym.fly import fly
 
-    report = fly(args.env, args.policy, args.state_source, args.episodes, args.scene, args.seed, args.degradation,
-                 args.out, max_episode_steps=args.max_steps, task_params=_task_params(args.task_params),
-                 estimator_checkpoint=args.estimator_checkpoint, plots=args.plots,
-                 estimator_runtime=args.estimator_runtime, max_tilt_deg=args.max_tilt_deg,
-                 max_speed_mps=args.max_speed, velocity_tau_s=args.velocity_tau_s,
-                 reference_shaping=args.reference_shaping, velocity_filter=args.velocity_filter,
-                 action_max_speed_mps=args.action_max_speed, estimator_rotation=args.estimator_rotation,
-                 save_trajectories=args.save_trajectories, realism=args.realism)
+    report = fly(fly_config(args))
     print(report.pop("table"))
     print(f"results.json, table.md and {len(report['plots'])} plots in {args.out}"
           + (f"; {2 * len(report['trajectories'])} TUM files in {Path(args.out) / 'trajectories'}"

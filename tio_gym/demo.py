@@ -32,13 +32,11 @@ SOURCES = (("estimator", "TIO-Former (shipped)"), ("ground_truth", "ground truth
 
 def _fly(state_source: str) -> dict[str, Any]:
     """One episode on a state source: the true and estimated paths, the raw ToF frames, the outcome."""
-    from envs.flights import FlightConfig
-    from envs.onboard import ActionConfig
     from policies.waypoint import WaypointFollower
-    from tio_gym.fly import make_env
+    from tio_gym.fly import FlyConfig, make_env
 
-    env = make_env(ENV_ID, scene=SCENE, state_source=state_source,
-                   flight_config=FlightConfig(action=ActionConfig(reference_shaping=True)))
+    config = FlyConfig(ENV_ID, "waypoint", state_source=state_source, scene=SCENE)
+    env = make_env(ENV_ID, **config.env_kwargs())  # flown as `tio-gym fly` flies the follower by default
     try:
         actor = WaypointFollower.from_env(env)
         t0 = time.perf_counter()

@@ -14,18 +14,25 @@ estimator.metrics.ate_p) and, for Explore, the coverage (of the free voxels and 
 OUT/results.json (with the onboard settings it flew: reference shaping, tilt limit, velocity filter, the
 follower's speed cap), OUT/table.md and top-view plots of the true and estimated paths for the first few episodes;
 with save_trajectories, each episode's true and estimated poses as TUM files under OUT/trajectories (tio_gym.tum).
+
+What to fly is a FlyConfig (validated on construction); the CLI builds one from its flags:
+
+    from tio_gym.fly import FlyConfig, fly
+    report = fly(FlyConfig("tio_gym/Waypoints-v0", "waypoint", scene="office", episodes=5, out_dir="runs/fly"))
 """
 
 from __future__ import annotations
 
 import dataclasses
-
 import json
+import math
 import os
 import sys
 import time
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -34,22 +41,24 @@ from envs.flights import FlightConfig
 from envs.onboard import ActionConfig, VelocityFilterConfig
 from envs.registration import ENV_IDS
 from envs.rotations import quat_to_tilt
-from envs.state_source import DEFAULT_ESTIMATOR_ROTATION, DEFAULT_ESTIMATOR_RUNTIME
+from envs.scenes import SCENE_NAMES
+from envs.state_source import (DEFAULT_ESTIMATOR_ROTATION, DEFAULT_ESTIMATOR_RUNTIME, ESTIMATOR_ROTATIONS,
+                               ESTIMATOR_RUNTIMES, STATE_SOURCES)
 from envs.tasks import REACH_RADIUS_M
 from estimator.constants import FRAME_DT_S
 from estimator.metrics import ate_p, path_length
-from policies.rl import load_policy, read_policy_flight, task_of
+from policies.rl import PolicyFlight, load_policy, read_policy_flight, task_of
 
 BUILTIN_POLICIES = ("waypoint", "explore")
 TOF_OBS_DIM = 13 + 6 * 8 * 8  # observation size with the ToF grids (envs.flights)
 
 
-def _resolve_policy(policy: str) -> tuple[str, Any]:
-    """('waypoint' | 'explore' | 'sb3', loaded SB3 model or None); ValueError for anything else."""
+def policy_kind(policy: str | os.PathLike) -> str:
+    """'waypoint' | 'explore' | 'sb3' (the path of a stable-baselines3 .zip); ValueError for anything else."""
     if policy in BUILTIN_POLICIES:
-        return policy, None
+        return str(policy)
     if str(policy).endswith(".zip"):
-        return "sb3", load_policy(policy)
+        return "sb3"
     raise ValueError(f"unknown policy {policy!r}; expected {' or '.join(BUILTIN_POLICIES)} or the path of a "
                      f"stable-baselines3 .zip")
 
@@ -63,16 +72,6 @@ def make_env(env_id: str, **kwargs: Any) -> Any:
         raise ValueError(f"unknown env id {env_id!r}; expected one of {', '.join(ENV_IDS)}")
     module, cls = ENV_IDS[env_id][0].split(":")
     return getattr(importlib.import_module(module), cls)(**kwargs)
-
-
-def _estimator_model(state_source: str, checkpoint: str | os.PathLike | None, model: Any) -> Any:
-    if checkpoint is None:
-        return model
-    if state_source != "estimator":
-        raise ValueError(f"an estimator checkpoint is used only with state_source 'estimator', not {state_source!r}")
-    from estimator import load_checkpoint
-
-    return load_checkpoint(checkpoint)[0]
 
 
 def fly_episode(env: Any, actor: Any, seed: int, task: str) -> dict[str, Any]:
@@ -244,113 +243,253 @@ def action_config(reference_shaping: bool, max_speed_xy_mps: float | None) -> Ac
     return ActionConfig(reference_shaping=reference_shaping, max_speed_xy_mps=max_speed_xy_mps)
 
 
-def fly(env_id: str, policy: str, state_source: str = "estimator", episodes: int = 10, scene: str = "empty_room",
-        seed: int = 0, degradation: str = "", out_dir: str | os.PathLike = "runs/fly", *,
-        max_episode_steps: int | None = None, task_params: dict | None = None,
-        estimator_checkpoint: str | os.PathLike | None = None, model: Any = None, plots: int = 4,
-        progress: bool = True, estimator_runtime: str = DEFAULT_ESTIMATOR_RUNTIME, max_tilt_deg: float | None = None,
-        max_speed_mps: float | None = None, velocity_tau_s: float = 0.0,
-        reference_shaping: bool | None = None, velocity_filter: VelocityFilterConfig | None = None,
-        action_max_speed_mps: float | None = None,
-        estimator_rotation: str | None = None, save_trajectories: bool = False,
-        realism: str | None = None) -> dict[str, Any]:
-    """Fly `episodes` episodes of `policy` in `env_id` and write the report (module docstring); returns it.
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _check_positive(name: str, v: Any, zero_ok: bool = False) -> None:
+    """ValueError naming FlyConfig.<name> unless v is None or a finite number > 0 (>= 0 with zero_ok)."""
+    if v is None:
+        return
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0.0 or (
+            v == 0.0 and not zero_ok):
+        raise ValueError(f"FlyConfig.{name}={v!r}: expected a finite number {'>=' if zero_ok else '>'} 0")
+
+
+@dataclass(frozen=True)
+class FlyConfig:
+    """What fly() flies and where it writes (module docstring). Validated on construction: ValueError naming the
+    field. The three onboard settings left None (reference_shaping, action_max_speed_mps, estimator_rotation) take
+    a PPO/SAC policy's sidecar (policies.rl.read_policy_flight), so it flies as it was trained, else the defaults
+    of the project's figures: the waypoint follower shaped, the explorer unshaped, the envs' action scale and
+    attitude source; `resolved()` fills them in."""
+
+    env_id: str  # a tio-gym env id (envs.registration.ENV_IDS)
+    policy: str  # waypoint, explore or the path of a stable-baselines3 .zip (policies.rl.load_policy)
+    state_source: str = "estimator"  # what the policy flies on (envs.state_source.STATE_SOURCES)
+    episodes: int = 10  # episodes to fly; episode k is reset(seed=seed + k)
+    scene: str = "empty_room"  # scene name (envs.scenes.SCENE_NAMES)
+    seed: int = 0  # seed of the first episode
+    degradation: str = ""  # docs/design.md section 8 string, e.g. "view_loss=2:random" ("" = none)
+    out_dir: str | os.PathLike = "runs/fly"  # folder of results.json, table.md, the plots and trajectories
+    max_episode_steps: int | None = None  # frames per episode (None: the env's limit)
+    task_params: Mapping[str, Any] | None = None  # the task's config fields (envs.tasks; None: its defaults)
+    # TIO-Former checkpoint for the estimator state source (None: the model given to fly(), else the shipped one)
+    estimator_checkpoint: str | os.PathLike | None = None
+    plots: int = 4  # episodes drawn as top-view plots, the first ones
+    # onnx | torchscript | torch: where the estimator's model step runs (envs.flights.FlightConfig.estimator_runtime)
+    estimator_runtime: str = DEFAULT_ESTIMATOR_RUNTIME
+    # gyro | model: the estimator's attitude increment (envs.flights.FlightConfig.estimator_rotation; None above)
+    estimator_rotation: str | None = None
+    max_tilt_deg: float | None = None  # deg, the onboard loop's bank limit (envs.controller; None: its 35)
+    # m/s, the waypoint follower's horizontal speed cap (policies.waypoint.WaypointFollowerConfig; None: its 0.5);
+    # only for policy "waypoint"
+    max_speed_mps: float | None = None
+    # m/s per horizontal axis an action of 1 commands (envs.onboard.ActionConfig.max_speed_xy_mps; None above)
+    action_max_speed_mps: float | None = None
+    velocity_tau_s: float = 0.0  # s, low-pass on the estimator's frame-difference velocity (0 = none)
+    reference_shaping: bool | None = None  # velocity commands through the onboard loop's shaper (None above)
+    # the onboard loop's velocity filter (envs.flights.FlightConfig.velocity_filter; None: the state source's own)
+    velocity_filter: VelocityFilterConfig | None = None
+    # also write each episode's true and estimated poses at the frame times as TUM files,
+    # OUT/trajectories/<episode>_true.tum and <episode>_estimate.tum (episode_name; time 0 at the reset)
+    save_trajectories: bool = False
+    realism: str | None = None  # sensing realism, NAME or NAME:ERROR_SCALE (envs.realism; None: the envs' default)
+
+    def __post_init__(self) -> None:
+        if self.env_id not in ENV_IDS:
+            raise ValueError(f"unknown env id {self.env_id!r}; expected one of {', '.join(ENV_IDS)}")
+        if not isinstance(self.policy, (str, os.PathLike)):
+            raise ValueError(f"FlyConfig.policy={self.policy!r}: expected {' or '.join(BUILTIN_POLICIES)} or the "
+                             "path of a stable-baselines3 .zip")
+        object.__setattr__(self, "policy", os.fspath(self.policy))
+        kind = policy_kind(self.policy)
+        if self.state_source not in STATE_SOURCES:
+            raise ValueError(f"unknown state_source {self.state_source!r}; expected one of {', '.join(STATE_SOURCES)}")
+        if not _is_int(self.episodes) or self.episodes < 1:
+            raise ValueError(f"episodes={self.episodes!r}: expected an integer >= 1")
+        if self.scene not in SCENE_NAMES:
+            raise ValueError(f"unknown scene {self.scene!r}; expected one of {', '.join(SCENE_NAMES)}")
+        if not _is_int(self.seed):
+            raise ValueError(f"FlyConfig.seed={self.seed!r}: expected an integer")
+        if not isinstance(self.degradation, str):
+            raise ValueError(f"FlyConfig.degradation={self.degradation!r}: expected a docs/design.md section 8 "
+                             "string")
+        from envs.degradation import parse_degradation
+
+        parse_degradation(self.degradation)
+        if not isinstance(self.out_dir, (str, os.PathLike)):
+            raise ValueError(f"FlyConfig.out_dir={self.out_dir!r}: expected a folder path")
+        if self.max_episode_steps is not None and (not _is_int(self.max_episode_steps) or self.max_episode_steps < 1):
+            raise ValueError(f"FlyConfig.max_episode_steps={self.max_episode_steps!r}: expected an integer >= 1 or None")
+        if self.task_params is not None:
+            if not isinstance(self.task_params, Mapping):
+                raise ValueError(f"FlyConfig.task_params={self.task_params!r}: expected a mapping of the task's "
+                                 "config fields or None")
+            object.__setattr__(self, "task_params", dict(self.task_params))
+        if self.estimator_checkpoint is not None and self.state_source != "estimator":
+            raise ValueError(f"an estimator checkpoint is used only with state_source 'estimator', "
+                             f"not {self.state_source!r}")
+        if not _is_int(self.plots) or self.plots < 0:
+            raise ValueError(f"FlyConfig.plots={self.plots!r}: expected an integer >= 0")
+        if self.estimator_runtime not in ESTIMATOR_RUNTIMES:
+            raise ValueError(f"FlyConfig.estimator_runtime={self.estimator_runtime!r}: expected one of "
+                             f"{', '.join(ESTIMATOR_RUNTIMES)}")
+        if self.estimator_rotation is not None and self.estimator_rotation not in ESTIMATOR_ROTATIONS:
+            raise ValueError(f"FlyConfig.estimator_rotation={self.estimator_rotation!r}: expected one of "
+                             f"{', '.join(ESTIMATOR_ROTATIONS)} or None")
+        if self.max_tilt_deg is not None:
+            _check_positive("max_tilt_deg", self.max_tilt_deg)
+            self.controller_config()  # ControllerConfig's bound: under 90 deg
+        if self.max_speed_mps is not None and kind != "waypoint":
+            raise ValueError(f"max_speed_mps={self.max_speed_mps!r} is the waypoint follower's speed cap; policy "
+                             f"{self.policy!r} has none")
+        _check_positive("max_speed_mps", self.max_speed_mps)
+        _check_positive("action_max_speed_mps", self.action_max_speed_mps)
+        _check_positive("velocity_tau_s", self.velocity_tau_s, zero_ok=True)
+        if self.reference_shaping is not None and not isinstance(self.reference_shaping, bool):
+            raise ValueError(f"FlyConfig.reference_shaping={self.reference_shaping!r}: expected True, False or None")
+        if self.velocity_filter is not None and not isinstance(self.velocity_filter, VelocityFilterConfig):
+            raise ValueError(f"FlyConfig.velocity_filter={self.velocity_filter!r}: expected an "
+                             "envs.onboard.VelocityFilterConfig or None")
+        if not isinstance(self.save_trajectories, bool):
+            raise ValueError(f"FlyConfig.save_trajectories={self.save_trajectories!r}: expected True or False")
+        if self.realism is not None:
+            from envs.realism import parse_realism
+
+            if not isinstance(self.realism, str):
+                raise ValueError(f"FlyConfig.realism={self.realism!r}: expected NAME or NAME:ERROR_SCALE or None")
+            parse_realism(self.realism)
+
+    @property
+    def policy_kind(self) -> str:
+        """'waypoint', 'explore' or 'sb3' (a stable-baselines3 .zip)."""
+        return policy_kind(self.policy)
+
+    @property
+    def task(self) -> str:
+        """The env's task: waypoints, hover or explore."""
+        return task_of(self.env_id)
+
+    def policy_flight(self) -> PolicyFlight | None:
+        """The flight settings in a PPO/SAC policy's sidecar (policies.rl.read_policy_flight); None for the
+        built-in policies."""
+        return read_policy_flight(self.policy) if self.policy_kind == "sb3" else None
+
+    def resolved(self) -> FlyConfig:
+        """This config with the onboard settings left None filled in (class docstring)."""
+        unset = None in (self.reference_shaping, self.action_max_speed_mps, self.estimator_rotation)
+        trained = self.policy_flight() if unset else None
+        shaping = self.reference_shaping
+        if shaping is None:
+            shaping = trained.reference_shaping if trained is not None else self.policy_kind == "waypoint"
+        scale = self.action_max_speed_mps
+        if scale is None:
+            scale = float(trained.action_max_speed) if trained is not None else ActionConfig.max_speed_xy_mps
+        rotation = self.estimator_rotation
+        if rotation is None:
+            rotation = trained.estimator_rotation if trained is not None else DEFAULT_ESTIMATOR_ROTATION
+        return dataclasses.replace(self, reference_shaping=shaping, action_max_speed_mps=scale,
+                                   estimator_rotation=rotation)
+
+    def controller_config(self) -> ControllerConfig:
+        """The onboard cascade: its defaults, with max_tilt_deg where given."""
+        return ControllerConfig() if self.max_tilt_deg is None else ControllerConfig(max_tilt_deg=self.max_tilt_deg)
+
+    def follower_config(self) -> Any:
+        """The waypoint follower's config (policies.waypoint.WaypointFollowerConfig): its defaults, with
+        max_speed_mps where given; None when max_speed_mps is None (WaypointFollower.from_env's own)."""
+        from policies.waypoint import WaypointFollowerConfig
+
+        return None if self.max_speed_mps is None else WaypointFollowerConfig(max_speed_xy_mps=self.max_speed_mps)
+
+    def flight_config(self) -> FlightConfig:
+        """The envs' FlightConfig of the onboard settings (of the resolved config)."""
+        c = self.resolved()
+        return FlightConfig(estimator_runtime=c.estimator_runtime, estimator_rotation=c.estimator_rotation,
+                            controller=c.controller_config(), velocity_tau_s=c.velocity_tau_s,
+                            velocity_filter=c.velocity_filter,
+                            action=action_config(c.reference_shaping, c.action_max_speed_mps))
+
+    def env_kwargs(self, model: Any = None, tof_obs: bool = False) -> dict[str, Any]:
+        """The keyword arguments of the env this config flies (make_env(env_id, **kwargs)): `model` the TIO-Former
+        for the estimator state source (estimator_checkpoint's where that is set; None: the shipped one)."""
+        if self.estimator_checkpoint is not None:
+            if model is not None:
+                raise ValueError("give the estimator as a model or as FlyConfig.estimator_checkpoint, not both")
+            from estimator import load_checkpoint
+
+            model = load_checkpoint(self.estimator_checkpoint)[0]
+        return dict(scene=self.scene, state_source=self.state_source, degradation=self.degradation, tof_obs=tof_obs,
+                    max_episode_steps=self.max_episode_steps, task_params=self.task_params, realism=self.realism,
+                    model=model, flight_config=self.flight_config())
+
+
+def fly(config: FlyConfig, *, model: Any = None, progress: bool = True,
+        wrap_env: Callable[[Any], Any] | None = None) -> dict[str, Any]:
+    """Fly config.episodes episodes of config.policy in config.env_id and write the report (module docstring) to
+    config.out_dir; returns it.
 
     model: a TIOFormer for the estimator state source (default: the shipped checkpoint, or the one at
-    estimator_checkpoint); task_params: the task's config fields (envs.tasks); estimator_runtime: onnx (the
-    default where the onnx extra is installed), torchscript or torch (envs.flights.FlightConfig.estimator_runtime);
-    max_tilt_deg: the onboard loop's bank limit [deg] (envs.controller.ControllerConfig.max_tilt_deg; None keeps its
-    default); max_speed_mps: the waypoint follower's horizontal speed cap [m/s]
-    (policies.waypoint.WaypointFollowerConfig.max_speed_xy_mps; None keeps its default; only for policy "waypoint");
-    velocity_tau_s: the time constant [s] of the low-pass on the estimator's frame-difference velocity
-    (envs.flights.FlightConfig.velocity_tau_s; 0 = none);
-    reference_shaping: pass velocity commands through the onboard loop's bounded reference shaper
-    (envs.onboard.ActionConfig.reference_shaping; None: on for the waypoint follower, whose figures are flown
-    shaped, off for the explorer); velocity_filter: the onboard loop's velocity filter
-    (envs.flights.FlightConfig.velocity_filter; None: the state source's own); action_max_speed_mps: the
-    velocity action's scale per horizontal axis [m/s] (envs.onboard.ActionConfig.max_speed_xy_mps; None keeps
-    its default 1.0); estimator_rotation: gyro or model, where the estimator's attitude increment comes from
-    (envs.flights.FlightConfig.estimator_rotation; None: the envs' default, gyro). A PPO/SAC policy's sidecar
-    (policies.rl.read_policy_flight) gives the three settings left None, so it flies as it was trained;
-    save_trajectories: also write each episode's true and estimated poses at the frame times as TUM files,
-    OUT/trajectories/<episode>_true.tum and <episode>_estimate.tum (episode ``ep<k>_seed<seed>``, time 0 at
-    the reset; tio_gym.tum), listed in the report's ``trajectories``; realism: the sensing realism
-    (envs.realism; None: the envs' default).
-    """
+    config.estimator_checkpoint); progress: a progress bar on stderr; wrap_env: applied to the env before the
+    episodes, e.g. tio_gym.minari_export.EpisodeLog.wrap, which logs every step."""
     from policies.explore import ReactiveExplorer
     from policies.rl import check_spaces
-    from policies.waypoint import WaypointFollower, WaypointFollowerConfig
+    from policies.waypoint import WaypointFollower
 
-    if env_id not in ENV_IDS:
-        raise ValueError(f"unknown env id {env_id!r}; expected one of {', '.join(ENV_IDS)}")
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes={episodes!r}: expected an integer >= 1")
-    task = task_of(env_id)
-    controller = ControllerConfig() if max_tilt_deg is None else ControllerConfig(max_tilt_deg=max_tilt_deg)
-    kind, sb3 = _resolve_policy(policy)
-    if max_speed_mps is not None and kind != "waypoint":
-        raise ValueError(f"max_speed_mps={max_speed_mps!r} is the waypoint follower's speed cap; policy {policy!r} "
-                         "has none")
-    follower = None if max_speed_mps is None else WaypointFollowerConfig(max_speed_xy_mps=max_speed_mps)
-    trained = read_policy_flight(policy) if kind == "sb3" else None
-    if reference_shaping is None:
-        reference_shaping = trained.reference_shaping if trained is not None else kind == "waypoint"
-    if action_max_speed_mps is None and trained is not None:
-        action_max_speed_mps = trained.action_max_speed
-    if estimator_rotation is None:
-        estimator_rotation = trained.estimator_rotation if trained is not None else DEFAULT_ESTIMATOR_ROTATION
-    action = action_config(reference_shaping, action_max_speed_mps)
+    if not isinstance(config, FlyConfig):
+        raise ValueError(f"fly() takes a FlyConfig, got {type(config).__name__}")
+    c = config.resolved()
+    kind, task = c.policy_kind, c.task
+    sb3 = load_policy(c.policy) if kind == "sb3" else None
     tof_obs = kind == "explore" or (kind == "sb3" and sb3.observation_space.shape == (TOF_OBS_DIM,))
-    env = make_env(env_id, scene=scene, state_source=state_source, degradation=degradation, tof_obs=tof_obs,
-               max_episode_steps=max_episode_steps, task_params=task_params, realism=realism,
-               model=_estimator_model(state_source, estimator_checkpoint, model),
-               flight_config=FlightConfig(estimator_runtime=estimator_runtime, estimator_rotation=estimator_rotation,
-                                          controller=controller,
-                                          velocity_tau_s=velocity_tau_s, velocity_filter=velocity_filter,
-                                          action=action))
-    out = Path(out_dir)
+    env = make_env(c.env_id, **c.env_kwargs(model=model, tof_obs=tof_obs))
+    if wrap_env is not None:
+        env = wrap_env(env)
+    out = Path(c.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     try:
         if kind == "waypoint":
-            actor = WaypointFollower.from_env(env, follower)
+            actor = WaypointFollower.from_env(env, c.follower_config())
         elif kind == "explore":
             actor = ReactiveExplorer.from_env(env)
         else:
-            check_spaces(sb3, env, name=f"policy {policy}")
+            check_spaces(sb3, env, name=f"policy {c.policy}")
             actor = sb3
         from tqdm import tqdm
 
         flown, t0 = [], time.perf_counter()
-        for k in tqdm(range(episodes), desc="fly", unit="episode", file=sys.stderr, disable=not progress):
-            flown.append(fly_episode(env, actor, seed + k, task))
+        for k in tqdm(range(c.episodes), desc="fly", unit="episode", file=sys.stderr, disable=not progress):
+            flown.append(fly_episode(env, actor, c.seed + k, task))
         wall = time.perf_counter() - t0
         scene_obj = env.unwrapped.flights.scene
         env_filter = env.unwrapped.flights.velocity_filter
     finally:
         env.close()
     records = [e["record"] for e in flown]
+    action = action_config(c.reference_shaping, c.action_max_speed_mps)
     report: dict[str, Any] = {
-        "env_id": env_id, "task": task, "policy": policy, "state_source": state_source, "scene": scene,
-        "degradation": degradation, "seed": seed, "max_episode_steps": max_episode_steps,
-        "task_params": task_params or {},
-        "onboard": {"reference_shaping": reference_shaping, "max_tilt_deg": controller.max_tilt_deg,
-                    "velocity_filter": dataclasses.asdict(env_filter), "velocity_tau_s": velocity_tau_s,
-                    "estimator_runtime": estimator_runtime, "estimator_rotation": estimator_rotation,
+        "env_id": c.env_id, "task": task, "policy": c.policy, "state_source": c.state_source, "scene": c.scene,
+        "degradation": c.degradation, "seed": c.seed, "max_episode_steps": c.max_episode_steps,
+        "task_params": c.task_params or {},
+        "onboard": {"reference_shaping": c.reference_shaping, "max_tilt_deg": c.controller_config().max_tilt_deg,
+                    "velocity_filter": dataclasses.asdict(env_filter), "velocity_tau_s": c.velocity_tau_s,
+                    "estimator_runtime": c.estimator_runtime, "estimator_rotation": c.estimator_rotation,
                     "action_max_speed_xy_mps": action.max_speed_xy_mps,
                     "follower_max_speed_mps": None if kind != "waypoint" else actor.config.max_speed_xy_mps},
         "summary": _summary(records, task, wall), "episodes": records}
     names = []
-    for k, ep in enumerate(flown[:max(plots, 0)]):
-        title = f"{task} ep {k} (seed {seed + k}), {state_source}: {'success' if ep['record']['success'] else 'fail'}"
+    for k, ep in enumerate(flown[:c.plots]):
+        title = f"{task} ep {k} (seed {c.seed + k}), {c.state_source}: {'success' if ep['record']['success'] else 'fail'}"
         names.append(str(_plot(ep, scene_obj, title, out / f"paths_{k:03d}.png")))
     report["plots"] = names
-    if save_trajectories:
+    if c.save_trajectories:
         from tio_gym.tum import save_pair
 
         report["trajectories"] = []
         for k, ep in enumerate(flown):
             t = np.arange(len(ep["gt"])) * FRAME_DT_S
-            pair = save_pair(out / "trajectories", episode_name(k, seed + k), t, ep["gt"], ep["gt_quat"], ep["est"],
+            pair = save_pair(out / "trajectories", episode_name(k, c.seed + k), t, ep["gt"], ep["gt_quat"], ep["est"],
                              ep["est_quat"])
             report["trajectories"].append([str(p) for p in pair])
     table = markdown_table(report)

@@ -181,18 +181,16 @@ def _open_cell(cell: Cell, config: StressConfig) -> dict[str, Any]:
 
 
 def _closed_cell(cell: Cell, config: StressConfig) -> dict[str, Any]:
-    from envs.flights import FlightConfig
-    from envs.onboard import ActionConfig
     from policies.waypoint import WaypointFollower
-    from tio_gym.fly import fly_episode, make_env
+    from tio_gym.fly import FlyConfig, fly_episode, make_env
 
     ref = cell.variant in REFERENCE_SOURCES
     model = None if ref else _model(str(checkpoint_path(config, cell.variant)))
-    flight = FlightConfig(estimator_runtime=config.closed_runtime, estimator_rotation=config.closed_rotation,
-                          action=ActionConfig(reference_shaping=config.closed_reference_shaping))
-    env = make_env(CLOSED_ENV_ID, scene=cell.scene, state_source=cell.variant if ref else "estimator",
-                   degradation=cell.degradation, max_episode_steps=config.closed_max_steps, model=model,
-                   flight_config=flight, realism=config.closed_realism)
+    fly_config = FlyConfig(CLOSED_ENV_ID, "waypoint", state_source=cell.variant if ref else "estimator",
+                           scene=cell.scene, degradation=cell.degradation, max_episode_steps=config.closed_max_steps,
+                           estimator_runtime=config.closed_runtime, estimator_rotation=config.closed_rotation,
+                           reference_shaping=config.closed_reference_shaping, realism=config.closed_realism)
+    env = make_env(CLOSED_ENV_ID, **fly_config.env_kwargs(model=model))
     try:
         actor = WaypointFollower.from_env(env)
         records = [fly_episode(env, actor, 1000 * cell.seed + k, "waypoints")["record"]
