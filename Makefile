@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	# CPU torch first, pinned, so no dependency can pull a CUDA build.
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[dev,rl,onnx,ray,bag]'
+	$(BIN)/pip install -q -e '.[dev,rl,onnx,ray,bag,minari]'
 	touch $(STAMP)
 
 install: $(STAMP)

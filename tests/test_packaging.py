@@ -11,7 +11,7 @@ import pytest
 import tio_gym
 
 ROOT = Path(__file__).resolve().parents[1]
-EXTRAS_MODULES = ("stable_baselines3", "tensorboard", "onnx", "onnxruntime", "ray")
+EXTRAS_MODULES = ("stable_baselines3", "tensorboard", "onnx", "onnxruntime", "ray", "minari")
 
 PROBE = textwrap.dedent("""
     import importlib.abc

@@ -452,6 +452,11 @@ def _fly_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--save-trajectories", action="store_true",
                    help="also write each episode's true and estimated poses as TUM files (t x y z qx qy qz qw), "
                         "OUT/trajectories/<episode>_true.tum and <episode>_estimate.tum")
+    p.add_argument("--minari", default=None, metavar="DATASET_ID",
+                   help="also write the episodes (observations, actions, rewards, terminations, truncations, the "
+                        "truth and the estimate in the infos) as the Minari dataset DATASET_ID, "
+                        "[NAMESPACE/]NAME-vVERSION, under $MINARI_DATASETS_PATH (default ~/.minari/datasets): "
+                        "minari.load_dataset(DATASET_ID) loads it; never overwrites one (the minari extra)")
 
 
 def fly_config(args: argparse.Namespace) -> Any:
@@ -474,11 +479,22 @@ def fly_config(args: argparse.Namespace) -> Any:
 def fly_cmd(args: argparse.Namespace) -> dict[str, Any]:
     from tio_gym.fly import fly
 
-    report = fly(fly_config(args))
+    log = None
+    if args.minari is not None:
+        from tio_gym.minari_export import EpisodeLog, check_dataset_id
+
+        check_dataset_id(args.minari)  # before flying: a bad or existing id costs no flight
+        log = EpisodeLog()
+    report = fly(fly_config(args), wrap_env=None if log is None else log.wrap)
     print(report.pop("table"))
     print(f"results.json, table.md and {len(report['plots'])} plots in {args.out}"
           + (f"; {2 * len(report['trajectories'])} TUM files in {Path(args.out) / 'trajectories'}"
              if args.save_trajectories else ""))
+    if log is not None:
+        from tio_gym.minari_export import write_fly_dataset
+
+        report["minari"] = m = write_fly_dataset(args.minari, log, report, realism=args.realism)
+        print(f"Minari dataset {m['dataset_id']}: {m['episodes']} episodes, {m['steps']} steps in {m['path']}")
     return report
 
 
