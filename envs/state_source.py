@@ -27,7 +27,7 @@ from estimator.constants import FRAME_DT_S
 from estimator.rotations import matrix_to_quat
 
 STATE_SOURCES = ("estimator", "ground_truth", "imu_only")
-# Where the estimator's model step runs: estimator.streaming.RUNTIMES, named here without importing torch.
+# Where the estimator's model step runs: estimator.runtimes.RUNTIMES, named here without importing torch.
 ESTIMATOR_RUNTIMES = ("torch", "onnx", "torchscript")
 
 

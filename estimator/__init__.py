@@ -12,22 +12,28 @@ from typing import TYPE_CHECKING, Any
 # Public name -> the module that defines it.
 _PUBLIC = {
     "Estimate": "streaming",
+    "ModelStep": "step",
+    "StepOutput": "step",
     "StreamingOdometry": "streaming",
     "TIOFormer": "model",
     "TIOFormerConfig": "model",
     "imu_rest_offset": "imu_calibration",
     "load_checkpoint": "checkpoint",
     "load_pretrained": "checkpoint",
+    "model_step": "runtimes",
     "save_checkpoint": "checkpoint",
 }
 __all__ = [
     "Estimate",
+    "ModelStep",
+    "StepOutput",
     "StreamingOdometry",
     "TIOFormer",
     "TIOFormerConfig",
     "imu_rest_offset",
     "load_checkpoint",
     "load_pretrained",
+    "model_step",
     "save_checkpoint",
 ]
 
@@ -35,6 +41,8 @@ if TYPE_CHECKING:
     from .checkpoint import load_checkpoint, load_pretrained, save_checkpoint
     from .imu_calibration import imu_rest_offset
     from .model import TIOFormer, TIOFormerConfig
+    from .runtimes import model_step
+    from .step import ModelStep, StepOutput
     from .streaming import Estimate, StreamingOdometry
 
 

@@ -7,7 +7,7 @@ The graph is one streaming step with the memory as explicit inputs and outputs:
 Shapes are fixed for the given batch (default 1) unless dynamic_batch=True. The pose integration stays
 outside the graph, on the host, and by default so does the preprocessing (imputation, gated difference).
 
-With ``preprocessing=True`` the graph is the whole of estimator.streaming.frame_step: it starts from the
+With ``preprocessing=True`` the graph is the whole of estimator.step.frame_step: it starts from the
 sensor's readings, holds the reliability mask, the model's IMU calibration, the causal imputation and the gated
 difference as well, and guards the state (an env without a previous frame or with a non-finite increment gets
 zero deltas and keeps its memory):
@@ -17,7 +17,7 @@ zero deltas and keeps its memory):
             bool, then the state tensors in_<name>
     outputs delta_p, delta_phi, out_prev_filled (the imputed grids of this frame), out_prev_A, out_has_prev,
             then out_<name>
-the form StreamingOdometry's onnx and torchscript runtimes run, one call per frame.
+the form the onnx and torchscript runtimes of the step run (estimator.runtimes), one call per frame.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from .memory import MemoryState
 from .model import TIOFormer
 from .preprocess import ImputeState
 from .pose import integrate_step
-from .streaming import frame_step
+from .step import frame_step
 
 OPSET = 17
 

@@ -2,13 +2,15 @@
 
     session = onnx_session(model, batch_size=8)   # estimator.export's graph with preprocessing=True, 1 thread
 
+(estimator.runtimes.OnnxStep runs it as a ModelStep.)
+
 Each graph is stored under a key, the SHA-256 of everything the exported graph depends on:
 - the model: its config (TIOFormerConfig.to_dict; ``imu_calibration`` changes the graph, not the weights) and
   every state_dict tensor's name, dtype, shape and bytes (`weights_sha256`), so that a model trained further,
   or loaded from another checkpoint, gets its own entry;
 - the export settings: batch size, ``preprocessing``, opset, ``dynamic_batch``;
 - the versions of torch (the exporter), onnx and onnxruntime;
-- the source of the estimator package (`source_sha256`): the graph is traced from estimator.streaming.frame_step
+- the source of the estimator package (`source_sha256`): the graph is traced from estimator.step.frame_step
   and the model's code, so an edit there changes the graph while the weights stay the same.
 
 Folder: ``$TIO_GYM_CACHE/onnx`` when TIO_GYM_CACHE is set, else ``$XDG_CACHE_HOME/tio-gym/onnx``, else

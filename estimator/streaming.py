@@ -16,15 +16,14 @@ segment of a flight, a re-initialisation in the air): the offsets of the flight'
 `estimator.imu_calibration.imu_rest_offset`. A first window that cannot have been taken at rest
 (`estimator.imu_calibration.rest_sigmas` beyond REST_SIGMAS) raises ValueError naming ``imu_offset``, since
 calibrating on it would take the flight's motion for the sensor's offsets.
-The per-frame work after the input handling (`frame_step`: reliability mask, IMU calibration, imputation, gated
-difference, model step and the state guard below) is one call. With ``runtime="onnx"`` it runs in ONNX Runtime
-(the estimator.export graph with preprocessing=True for this batch size, one thread; exported on the first use of
-a model and batch size, then loaded from disk: estimator.onnx_cache) instead of PyTorch: the same numbers up to
-float32 rounding, the fastest of the three runtimes on a CPU at batch 1 and 8 (`tio-gym bench --only latency`;
-the envs' default, envs.state_source), without the view attention (``Estimate.view_attn`` is None).
-``runtime="torchscript"`` runs the same traced graph as a frozen TorchScript module (PyTorch's own JIT, no extra
-dependency): the Python overhead of the eager module goes, the numbers are again those of
-``torch`` up to float32 rounding, and the view attention is again not returned.
+The per-frame work after the input handling (estimator.step.frame_step: reliability mask, IMU calibration,
+imputation, gated difference, model step and the state guard below) is one call of a ModelStep
+(`StreamingOdometry.model_step`, estimator.runtimes.model_step), in the runtime `runtime` names: ``torch``
+(eager PyTorch), ``onnx`` (the estimator.export graph for this batch size in ONNX Runtime, one thread, cached on
+disk by estimator.onnx_cache; the fastest of the three on a CPU at batch 1 and 8, `tio-gym bench --only latency`,
+and the envs' default, envs.state_source) or ``torchscript`` (the same traced graph as a frozen TorchScript
+module). The traced runtimes give the numbers of ``torch`` up to float32 rounding, without the view attention
+(``Estimate.view_attn`` is None).
 The state has a fixed size whatever the flight's length: preprocessing grids, the model's bounded memory,
 the last IMU sample, the IMU offsets and the pose.
 
@@ -48,7 +47,6 @@ Invalid readings (no NaN or inf ever enters the state):
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,10 +54,12 @@ import torch
 
 from . import preprocess
 from .memory import MemoryState
-from .imu_calibration import IMU_AT_REST, IMU_CHANNEL_NAMES, REST_SIGMAS, imu_rest_offset, model_imu, rest_sigmas
+from .imu_calibration import IMU_AT_REST, IMU_CHANNEL_NAMES, REST_SIGMAS, imu_rest_offset, rest_sigmas
 from .model import TIOFormer
 from .pose import integrate_step
 from .rotations import quat_left, quat_to_rotvec, rotvec_to_quat
+from .runtimes import RUNTIMES, model_step
+from .step import ModelStep
 from .constants import FRAME_DT_S
 
 
@@ -109,83 +109,9 @@ def _as_tensor(name: str, a, shape: tuple[int, ...]) -> torch.Tensor:
     return t
 
 
-RUNTIMES = ("torch", "onnx", "torchscript")
 # Where the attitude increment comes from: the model's delta_phi (the paper's Eq. 1) or the gyro window alone,
 # less the at-rest offsets (module docstring).
 ROTATIONS = ("model", "gyro")
-
-
-def frame_step(model: TIOFormer, range_mm: torch.Tensor, status: torch.Tensor, imu: torch.Tensor,
-               imu_offset: torch.Tensor, pre: preprocess.ImputeState, mem: MemoryState):
-    """One frame for every env after the host-side input handling: the reliability mask (Eq. 2), the IMU
-    calibration of the model, the causal preprocessing, the model step and the guard of the module docstring
-    (an env without a previous frame, or whose increment is not finite, gets zero deltas and keeps its memory).
-
-    range_mm: (B, 6, 8, 8) float [mm] (non-finite: no target); status: (B, 6, 8, 8) codes (integer or float,
-    non-finite: no target); imu: (B, 8, 6) finite windows as measured; imu_offset: (B, 6) the envs' at-rest
-    offsets (estimator.imu_calibration). Returns (delta_p (B, 3) [m], delta_phi (B, 3) [rad], view_attn or None,
-    next memory, next preprocessing state). Eager for runtime="torch"; the other runtimes run its trace
-    (estimator.export.StepGraph with preprocessing=True).
-    """
-    range_m, a = preprocess.metric_reliability(range_mm, status)
-    imu = model_imu(imu, imu_offset, model.config.imu_calibration)
-    x, new_pre = preprocess.preprocess_step(range_m, a, pre)
-    dp, dphi, alpha, new_mem = model._step(x, imu, mem, preprocess.view_validity(a))
-    ok = pre.has_prev & torch.isfinite(dp).all(-1) & torch.isfinite(dphi).all(-1)
-    okc = ok.unsqueeze(-1)
-    dp, dphi = torch.where(okc, dp, torch.zeros_like(dp)), torch.where(okc, dphi, torch.zeros_like(dphi))
-    return dp, dphi, alpha, new_mem.where(ok, mem), new_pre
-
-
-class _TorchScriptStep:
-    """The preprocessing and model step as a frozen TorchScript trace of estimator.export.StepGraph
-    (preprocessing=True: memory and previous frame as explicit tensors), for a fixed batch size; freezing
-    folds the weights in as constants. The signature of frame_step without the model."""
-
-    def __init__(self, model: TIOFormer, batch_size: int):
-        import warnings
-
-        from .export import StepGraph, state_names, step_signature
-
-        if next(model.parameters()).dtype != torch.float32:
-            raise ValueError("the torchscript runtime needs a float32 model")
-        self.names = state_names(model)
-        args, _, _ = step_signature(model, batch_size, preprocessing=True)
-        with torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # tracer warnings on shape arithmetic, constant for a fixed batch
-            traced = torch.jit.trace(StepGraph(model.eval(), self.names, preprocessing=True), args, check_trace=False)
-            self.graph = torch.jit.optimize_for_inference(torch.jit.freeze(traced.eval()))
-
-    def __call__(self, range_mm, status, imu, imu_offset, pre: preprocess.ImputeState, mem: MemoryState):
-        out = self.graph(range_mm, status, imu, imu_offset, pre.prev_filled, pre.prev_A, pre.has_prev,
-                         *(mem[n] for n in self.names))
-        return out[0], out[1], None, MemoryState(dict(zip(self.names, out[5:]))), preprocess.ImputeState(*out[2:5])
-
-
-class _OnnxStep:
-    """The preprocessing and model step in ONNX Runtime (the estimator.export graph with preprocessing=True, one
-    thread), with the signature of frame_step without the model. The graph comes from estimator.onnx_cache:
-    exported on the first use of a model and batch size, loaded from disk after that."""
-
-    def __init__(self, model: TIOFormer, batch_size: int):
-        from .export import state_names
-        from .onnx_cache import onnx_session
-
-        if next(model.parameters()).dtype != torch.float32:
-            raise ValueError(f"the onnx runtime needs a float32 model, got {next(model.parameters()).dtype}; "
-                             "runtime='torch' runs any dtype")
-        self.names = state_names(model)
-        self.session = onnx_session(model, batch_size, preprocessing=True)
-        # The exporter drops inputs the graph does not read (imu_offset of a model without IMU calibration).
-        self._inputs = frozenset(i.name for i in self.session.get_inputs())
-
-    def __call__(self, range_mm, status, imu, imu_offset, pre: preprocess.ImputeState, mem: MemoryState):
-        inputs = {"range_mm": range_mm, "status": status, "imu": imu, "imu_offset": imu_offset,
-                  "in_prev_filled": pre.prev_filled, "in_prev_A": pre.prev_A, "in_has_prev": pre.has_prev} \
-            | {f"in_{n}": mem[n] for n in self.names}
-        out = self.session.run(None, {k: v.numpy() for k, v in inputs.items() if k in self._inputs})
-        out = [torch.from_numpy(o) for o in out]
-        return out[0], out[1], None, MemoryState(dict(zip(self.names, out[5:]))), preprocess.ImputeState(*out[2:5])
 
 
 class StreamingOdometry:
@@ -213,15 +139,7 @@ class StreamingOdometry:
         self._last_imu = torch.tensor(IMU_AT_REST, dtype=self._dtype, device=self._device).repeat(b, 1)
         self._imu_offset = torch.zeros(b, IMU_AT_REST.size, dtype=self._dtype, device=self._device)
         self._calibrated = torch.zeros(b, dtype=torch.bool, device=self._device)
-        if runtime == "onnx":
-            if self._device.type != "cpu":
-                raise ValueError(f"the onnx runtime runs on the CPU, the model is on {self._device}; move the model "
-                                 "there or use runtime='torch'")
-            self._step = _OnnxStep(model, b)
-        elif runtime == "torchscript":
-            self._step = _TorchScriptStep(model, b)
-        else:
-            self._step = functools.partial(frame_step, self.model)
+        self.model_step: ModelStep = model_step(self.model, b, runtime)
 
     def _ids(self, env_ids) -> np.ndarray:
         if env_ids is None:
@@ -320,7 +238,7 @@ class StreamingOdometry:
             self._calibrated = torch.ones_like(self._calibrated)
 
         pre = self._pre
-        dp_t, dphi_t, alpha, self._mem, self._pre = self._step(
+        dp_t, dphi_t, alpha, self._mem, self._pre = self.model_step(
             r.to(self._device, self._dtype), s.to(self._device, self._dtype), imu_t, self._imu_offset, pre, self._mem)
         dp, dphi = dp_t.to(torch.float64).cpu().numpy(), dphi_t.to(torch.float64).cpu().numpy()
         if self.rotation == "gyro":  # the first frame after a reset keeps its zero increment
