@@ -255,3 +255,102 @@ def test_the_nlink_definitions_register_with_both_ros_versions():
     for ros1 in (True, False):
         store = nlink_typestore(ros1)
         assert set(NLINK_MSGS) <= set(store.fielddefs)
+
+
+def _views_yaml(path: Path, entries: dict) -> Path:
+    import yaml
+
+    path.write_text(yaml.safe_dump({"views": entries}))
+    return path
+
+
+# Node ids in another order than the design's, the front sensor yawed 2 deg to the left and the down one moved.
+YAWED = [float(np.cos(np.radians(2.0))), float(np.sin(np.radians(2.0))), 0.0]
+MOUNTING = {"front": {"id": 5, "boresight": YAWED, "position_m": [0.02, 0.0, 0.0]}, "right": {"id": 3},
+            "back": {"id": 1}, "down": {"id": 0, "position_m": [0.0, 0.01, -0.03]}, "left": {"id": 2}, "up": {"id": 4}}
+
+
+def test_the_view_ids_and_extrinsics_come_from_a_yaml_and_are_recorded(rec, tmp_path, capsys):
+    bag = write_bag(tmp_path / "flight.bag", rec, ros1=True, node_ids=(5, 3, 1, 0, 2, 4))
+    spec = _views_yaml(tmp_path / "tofsense.yaml", MOUNTING)
+    out = tmp_path / "imported"
+    assert main(["import-bag", str(bag), "--extrinsics", str(spec), "--pose-topic", "/vicon/odom",
+                 "--out", str(out)]) == 0
+    assert "up to 2.00 deg and 14.1 mm from docs/design.md section 4's mounting" in capsys.readouterr().out
+    got = read_sequence(out / "flight.h5")
+    assert np.array_equal(got.range_mm, expected_status(rec)[0])  # each node's grid in its view
+    config = got.attrs["config"]
+    assert [config["extrinsics"][v]["id"] for v in ("front", "right", "back", "down", "left", "up")] == [5, 3, 1, 0, 2, 4]
+    assert config["extrinsics"]["front"]["boresight"] == YAWED and config["extrinsics"]["front"]["up"] == [0, 0, 1]
+    assert config["extrinsics"]["down"]["position_m"] == [0.0, 0.01, -0.03]
+    assert config["extrinsics"]["right"] == {"id": 3, "position_m": [0.0, -0.02, 0.0], "boresight": [0, -1, 0],
+                                             "up": [0, 0, 1]}  # the design's mounting where the file gives none
+    assert config["extrinsics_file"] == str(spec)
+    assert config["extrinsics_deviation"]["max_angle_deg"] == pytest.approx(2.0, abs=1e-9)
+    assert config["extrinsics_deviation"]["max_position_m"] == pytest.approx(np.hypot(0.01, 0.01), abs=1e-12)
+
+
+def test_without_a_file_the_design_mounting_is_recorded(rec, tmp_path, capsys):
+    bag = write_bag(tmp_path / "flight.bag", rec, ros1=True, pose=None)
+    assert main(["import-bag", str(bag), "--out", str(tmp_path / "imported")]) == 0
+    assert "extrinsics" not in capsys.readouterr().out
+    config = read_sequence(tmp_path / "imported" / "flight.h5").attrs["config"]
+    assert config["extrinsics"]["down"] == {"id": 3, "position_m": [0.0, 0.0, -0.02], "boresight": [0, 0, -1],
+                                            "up": [1, 0, 0]}
+    assert config["extrinsics_file"] is None and config["extrinsics_deviation"] == {"max_angle_deg": 0.0,
+                                                                                    "max_position_m": 0.0}
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing_view", "views missing up (expected each of front,right,back,down,left,up)"),
+    ("unknown_view", "views unknown side"),
+    ("unknown_key", "view back: expected a mapping of id, position_m, boresight, up, got ['yaw']"),
+    ("not_unit", "view front: SensorExtrinsic.boresight=[2.0, 0.0, 0.0]: expected a unit vector, its length is 2"),
+    ("not_perpendicular", "view left: SensorExtrinsic boresight [0.0, 1.0, 0.0] and up [0.0, 1.0, 0.0] are not "
+                          "perpendicular"),
+    ("millimetres", "view down: SensorExtrinsic.position_m=[0.0, 0.0, -20.0]: more than 0.5 m from the body origin"),
+    ("not_a_vector", "view up: SensorExtrinsic.position_m='high': expected three finite numbers"),
+    ("some_ids", "ids given for 1 of the 6 views"),
+    ("same_ids", "the views' ids [5, 5, 1, 0, 2, 4] are not distinct"),
+    ("bad_id", "view front: id=300, expected a node id 0-255"),
+    ("views_disagree", "--views 0,1,2,3,4,5 and the ids of"),
+    ("not_yaml", "not YAML"),
+    ("no_file", "no such extrinsics file"),
+])
+def test_a_bad_extrinsics_file_fails_with_one_line_and_writes_nothing(rec, tmp_path, capsys, case, message):
+    bag = write_bag(tmp_path / "flight.bag", rec, ros1=True, pose=None)
+    entries = {k: dict(v) for k, v in MOUNTING.items()}
+    argv = []
+    if case == "missing_view":
+        del entries["up"]
+    elif case == "unknown_view":
+        entries["side"] = {}
+    elif case == "unknown_key":
+        entries["back"]["yaw"] = 0.1
+    elif case == "not_unit":
+        entries["front"]["boresight"] = [2.0, 0.0, 0.0]
+    elif case == "not_perpendicular":
+        entries["left"]["up"] = [0.0, 1.0, 0.0]
+    elif case == "millimetres":
+        entries["down"]["position_m"] = [0.0, 0.0, -20.0]
+    elif case == "not_a_vector":
+        entries["up"]["position_m"] = "high"
+    elif case == "some_ids":
+        entries = {k: ({"id": 7} if k == "front" else {}) for k in MOUNTING}
+    elif case == "same_ids":
+        entries["right"]["id"] = 5
+    elif case == "bad_id":
+        entries["front"]["id"] = 300
+    elif case == "views_disagree":
+        argv = ["--views", "0,1,2,3,4,5"]
+    spec = _views_yaml(tmp_path / "tofsense.yaml", entries)
+    if case == "not_yaml":
+        spec.write_text("views: {front: [unclosed\n")
+    elif case == "no_file":
+        spec = tmp_path / "absent.yaml"
+    out = tmp_path / "imported"
+    assert main(["import-bag", str(bag), "--extrinsics", str(spec), "--out", str(out)] + argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("tio-gym import-bag: error: "), err
+    assert str(spec) in err and message in err, err
+    assert not out.exists()

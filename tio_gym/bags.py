@@ -10,7 +10,12 @@ paper's rig recorded:
   message has no header: a frame's time is the bag's record time. Nodes are sorted by id and mapped to the
   views by ``BagImportConfig.views``; a cascade with other than six nodes, other node ids, or a node with
   other than 64 pixels is dropped and counted. Pixel k of a node is zone (k // 8, k % 8), row-major as
-  docs/design.md section 4 stores it. Ranges go from metres to uint16 millimetres; status codes go through
+  docs/design.md section 4 stores it. Each sensor's extrinsic (its origin, boresight and image up in the body
+  frame, :class:`SensorExtrinsic`; default docs/design.md section 4's mounting) and the node id of each view can
+  come from a YAML file (:func:`read_views_file`, ``import-bag --extrinsics FILE``); they are recorded in the
+  file's ``config`` with their deviation from the design's mounting, not applied: the ranges stay each sensor's
+  depth along its own boresight, as the sensor gives them, and the shipped estimator assumes the design's
+  mounting. Ranges go from metres to uint16 millimetres; status codes go through
   ``BagImportConfig.status_table`` (default: 0, 4 and 10 kept, the paper reading the TOFSense-M's codes as
   the VL53L5CX's), and any other code becomes 255 with range 0, as does a non-finite range.
 - **IMU**: ``sensor_msgs/Imu``, default ``/mavros/imu/data_raw``, timed by its header stamp (or the record
@@ -42,7 +47,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from envs.tof import GRID, STATUS_NO_TARGET, VIEW_NAMES
+from envs.tof import GRID, STATUS_NO_TARGET, VIEW_BORESIGHT, VIEW_NAMES, VIEW_UP, ToFConfig
 from estimator.constants import GRAVITY_MPS2
 from estimator.rotations import quat_conjugate, quat_multiply, quat_slerp, quat_to_rotvec
 from tio_gym import __version__
@@ -69,6 +74,139 @@ class BagError(ValueError):
     """A bag cannot be imported: missing, unreadable, a topic absent or of another type, or a stream gap."""
 
 
+# A direction given as a unit vector may be off unit length, and a boresight off perpendicular to its image up, by
+# this much: direction cosines written to 3-4 decimals (engineering estimate).
+UNIT_TOL = 1e-3
+# The farthest a sensor's origin may sit from the body origin [m]: a nano-UAV's sensors sit within centimetres of
+# its centre (the design's 0.02 m), so a larger value is a unit slip such as millimetres (engineering estimate).
+MAX_SENSOR_OFFSET_M = 0.5
+
+
+def _vector3(value: Any, what: str) -> tuple[float, float, float]:
+    """Three finite floats, or ValueError naming `what`."""
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 3 or not all(
+            isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and math.isfinite(v)
+            for v in value):
+        raise ValueError(f"{what}={value!r}: expected three finite numbers")
+    return tuple(float(v) for v in value)  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class SensorExtrinsic:
+    """One ToF sensor's mounting in the body frame (FLU, docs/design.md section 3): its origin and its boresight
+    b and image up u (docs/design.md section 4's b and u; image right r = b x u)."""
+
+    position_m: tuple[float, float, float]  # m, the sensor's origin in the body frame
+    boresight: tuple[float, float, float]  # unit vector b, body frame
+    up: tuple[float, float, float]  # unit vector u, body frame, perpendicular to b
+
+    def __post_init__(self) -> None:
+        for name in ("position_m", "boresight", "up"):
+            object.__setattr__(self, name, _vector3(getattr(self, name), f"SensorExtrinsic.{name}"))
+        if np.linalg.norm(self.position_m) > MAX_SENSOR_OFFSET_M:
+            raise ValueError(f"SensorExtrinsic.position_m={list(self.position_m)}: more than {MAX_SENSOR_OFFSET_M} m "
+                             "from the body origin; positions are in metres")
+        for name in ("boresight", "up"):
+            norm = float(np.linalg.norm(getattr(self, name)))
+            if abs(norm - 1.0) > UNIT_TOL:
+                raise ValueError(f"SensorExtrinsic.{name}={list(getattr(self, name))}: expected a unit vector, "
+                                 f"its length is {norm:.4g}")
+        dot = float(np.dot(self.boresight, self.up))
+        if abs(dot) > UNIT_TOL:
+            raise ValueError(f"SensorExtrinsic boresight {list(self.boresight)} and up {list(self.up)} are not "
+                             f"perpendicular (b . u = {dot:.4g})")
+
+
+def design_extrinsics() -> tuple[SensorExtrinsic, ...]:
+    """docs/design.md section 4's mounting of the six views, in its view order: each sensor on its boresight,
+    envs.tof.ToFConfig.mount_offset_m from the body origin."""
+    offset = ToFConfig.mount_offset_m
+    return tuple(SensorExtrinsic(tuple(offset * b), tuple(b), tuple(u)) for b, u in zip(VIEW_BORESIGHT, VIEW_UP))
+
+
+def extrinsics_deviation(extrinsics: Sequence[SensorExtrinsic]) -> dict[str, float]:
+    """How far a mounting is from the design's (design_extrinsics): the largest angle between a view's boresight
+    or image up and the design's [deg], and the largest distance between a sensor's origin and the design's [m]."""
+    angle, dist = 0.0, 0.0
+    for got, want in zip(extrinsics, design_extrinsics()):
+        for a, b in ((got.boresight, want.boresight), (got.up, want.up)):
+            cos = float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
+            angle = max(angle, math.degrees(math.acos(min(1.0, max(-1.0, cos)))))
+        dist = max(dist, float(np.linalg.norm(np.subtract(got.position_m, want.position_m))))
+    return {"max_angle_deg": angle, "max_position_m": dist}
+
+
+VIEW_ENTRY_KEYS = ("id", "position_m", "boresight", "up")
+
+
+def read_views_file(path: str | os.PathLike) -> tuple[tuple[int, ...] | None, tuple[SensorExtrinsic, ...]]:
+    """The node id of each view and each sensor's extrinsic from a YAML file, in docs/design.md section 4's view
+    order. The file holds a mapping ``views`` with one entry per view name (front, right, back, down, left, up),
+    each a mapping of ``id`` (the cascade's node id), ``position_m`` (the sensor's origin in the body frame, m),
+    ``boresight`` and ``up`` (unit vectors in the body frame); a key left out takes the design's value for that
+    view (design_extrinsics), and the ids are given for every view or none (then None: ``--views`` or the
+    default). ValueError naming the file and the entry for anything else."""
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such extrinsics file")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not YAML ({type(e).__name__})") from None
+    if not isinstance(raw, dict) or set(raw) != {"views"} or not isinstance(raw["views"], dict):
+        raise ValueError(f"{path}: expected one mapping 'views' of the view names ({VIEW_ORDER}) to their id, "
+                         "position_m, boresight and up")
+    views = raw["views"]
+    unknown = [str(k) for k in views if k not in VIEW_NAMES]
+    missing = [v for v in VIEW_NAMES if v not in views]
+    if unknown or missing:
+        raise ValueError(f"{path}: views " + "; ".join(
+            ([f"unknown {', '.join(unknown)}"] if unknown else []) + ([f"missing {', '.join(missing)}"] if missing
+                                                                      else []))
+            + f" (expected each of {VIEW_ORDER})")
+    ids, extrinsics = [], []
+    for name, design in zip(VIEW_NAMES, design_extrinsics()):
+        entry = views[name]
+        if not isinstance(entry, dict) or not set(entry) <= set(VIEW_ENTRY_KEYS):
+            bad = sorted(set(entry) - set(VIEW_ENTRY_KEYS)) if isinstance(entry, dict) else entry
+            raise ValueError(f"{path}: view {name}: expected a mapping of {', '.join(VIEW_ENTRY_KEYS)}, got {bad!r}")
+        if "id" in entry:
+            node = entry["id"]
+            if isinstance(node, bool) or not isinstance(node, int) or not 0 <= node <= 255:
+                raise ValueError(f"{path}: view {name}: id={node!r}, expected a node id 0-255")
+            ids.append(node)
+        try:
+            extrinsics.append(SensorExtrinsic(entry.get("position_m", design.position_m),
+                                              entry.get("boresight", design.boresight), entry.get("up", design.up)))
+        except ValueError as e:
+            raise ValueError(f"{path}: view {name}: {e}") from None
+    if ids and len(ids) != NUM_NODES:
+        raise ValueError(f"{path}: ids given for {len(ids)} of the {NUM_NODES} views; give an id for every view or "
+                         "for none")
+    if ids and len(set(ids)) != NUM_NODES:
+        raise ValueError(f"{path}: the views' ids {ids} are not distinct")
+    return (tuple(ids) if ids else None), tuple(extrinsics)
+
+
+def resolve_views(views: Sequence[int] | None, extrinsics_file: str | os.PathLike | None
+                  ) -> dict[str, Any]:
+    """BagImportConfig's ``views``, ``extrinsics`` and ``extrinsics_file`` from ``--views`` (None: not given) and
+    ``--extrinsics`` (read_views_file; None: the design's mounting); ValueError when both give ids that differ."""
+    fields: dict[str, Any] = {}
+    if extrinsics_file is not None:
+        file_ids, extrinsics = read_views_file(extrinsics_file)
+        if views is not None and file_ids is not None and tuple(views) != file_ids:
+            raise ValueError(f"--views {','.join(map(str, views))} and the ids of {extrinsics_file} "
+                             f"({','.join(map(str, file_ids))}) differ; give the ids in one place")
+        views = views if views is not None else file_ids
+        fields.update(extrinsics=extrinsics, extrinsics_file=str(extrinsics_file))
+    if views is not None:
+        fields["views"] = tuple(views)
+    return fields
+
+
 @dataclass(frozen=True)
 class BagImportConfig:
     """What `import-bag` reads from a bag and how it turns it into a sequence file."""
@@ -78,6 +216,9 @@ class BagImportConfig:
     pose_topic: str | None = None  # nav_msgs/Odometry or geometry_msgs/PoseStamped; None: no truth
     # Node id of each view, in docs/design.md section 4's order (front, right, back, down, left, up).
     views: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
+    # Each view's sensor mounting in the body frame, in the same order (recorded, not applied: module docstring).
+    extrinsics: tuple[SensorExtrinsic, ...] = field(default_factory=design_extrinsics)
+    extrinsics_file: str | None = None  # the YAML file the ids and extrinsics came from (read_views_file), or None
     # Sensor status code -> the paper's convention (docs/design.md section 4); any other code -> 255, range 0.
     status_table: tuple[tuple[int, int], ...] = ((0, 0), (4, 4), (10, 10))
     stamps: str = "header"  # IMU and pose times: "header" (the message's stamp) or "record" (the bag's)
@@ -100,6 +241,8 @@ class BagImportConfig:
                 or not all(isinstance(v, int) and 0 <= v <= 255 for v in self.views):
             raise ValueError(f"views={self.views!r}: expected {NUM_NODES} distinct node ids 0-255, one per view "
                              f"({VIEW_ORDER})")
+        if len(self.extrinsics) != NUM_NODES or not all(isinstance(e, SensorExtrinsic) for e in self.extrinsics):
+            raise ValueError(f"extrinsics: expected {NUM_NODES} SensorExtrinsic, one per view ({VIEW_ORDER})")
         codes = [c for c, _ in self.status_table]
         if len(set(codes)) != len(codes) or not all(0 <= c <= 255 and 0 <= m <= 255 for c, m in self.status_table):
             raise ValueError(f"status_table={self.status_table!r}: expected distinct sensor codes 0-255 mapped to "
@@ -379,9 +522,13 @@ def to_record(streams: BagStreams, config: BagImportConfig, path: str | os.PathL
     imu_hz = 1.0 / float(np.median(np.diff(imu_t))) if len(imu_t) > 1 else float("nan")
     attrs = {
         "scene": config.scene, "scene_params": {"bag": path.name}, "trajectory": TRAJECTORY, "seed": 0,
-        "config": {"import": _jsonable(dataclasses.asdict(config)), "bag": str(path), "format": streams.format,
+        "config": {"import": _jsonable({k: v for k, v in dataclasses.asdict(config).items() if k != "extrinsics"}), "bag": str(path), "format": streams.format,
                    "pose_type": streams.pose_type, "dropped_cascades": streams.dropped,
-                   "frames_outside_streams": int(len(tof_ns) - (last - first + 1))},
+                   "frames_outside_streams": int(len(tof_ns) - (last - first + 1)),
+                   "extrinsics": {name: {"id": int(node), **_jsonable(dataclasses.asdict(e))}
+                                  for name, node, e in zip(VIEW_NAMES, config.views, config.extrinsics)},
+                   "extrinsics_file": config.extrinsics_file,
+                   "extrinsics_deviation": extrinsics_deviation(config.extrinsics)},
         "status_convention": "paper", "view_order": VIEW_ORDER, "tof_hz": config.tof_hz,
         "imu_hz": round(imu_hz, 3), "producer": f"tio-gym {__version__}", "ground_truth": truth,
         "rest_s": float(-imu_t[0]) if still else 0.0, "t0_ns": t0,
@@ -438,5 +585,7 @@ def import_bags(paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike,
                       "length_m": rec.length_m, "imu_samples": len(rec.imu_t), "rest_s": rec.attrs["rest_s"],
                       "ground_truth": rec.attrs["ground_truth"],
                       "dropped_cascades": rec.attrs["config"]["dropped_cascades"]})
+    deviation = extrinsics_deviation(config.extrinsics)
     write_manifest(out, entries)
-    return {"files": files, "out": str(out)}
+    return {"files": files, "out": str(out), "extrinsics_file": config.extrinsics_file,
+            "extrinsics_deviation": deviation}

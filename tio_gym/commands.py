@@ -208,8 +208,14 @@ def _import_bag_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pose-topic", default=None,
                    help="ground truth, nav_msgs/Odometry or geometry_msgs/PoseStamped (default: none; the files are "
                         "marked as having no truth)")
-    p.add_argument("--views", default=",".join(map(str, d.views)),
-                   help="the cascade's node id of each view, front,right,back,down,left,up (default 0,1,2,3,4,5)")
+    p.add_argument("--views", default=None,
+                   help="the cascade's node id of each view, front,right,back,down,left,up (default: the ids of "
+                        f"--extrinsics, else {','.join(map(str, d.views))})")
+    p.add_argument("--extrinsics", default=None, metavar="FILE",
+                   help="YAML of each view's node id and sensor mounting in the body frame: views: {front: {id: 0, "
+                        "position_m: [0.02, 0, 0], boresight: [1, 0, 0], up: [0, 0, 1]}, right: ...}, every view "
+                        "named, keys left out taking docs/design.md section 4's mounting (tio_gym.bags.read_views_file); "
+                        "recorded in each file's config (default: the design's mounting)")
     p.add_argument("--status-map", default=",".join(f"{c}:{m}" for c, m in d.status_table),
                    help="sensor status code -> the project's, CODE:CODE comma-separated; other codes read as no "
                         "target, 255 with range 0 (default 0:0,4:4,10:10)")
@@ -231,15 +237,16 @@ def _int_list(text: str, what: str) -> list[int]:
 @command("import-bag", "ROS 1 / ROS 2 bags of real flights (TOFSense-M cascade, IMU, optional poses) into a "
          "dataset folder (HDF5 + manifest.json), one file per bag", _import_bag_args)
 def import_bag_cmd(args: argparse.Namespace) -> dict[str, Any]:
-    from tio_gym.bags import BagImportConfig, import_bags
+    from tio_gym.bags import BagImportConfig, import_bags, resolve_views
 
     table = []
     for pair in args.status_map.split(","):
         code, _, mapped = pair.partition(":")
         table.append(tuple(_int_list(f"{code},{mapped}", f"--status-map entry {pair!r}")))
+    views = None if args.views is None else _int_list(args.views, "--views")
     config = BagImportConfig(tof_topic=args.tof_topic, imu_topic=args.imu_topic, pose_topic=args.pose_topic,
-                             views=tuple(_int_list(args.views, "--views")), status_table=tuple(table),
-                             stamps=args.stamps, split=args.split, scene=args.scene)
+                             status_table=tuple(table), stamps=args.stamps, split=args.split, scene=args.scene,
+                             **resolve_views(views, args.extrinsics))
     summary = import_bags(args.bags, args.out, config)
     for f in summary["files"]:
         dropped = sum(f["dropped_cascades"].values())
@@ -247,6 +254,11 @@ def import_bag_cmd(args: argparse.Namespace) -> dict[str, Any]:
               f"({f['rest_s']:.1f} s at rest before frame 0), truth {f['ground_truth']}"
               + (f", {f['length_m']:.1f} m" if f["ground_truth"] != "none" else "")
               + (f"; {dropped} malformed cascades dropped" if dropped else ""))
+    dev = summary["extrinsics_deviation"]
+    if dev["max_angle_deg"] > 0 or dev["max_position_m"] > 0:
+        print(f"extrinsics of {summary['extrinsics_file']}: up to {dev['max_angle_deg']:.2f} deg and "
+              f"{1e3 * dev['max_position_m']:.1f} mm from docs/design.md section 4's mounting, which the shipped "
+              "estimator assumes (recorded in each file's config)")
     print(f"{len(summary['files'])} files and manifest.json in {summary['out']}")
     return summary
 
