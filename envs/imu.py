@@ -178,6 +178,7 @@ class Imu:
     def reset(self, rng: np.random.Generator, env_ids: np.ndarray | None = None) -> None:
         """Start new flights for env_ids (all when None): draw each one's turn-on biases."""
         ids = np.arange(self.num_envs) if env_ids is None else np.asarray(env_ids, dtype=np.int64).reshape(-1)
+        self._prev_omega = None  # the lever arm's rate difference starts afresh with each flight
         if not self._stochastic:
             self.bias_gyro[ids] = 0.0
             self.bias_acc[ids] = 0.0
@@ -187,7 +188,6 @@ class Imu:
         self.bias_gyro[ids] = draw[0] * (c.gyro_turn_on_bias_std * c.noise_scale)
         self.bias_acc[ids] = draw[1] * (c.acc_turn_on_bias_std * c.noise_scale)
         self._elapsed[ids] = 0.0
-        self._prev_omega = None
         if not self._in_flight:
             return
         n = len(ids)

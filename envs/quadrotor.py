@@ -238,6 +238,11 @@ class Quadrotor:
         rotor = 1.0 + prm.thrust_spread_std * rng.standard_normal(4)
         self._alloc_rows = [(row * rotor).tolist() for row in prm.allocation_matrix]
 
+    def flight_coefficients(self) -> tuple[np.ndarray, float, float]:
+        """This flight's (allocation rows (4, 4) on rpm^2, k_xy, k_z [kg/rad x (rad/s)/rpm]) as `vary` drew them:
+        what `apply` uses, for the compiled core (envs.flight_core) to fly the same vehicle."""
+        return np.array(self._alloc_rows), self._drag_xy, self._drag_z
+
     def apply(self, rpm_cmd: np.ndarray, dt: float, state: QuadState | None = None) -> None:
         """Advance the motors by dt [s] towards rpm_cmd (4,) [rpm] and apply this step's wrench.
 

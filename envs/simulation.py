@@ -5,6 +5,14 @@ Physics runs at 600 Hz; the IMU samples (and the onboard controller runs) every 
 (5 s) before frame 0, the drone held still at its start pose: the flight stack's start-up calibration,
 whose IMU samples are kept (`Simulation.rest_imu`, the recorded stream from t = -rest_s); its last 1/15 s
 is frame 0's IMU window (docs/design.md section 5; the least, one frame early, is rest_s = 1/15 s).
+
+The dynamics and the IMU run in the compiled flight core (envs.flight_core, `dynamics="core"`); pybullet holds
+the world: the scene, the drone's collision body (placed at every IMU sample, where its contacts are asked for, and
+at every frame with its velocities), the ToF reference caster and rendering. `dynamics="pybullet"`, which has
+pybullet integrate the body (envs.quadrotor.Quadrotor.apply before each stepSimulation) and envs.imu.Imu sample
+it, is the core's test oracle (tests/test_flight_core.py), not a product setting. Contacts end a flight
+(`Frame.crashed`, latched): the core applies no contact response, so after a crash the body flies on through the
+obstacle, where the oracle's would bounce; every user of a flight stops or resets it at its crash.
 """
 
 from __future__ import annotations
@@ -18,6 +26,7 @@ import numpy as np
 import pybullet as p
 
 from envs.air import AirConfig, AirCurrent
+from envs.flight_core import FlightCore, samples_in
 from envs.imu import Imu, ImuConfig
 from envs.quadrotor import Quadrotor, QuadrotorParams, QuadState
 from envs.rotations import rotate_to_body, yaw_to_quat
@@ -32,6 +41,9 @@ IMU_WINDOW = 8  # samples per frame in the estimator's IMU input (docs/design.md
 # controller(t [s], gyro (3,) rad/s, acc (3,) m/s^2, truth) -> rpm command (4,).
 # The truth is passed so that a motion-capture-lab controller can use it; onboard controllers ignore it.
 Controller = Callable[[float, np.ndarray, np.ndarray, QuadState], np.ndarray]
+
+# Who integrates the rigid body and samples the IMU (module docstring): the compiled core, or pybullet as its oracle.
+DYNAMICS = ("core", "pybullet")
 
 
 class SealedTruth:
@@ -129,11 +141,16 @@ class StreamLog:
 class Simulation:
     """A pybullet world holding one scene and one quadrotor with its IMU and six-view ToF deck.
 
-    Each instance owns its own DIRECT physics client, so several simulations share a process.
+    Each instance owns its own DIRECT physics client, so several simulations share a process. `dynamics` picks
+    who integrates the body and samples the IMU (module docstring): "core" (the product), or "pybullet", the
+    core's test oracle.
     """
 
     def __init__(self, scene: str = "empty_room", seed: int = 0, config: SimConfig | None = None,
-                 scene_params: dict[str, Any] | None = None) -> None:
+                 scene_params: dict[str, Any] | None = None, dynamics: str = "core") -> None:
+        if dynamics not in DYNAMICS:
+            raise ValueError(f"dynamics={dynamics!r}: expected one of {', '.join(DYNAMICS)}")
+        self.dynamics = dynamics
         self.config = config or SimConfig()
         self.client = p.connect(p.DIRECT)
         try:
@@ -147,6 +164,8 @@ class Simulation:
         self.imu = Imu(self.config.imu, num_envs=1)
         self.tof = ToFArray(self.config.tof)
         self.air = AirCurrent(self.config.air, self.config.imu.dt_s)
+        cfg = self.config
+        self.core = FlightCore(cfg.quad, cfg.imu, cfg.air, cfg.physics_hz) if dynamics == "core" else None
         self.rng = np.random.default_rng(seed)
         self._state: QuadState | None = None
         self.log = StreamLog()
@@ -206,6 +225,10 @@ class Simulation:
         self.tof.reset(self.rng)
         self.quad.vary(self.rng)
         self.quad.air_velocity = (0.0, 0.0, 0.0) if self.config.air.still else self.air.reset(self.rng)
+        if self.core is not None:
+            alloc, k_xy, k_z = self.quad.flight_coefficients()
+            self.core.reset(0, pos, start_quat, self.config.quad.hover_rpm, alloc, k_xy, k_z, self.quad.air_velocity,
+                            self.imu)
         self.log = StreamLog()
         self._record = record
         self._controller_truth = None if controller_sees_truth else SealedTruth()
@@ -220,13 +243,126 @@ class Simulation:
         self._frame = -1
         self._prev_vel = (0.0, 0.0, 0.0)
         self._state: QuadState | None = None
-        self._sample_imu(controller)
-        return self._advance(-self._step, controller)
+        if self.core is None:
+            self._sample_imu(controller)
+            return self._advance(-self._step, controller)
+        self._fly_core(0, controller, sample_first=True)
+        return self._advance_core(-self._step, controller)
 
     def step_frame(self, controller: Controller) -> Frame:
         """Advance 1/15 s (40 physics steps) and return the next ToF frame."""
-        return self._advance(self.config.steps_per_frame, controller)
+        if self.core is None:
+            return self._advance(self.config.steps_per_frame, controller)
+        return self._advance_core(self.config.steps_per_frame, controller)
 
+    @property
+    def air_velocity(self) -> np.ndarray:
+        """(3,) world velocity of the air the rotors move through now [m/s]; settable (the air process goes on
+        from the value set)."""
+        if self.core is None:
+            return np.array(self.quad.air_velocity)
+        return self.core.aux[0, 6:9].copy()
+
+    @air_velocity.setter
+    def air_velocity(self, value: Any) -> None:
+        v = np.asarray(value, dtype=np.float64).reshape(3)
+        self.air.velocity = v.copy()
+        self.quad.air_velocity = tuple(v.tolist())
+        if self.core is not None:
+            s = self._state if self._state is not None else self.core.state(0)
+            airspeed = rotate_to_body(s.quat.tolist(), (s.vel - v).tolist())
+            self.core.set_air(0, v, np.array(airspeed))
+
+    def state(self) -> QuadState:
+        """The true state now (position, attitude, world velocity, body rate)."""
+        if self.core is None:
+            return self.quad.state()
+        return self.core.state(0)
+
+    # -- the compiled core's path ----------------------------------------------------------------
+    def _fly_core(self, n_steps: int, controller: Controller, sample_first: bool = False,
+                  poses: np.ndarray | None = None) -> None:
+        """Fly n_steps physics steps in the core, running the controller at each IMU sample; the poses after each
+        step go to poses (n_steps, 7) when given."""
+        n_imu = self.config.steps_per_imu
+        core = self.core
+        # Every draw of the run at once: nothing else draws from the flight's generator between its samples.
+        total = samples_in(self._step, n_steps, n_imu) + int(sample_first)
+        noise = core.draw_noise(self.rng, total)
+        cmd = np.empty((1, 4))
+        done, used = 0, 0
+        first = np.array([sample_first])
+        while True:
+            to_sample = n_imu - self._step % n_imu
+            k = min(to_sample, n_steps - done)
+            s = samples_in(self._step, k, n_imu) + int(first[0])
+            cmd[0] = self._rpm_cmd
+            imu, truth, pose, count = core.fly(cmd, np.array([self._step]), k, first,
+                                               noise[None, used:used + s])
+            if poses is not None:
+                poses[done:done + k] = pose[0]
+            self._step += k
+            done += k
+            used += s
+            first[0] = False
+            if count[0]:
+                self._core_sample(imu[0, count[0] - 1], truth[0, count[0] - 1], controller)
+            if done >= n_steps:
+                break
+
+    def _core_sample(self, sample: np.ndarray, truth: np.ndarray, controller: Controller) -> None:
+        """What follows an IMU sample of the core: the stream, the log, the contacts, the controller's command."""
+        state = QuadState(truth[0:3], truth[3:7], truth[7:10], truth[10:13])
+        self._state = state
+        gyro, acc = sample[:3], sample[3:]
+        t = self.time
+        self._imu_buf_t.append(t)
+        self._imu_buf.append(sample)
+        if self._frame < 0:
+            self._rest_imu.append(sample)
+        if len(self._imu_buf_t) > 32:
+            del self._imu_buf_t[:-32], self._imu_buf[:-32]
+        if self._record:
+            log = self.log
+            log.t.append(t), log.gyro.append(gyro), log.acc.append(acc), log.pos.append(state.pos)
+            log.quat.append(state.quat), log.vel.append(state.vel), log.omega.append(state.omega_body)
+        # Held still before frame 0, the body sits at one pose: its contacts are asked for once, at the reset.
+        if not self.crashed and (self._step > 0 or len(self._imu_buf_t) == 1):
+            cid = self.client
+            p.resetBasePositionAndOrientation(self.quad.body_id, state.pos.tolist(), state.quat.tolist(),
+                                              physicsClientId=cid)
+            p.performCollisionDetection(physicsClientId=cid)
+            touched = self.quad.contacts()
+            if touched:
+                self.crashed, self.crash_body = True, touched[0]
+        ctrl_truth = state if self._controller_truth is None else self._controller_truth
+        self._rpm_cmd = np.asarray(controller(t, gyro, acc, ctrl_truth), dtype=np.float64).tolist()
+
+    def _advance_core(self, n_steps: int, controller: Controller) -> Frame:
+        """_advance on the core: n_steps physics steps, then the frame (views, ToF capture)."""
+        cfg = self.config
+        view_steps = self._draw_view_steps()
+        poses = np.empty((n_steps, 7)) if view_steps is not None else None
+        self._fly_core(n_steps, controller, poses=poses)
+        self._frame += 1
+        truth = self.core.state(0)
+        # pybullet's body follows the core's at every frame, velocities included (renderers, readers of the world).
+        p.resetBasePositionAndOrientation(self.quad.body_id, truth.pos.tolist(), truth.quat.tolist(),
+                                          physicsClientId=self.client)
+        p.resetBaseVelocity(self.quad.body_id, truth.vel.tolist(), self.core.body[0, 10:13].tolist(),
+                            physicsClientId=self.client)
+        if view_steps is None:
+            pos, quat, view_t = truth.pos, truth.quat, None
+        else:
+            rows = poses[view_steps - cfg.steps_per_frame + n_steps - 1]
+            pos, quat = rows[:, :3].copy(), rows[:, 3:].copy()
+            view_t = self.time + (view_steps - cfg.steps_per_frame) / cfg.physics_hz
+        range_mm, status = self.tof.capture(self.client, self.scene, pos, quat, self.rng,
+                                            ignore_body=self.quad.body_id, t_s=self.time)
+        return Frame(index=self._frame, t=self.time, range_mm=range_mm, status=status,
+                     imu=self._imu_window(), truth=truth, view_t=view_t, crashed=self.crashed)
+
+    # -- the pybullet-integrated path (the core's oracle) -----------------------------------------
     def _advance(self, n_steps: int, controller: Controller) -> Frame:
         cfg = self.config
         n_imu, dt = cfg.steps_per_imu, 1.0 / cfg.physics_hz

@@ -185,7 +185,7 @@ def test_drag_reads_airspeed_in_moving_air():
             return ctrl.compute(truth.pos, truth.vel, truth.quat, gyro, hold, 1.0 / 200.0)
 
         sim.reset(np.array([0.0, 0.0, 1.5]), 0.0, controller)
-        sim.quad.air_velocity = (1.0, 0.0, 0.0)  # 1 m/s of air along +x past a hovering drone
+        sim.air_velocity = (1.0, 0.0, 0.0)  # 1 m/s of air along +x past a hovering drone
         for _ in range(15):
             frame = sim.step_frame(controller)
     # Held in place against the air, the drone leans into it and the accelerometer reads the drag's

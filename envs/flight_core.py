@@ -1,0 +1,462 @@
+"""The compiled flight core: the quadrotor's rigid-body dynamics and its IMU, advanced for a batch of envs.
+
+One call of `FlightCore.fly` advances every env of a batch by a run of 600 Hz physics steps (up to a whole
+15 Hz frame, docs/design.md section 3) in compiled code (numba, `cache=True`: a process after the first loads
+the machine code from disk), and takes the 200 Hz IMU samples that fall in the run. Arrays carry a leading env
+axis; a Simulation is a batch of one.
+
+The equations and parameters are those of the pybullet-integrated path (envs.quadrotor, envs.imu, envs.air),
+which stays in the code as this core's test oracle (`Simulation(dynamics="pybullet")`):
+
+- Motors (Quadrotor.apply): w <- c + (w - c) exp(-dt / tau), c clipped to [0, max_rpm]; thrust and body
+  torques from the per-flight allocation rows (QuadrotorParams.allocation_matrix with Quadrotor.vary's
+  per-rotor spread) on w^2; rotor drag F_B = -diag(k_xy, k_xy, k_z) sum(w) v_B on the airspeed v_B in the body
+  frame, v_B taken at the last IMU sample (attitude, velocity) against the air velocity after it (AirCurrent).
+- Rigid body: integrated exactly as Bullet integrates a pybullet body without links (a btMultiBody base;
+  bullet3 src/BulletDynamics/Featherstone/btMultiBody.cpp, computeAccelerationsArticulatedBodyAlgorithmMultiDof
+  and stepPositionsMultiDof, as called once per stepSimulation by btMultiBodyDynamicsWorld): semi-implicit
+  Euler. With omega_B = R^T omega_W,
+      v_W     <- v_W + dt (R F_B / m + g_W)
+      omega_W <- omega_W + dt R J^-1 (tau_B - omega_B x J omega_B)
+  each coordinate clamped to +-100 (btMultiBody's m_maxCoordinateVelocity), then with the new velocities
+      p <- p + dt v_W,   q <- normalize(Exp(omega_W dt) q)
+  where Exp is Bullet's: the angle limited to pi/4 per step and sin(a/2)/a by its Taylor series below
+  a = 0.001 rad/s. No damping (Quadrotor sets pybullet's to zero) and no contacts: pybullet stays the world
+  and finds them (the Simulation places the body at each IMU sample and asks it).
+- Before frame 0 (step <= 0) the body is held at its start pose after every step, as Simulation does.
+- IMU (Imu.measure): at each step k with k % steps_per_imu == 0, the specific force R^T ((v_k - v_{k-1}) /
+  dt - g_W) (the acceleration of the last physics step; zero at a flight's first sample), the lever arm, the
+  per-flight sensitivity matrices, bias and white noise, temperature drift, rotor vibration through the
+  firmware's Butterworth filters, the bias random walk and saturation; then the air velocity's Gauss-Markov
+  step. The white noise, random walk and air draws come in from the caller (`noise`), drawn from the
+  flight's generator in the order the oracle draws them, so a seed flies the same flight on both paths.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from envs.air import AirConfig, AirCurrent
+from envs.imu import Imu, ImuConfig, _butterworth
+from envs.quadrotor import QuadrotorParams, QuadState
+from estimator.constants import GRAVITY_MPS2
+
+# btMultiBody::m_maxCoordinateVelocity: Bullet clamps each base velocity coordinate to this after every update.
+BULLET_MAX_COORDINATE_VELOCITY = 100.0  # m/s and rad/s
+# btMultiBody.cpp's ANGULAR_MOTION_THRESHOLD (0.5 SIMD_HALF_PI): the most a body turns in one step.
+BULLET_ANGULAR_MOTION_THRESHOLD = 0.25 * math.pi  # rad
+
+# Columns of `FlightCore.body` (B, 13): the rigid-body state, world frame, as Bullet holds it.
+POS, QUAT, VEL, OMEGA = slice(0, 3), slice(3, 7), slice(7, 10), slice(10, 13)  # m, xyzw, m/s, rad/s (world)
+# Columns of `FlightCore.aux` (B, 14): what the loop carries between steps.
+PREV_VEL, DRAG_VB, AIR, PREV_RATE = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
+FRESH, HAS_PREV_RATE = 12, 13  # 1.0: the next sample is a flight's first; the IMU holds a previous body rate
+# Columns of `FlightCore.coef` (B, 18): the flight's vehicle coefficients (Quadrotor.vary).
+ALLOC, DRAG_XY, DRAG_Z = slice(0, 16), 16, 17  # 4x4 row-major allocation rows; kg/rad x (rad/s)/rpm
+# Columns of a truth row (FlightCore.fly's `truth`, (B, S, 13)): pos, quat, vel (world), body rate (body).
+TRUTH_DIM = 13
+# Per-sample random draws (FlightCore.fly's `noise`, (B, S, 15)): gyro white, acc white, gyro bias walk, acc
+# bias walk (standard normal, Imu.measure's (4, 3) draw) and the air process's three.
+NOISE_DIM = 15
+
+# Indices of `FlightCore.consts`.
+(_MASS, _IXX, _IYY, _IZZ, _MAX_RPM, _LAG_KEEP, _DT, _G, _SIG_GW, _SIG_AW, _SIG_GB, _SIG_AB, _GYRO_SAT, _ACC_SAT,
+ _LEVER_X, _LEVER_Y, _LEVER_Z, _IMU_RATE, _IMU_DT, _WARM_DK, _WARM_TAU, _VIB_ACC, _VIB_GYRO, _VIB_AXIAL, _VIB_REF,
+ _SENSOR_RATE, _ACC_B0, _ACC_A1, _ACC_A2, _GYRO_B0, _GYRO_A1, _GYRO_A2, _NOISE_SCALE, _AIR_KEEP, _AIR_KICK_X,
+ _AIR_KICK_Y, _AIR_KICK_Z, _STOCHASTIC, _IN_FLIGHT, _VIBRATES, _HAS_LEVER, _ACC_LPF, _GYRO_LPF, _AIR_MOVES,
+ _N_IMU, _MAX_COORD, _N_CONSTS) = range(47)
+
+_SPIN = (1.0, -1.0, 1.0, -1.0)  # propeller spin about body +z, M1..M4 (QuadrotorParams.spin_directions)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _to_body(qx, qy, qz, qw, vx, vy, vz):
+    """R^T v for a unit quaternion (x, y, z, w): envs.rotations.rotate_to_body's expression."""
+    return ((1 - 2 * (qy * qy + qz * qz)) * vx + 2 * (qx * qy + qw * qz) * vy + 2 * (qx * qz - qw * qy) * vz,
+            2 * (qx * qy - qw * qz) * vx + (1 - 2 * (qx * qx + qz * qz)) * vy + 2 * (qy * qz + qw * qx) * vz,
+            2 * (qx * qz + qw * qy) * vx + 2 * (qy * qz - qw * qx) * vy + (1 - 2 * (qx * qx + qy * qy)) * vz)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _to_world(qx, qy, qz, qw, vx, vy, vz):
+    """R v for a unit quaternion (x, y, z, w)."""
+    return ((1 - 2 * (qy * qy + qz * qz)) * vx + 2 * (qx * qy - qw * qz) * vy + 2 * (qx * qz + qw * qy) * vz,
+            2 * (qx * qy + qw * qz) * vx + (1 - 2 * (qx * qx + qz * qz)) * vy + 2 * (qy * qz - qw * qx) * vz,
+            2 * (qx * qz - qw * qy) * vx + 2 * (qy * qz + qw * qx) * vy + (1 - 2 * (qx * qx + qy * qy)) * vz)
+
+
+@numba.njit(cache=True, nogil=True)
+def _physics_step(b, body, rotor, aux, coef, consts, cmd):
+    """One physics step of env b: motors towards cmd (4,) [rpm], the wrench, Bullet's integration."""
+    keep, top, dt = consts[_LAG_KEEP], consts[_MAX_RPM], consts[_DT]
+    w_sum = 0.0
+    thrust = 0.0
+    tx = 0.0
+    ty = 0.0
+    tz = 0.0
+    for i in range(4):
+        c = cmd[i]
+        c = 0.0 if c < 0.0 else (top if c > top else c)
+        w = c + (rotor[b, i] - c) * keep
+        rotor[b, i] = w
+        w2 = w * w
+        thrust += coef[b, i] * w2
+        tx += coef[b, 4 + i] * w2
+        ty += coef[b, 8 + i] * w2
+        tz += coef[b, 12 + i] * w2
+        w_sum += w
+    kxy = -coef[b, DRAG_XY] * w_sum
+    fbx = kxy * aux[b, 3]
+    fby = kxy * aux[b, 4]
+    fbz = thrust - coef[b, DRAG_Z] * w_sum * aux[b, 5]
+
+    qx, qy, qz, qw = body[b, 3], body[b, 4], body[b, 5], body[b, 6]
+    m = consts[_MASS]
+    fwx, fwy, fwz = _to_world(qx, qy, qz, qw, fbx, fby, fbz)
+    ixx, iyy, izz = consts[_IXX], consts[_IYY], consts[_IZZ]
+    ox, oy, oz = _to_body(qx, qy, qz, qw, body[b, 10], body[b, 11], body[b, 12])
+    # J^-1 (tau - omega x J omega), body frame
+    ax = (tx - (oy * izz * oz - oz * iyy * oy)) / ixx
+    ay = (ty - (oz * ixx * ox - ox * izz * oz)) / iyy
+    az = (tz - (ox * iyy * oy - oy * ixx * ox)) / izz
+    awx, awy, awz = _to_world(qx, qy, qz, qw, ax, ay, az)
+    lim = consts[_MAX_COORD]
+    acc = (fwx / m, fwy / m, fwz / m - consts[_G])
+    alpha = (awx, awy, awz)
+    for k in range(3):
+        v = body[b, 10 + k] + alpha[k] * dt
+        body[b, 10 + k] = -lim if v < -lim else (lim if v > lim else v)
+    for k in range(3):
+        v = body[b, 7 + k] + acc[k] * dt
+        body[b, 7 + k] = -lim if v < -lim else (lim if v > lim else v)
+    for k in range(3):
+        body[b, k] += dt * body[b, 7 + k]
+
+    # q <- Exp(omega_W dt) q (btMultiBody::stepPositionsMultiDof on the base's world-to-local quaternion)
+    wx, wy, wz = body[b, 10], body[b, 11], body[b, 12]
+    angle = math.sqrt(wx * wx + wy * wy + wz * wz)
+    if angle * dt > BULLET_ANGULAR_MOTION_THRESHOLD:
+        angle = 0.5 * (0.5 * math.pi) / dt
+    if angle < 0.001:
+        s = 0.5 * dt - (dt * dt * dt) * 0.020833333333 * angle * angle
+    else:
+        s = math.sin(0.5 * angle * dt) / angle
+    dx, dy, dz, dw = wx * s, wy * s, wz * s, math.cos(angle * dt * 0.5)
+    rx = dw * qx + dx * qw + dy * qz - dz * qy
+    ry = dw * qy - dx * qz + dy * qw + dz * qx
+    rz = dw * qz + dx * qy - dy * qx + dz * qw
+    rw = dw * qw - dx * qx - dy * qy - dz * qz
+    n = math.sqrt(rx * rx + ry * ry + rz * rz + rw * rw)
+    body[b, 3] = rx / n
+    body[b, 4] = ry / n
+    body[b, 5] = rz / n
+    body[b, 6] = rw / n
+
+
+@numba.njit(cache=True, nogil=True)
+def _response(b0, a1, a2, on, f_hz, rate_hz):
+    """Complex response of the firmware's 2nd-order Butterworth at f_hz (envs.imu._response); 1 when off."""
+    if on == 0.0:
+        return 1.0 + 0.0j
+    zi = np.exp(-2j * math.pi * f_hz / rate_hz)
+    one = 1.0 + zi
+    return b0 * (one * one) / (1.0 + a1 * zi + a2 * zi * zi)
+
+
+@numba.njit(cache=True, nogil=True)
+def _sample(b, body, rotor, aux, consts, imu_bias, imu_matrix, imu_temp, imu_elapsed, imu_rotor, noise_row,
+            out_imu, out_truth):
+    """The IMU sample of env b at the current step (Imu.measure's model) into out_imu (6,) (gyro, acc) and the
+    truth into out_truth (13,); then the air velocity's step and the drag's airspeed for the steps after."""
+    qx, qy, qz, qw = body[b, 3], body[b, 4], body[b, 5], body[b, 6]
+    if aux[b, FRESH] != 0.0:
+        ax = 0.0
+        ay = 0.0
+        az = 0.0
+        aux[b, FRESH] = 0.0
+    else:
+        hz = 1.0 / consts[_DT]
+        ax = (body[b, 7] - aux[b, 0]) * hz
+        ay = (body[b, 8] - aux[b, 1]) * hz
+        az = (body[b, 9] - aux[b, 2]) * hz
+    fx, fy, fz = _to_body(qx, qy, qz, qw, ax, ay, az + consts[_G])
+    wx, wy, wz = _to_body(qx, qy, qz, qw, body[b, 10], body[b, 11], body[b, 12])
+    for k in range(7):
+        out_truth[k] = body[b, k]
+    out_truth[7] = body[b, 7]
+    out_truth[8] = body[b, 8]
+    out_truth[9] = body[b, 9]
+    out_truth[10] = wx
+    out_truth[11] = wy
+    out_truth[12] = wz
+
+    if consts[_HAS_LEVER] != 0.0:
+        rx, ry, rz = consts[_LEVER_X], consts[_LEVER_Y], consts[_LEVER_Z]
+        wr = wx * rx + wy * ry + wz * rz
+        ww = wx * wx + wy * wy + wz * wz
+        fx += wx * wr - rx * ww
+        fy += wy * wr - ry * ww
+        fz += wz * wr - rz * ww
+        if aux[b, HAS_PREV_RATE] != 0.0:
+            rate = consts[_IMU_RATE]
+            alx = (wx - aux[b, 9]) * rate
+            aly = (wy - aux[b, 10]) * rate
+            alz = (wz - aux[b, 11]) * rate
+            fx += aly * rz - alz * ry
+            fy += alz * rx - alx * rz
+            fz += alx * ry - aly * rx
+    aux[b, 9] = wx
+    aux[b, 10] = wy
+    aux[b, 11] = wz
+    aux[b, HAS_PREV_RATE] = 1.0
+
+    omega = (wx, wy, wz)
+    force = (fx, fy, fz)
+    gyro = np.empty(3)
+    acc = np.empty(3)
+    if consts[_STOCHASTIC] != 0.0:
+        sg, sa = consts[_SIG_GW], consts[_SIG_AW]
+        if consts[_IN_FLIGHT] != 0.0:
+            warm = consts[_WARM_DK] * (1.0 - math.exp(-imu_elapsed[b] / consts[_WARM_TAU]))
+            for r in range(3):
+                g = 0.0
+                a = 0.0
+                for c in range(3):
+                    g += imu_matrix[b, 0, r, c] * omega[c]
+                    a += imu_matrix[b, 1, r, c] * force[c]
+                gyro[r] = g + (imu_bias[b, 0, r] + noise_row[r] * sg) + imu_temp[b, 0, r] * warm
+                acc[r] = a + (imu_bias[b, 1, r] + noise_row[3 + r] * sa) + imu_temp[b, 1, r] * warm
+            imu_elapsed[b] += consts[_IMU_DT]
+            if consts[_VIBRATES] != 0.0:
+                dt_imu = consts[_IMU_DT]
+                ref = consts[_VIB_REF]
+                ratio = consts[_VIB_AXIAL]
+                sensor = consts[_SENSOR_RATE]
+                for i in range(4):
+                    rpm = rotor[b, i]
+                    w = rpm * (2.0 * math.pi / 60.0)
+                    ph = np.mod(imu_rotor[b, 1, i] + _SPIN[i] * w * dt_imu, 2.0 * math.pi)
+                    imu_rotor[b, 1, i] = ph
+                    level = imu_rotor[b, 0, i] * (rpm / ref) ** 2 * consts[_NOISE_SCALE]
+                    f_hz = w / (2.0 * math.pi)
+                    axial = imu_rotor[b, 2, i]
+                    ra = _response(consts[_ACC_B0], consts[_ACC_A1], consts[_ACC_A2], consts[_ACC_LPF], f_hz, sensor)
+                    amp = consts[_VIB_ACC] * level * abs(ra)
+                    th = ph + math.atan2(ra.imag, ra.real)
+                    acc[0] += amp * math.cos(th)
+                    acc[1] += amp * math.sin(th)
+                    acc[2] += ratio * amp * math.cos(th + axial)
+                    rg = _response(consts[_GYRO_B0], consts[_GYRO_A1], consts[_GYRO_A2], consts[_GYRO_LPF], f_hz,
+                                   sensor)
+                    amp = consts[_VIB_GYRO] * level * abs(rg)
+                    th = ph + 0.5 * math.pi + math.atan2(rg.imag, rg.real)
+                    gyro[0] += amp * math.cos(th)
+                    gyro[1] += amp * math.sin(th)
+                    gyro[2] += ratio * amp * math.cos(th + axial)
+        else:
+            for r in range(3):
+                gyro[r] = omega[r] + imu_bias[b, 0, r] + noise_row[r] * sg
+                acc[r] = force[r] + imu_bias[b, 1, r] + noise_row[3 + r] * sa
+        for r in range(3):
+            imu_bias[b, 0, r] += noise_row[6 + r] * consts[_SIG_GB]
+            imu_bias[b, 1, r] += noise_row[9 + r] * consts[_SIG_AB]
+    else:
+        for r in range(3):
+            gyro[r] = omega[r]
+            acc[r] = force[r]
+    gs, sa_ = consts[_GYRO_SAT], consts[_ACC_SAT]
+    for r in range(3):
+        g = gyro[r]
+        out_imu[r] = min(max(g, -gs), gs)
+        a = acc[r]
+        out_imu[3 + r] = min(max(a, -sa_), sa_)
+
+    if consts[_AIR_MOVES] != 0.0:
+        aux[b, 6] = consts[_AIR_KEEP] * aux[b, 6] + consts[_AIR_KICK_X] * noise_row[12]
+        aux[b, 7] = consts[_AIR_KEEP] * aux[b, 7] + consts[_AIR_KICK_Y] * noise_row[13]
+        aux[b, 8] = consts[_AIR_KEEP] * aux[b, 8] + consts[_AIR_KICK_Z] * noise_row[14]
+    vbx, vby, vbz = _to_body(qx, qy, qz, qw, body[b, 7] - aux[b, 6], body[b, 8] - aux[b, 7], body[b, 9] - aux[b, 8])
+    aux[b, 3] = vbx
+    aux[b, 4] = vby
+    aux[b, 5] = vbz
+
+
+@numba.njit(cache=True, nogil=True)
+def _fly(body, rotor, aux, coef, consts, imu_bias, imu_matrix, imu_temp, imu_elapsed, imu_rotor, cmd, hold, step0,
+         n_steps, sample_first, noise, out_imu, out_truth, out_pose, n_samples):
+    """Advance every env b by n_steps physics steps from its step step0[b] (see FlightCore.fly)."""
+    n_imu = int(consts[_N_IMU])
+    for b in range(body.shape[0]):
+        s = 0
+        if sample_first[b]:
+            _sample(b, body, rotor, aux, consts, imu_bias, imu_matrix, imu_temp, imu_elapsed, imu_rotor,
+                    noise[b, s], out_imu[b, s], out_truth[b, s])
+            s += 1
+        step = step0[b]
+        for k in range(n_steps):
+            _physics_step(b, body, rotor, aux, coef, consts, cmd[b])
+            step += 1
+            if step <= 0:  # the still start-up period: held at the start pose
+                for j in range(7):
+                    body[b, j] = hold[b, j]
+                for j in range(7, 13):
+                    body[b, j] = 0.0
+            r = step % n_imu
+            if r == n_imu - 1:
+                aux[b, 0] = body[b, 7]
+                aux[b, 1] = body[b, 8]
+                aux[b, 2] = body[b, 9]
+            elif r == 0:
+                _sample(b, body, rotor, aux, consts, imu_bias, imu_matrix, imu_temp, imu_elapsed, imu_rotor,
+                        noise[b, s], out_imu[b, s], out_truth[b, s])
+                s += 1
+            for j in range(7):
+                out_pose[b, k, j] = body[b, j]
+        n_samples[b] = s
+
+
+def _consts(quad: QuadrotorParams, imu: ImuConfig, air: AirConfig, physics_hz: int) -> np.ndarray:
+    """The constant vector of the kernels from the configurations (indices _MASS ... above)."""
+    c = np.zeros(_N_CONSTS)
+    dt = 1.0 / physics_hz
+    c[_MASS], (c[_IXX], c[_IYY], c[_IZZ]) = quad.mass_kg, quad.inertia_kg_m2
+    c[_MAX_RPM], c[_LAG_KEEP], c[_DT], c[_G] = quad.max_rpm, math.exp(-dt / quad.motor_tau_s), dt, GRAVITY_MPS2
+    probe = Imu(imu, num_envs=1)  # its derived constants: one place computes them
+    c[_SIG_GW], c[_SIG_AW] = imu.gyro_sigma_d, imu.acc_sigma_d
+    c[_SIG_GB], c[_SIG_AB] = probe._rw_gyro, probe._rw_acc
+    c[_GYRO_SAT], c[_ACC_SAT] = imu.gyro_saturation, imu.acc_saturation
+    c[_LEVER_X], c[_LEVER_Y], c[_LEVER_Z] = imu.lever_arm_m
+    c[_IMU_RATE], c[_IMU_DT] = imu.rate_hz, imu.dt_s
+    c[_WARM_DK], c[_WARM_TAU] = imu.warmup_delta_k, imu.warmup_tau_s
+    c[_VIB_ACC], c[_VIB_GYRO], c[_VIB_AXIAL] = imu.vibration_acc_mps2, imu.vibration_gyro_rad_s, imu.vibration_axial_ratio
+    c[_VIB_REF], c[_SENSOR_RATE], c[_NOISE_SCALE] = imu.vibration_ref_rpm, imu.sensor_rate_hz, imu.noise_scale
+    for on, base, cutoff in ((_ACC_LPF, _ACC_B0, imu.acc_lpf_hz), (_GYRO_LPF, _GYRO_B0, imu.gyro_lpf_hz)):
+        coeffs = _butterworth(cutoff, imu.sensor_rate_hz)
+        if coeffs is not None:
+            c[on] = 1.0
+            c[base:base + 3] = coeffs
+    current = AirCurrent(air, imu.dt_s)
+    c[_AIR_KEEP], (c[_AIR_KICK_X], c[_AIR_KICK_Y], c[_AIR_KICK_Z]) = current._keep, current._kick
+    c[_STOCHASTIC], c[_IN_FLIGHT] = float(probe._stochastic), float(probe._in_flight)
+    c[_VIBRATES], c[_HAS_LEVER], c[_AIR_MOVES] = float(imu.vibrates), float(probe._has_lever), float(not air.still)
+    c[_N_IMU] = int(round(physics_hz / imu.rate_hz))
+    c[_MAX_COORD] = BULLET_MAX_COORDINATE_VELOCITY
+    return c
+
+
+class FlightCore:
+    """The rigid bodies and IMUs of `num_envs` quadrotors (module docstring), state in arrays with a leading env
+    axis: `body` (B, 13) pos, quat xyzw, vel, omega (world), `rotor` (B, 4) rpm, `aux` (B, 14) the loop's
+    carried values, `coef` (B, 18) each flight's allocation rows and drag coefficients.
+
+    The IMU's per-flight state (turn-on and walking biases, sensitivity matrices, temperature coefficients, flight
+    clock, rotor vibration amplitudes and phases) lives here too; `load_imu` copies what Imu.reset drew."""
+
+    def __init__(self, quad: QuadrotorParams, imu: ImuConfig, air: AirConfig, physics_hz: int,
+                 num_envs: int = 1) -> None:
+        if not (isinstance(num_envs, int) and num_envs >= 1):
+            raise ValueError(f"FlightCore num_envs={num_envs!r}: expected an int >= 1")
+        if physics_hz % imu.rate_hz:
+            raise ValueError(f"FlightCore physics_hz={physics_hz!r}: expected a multiple of imu rate_hz={imu.rate_hz}")
+        self.num_envs = num_envs
+        self.params, self.imu_config, self.air_config = quad, imu, air
+        self.steps_per_imu = int(round(physics_hz / imu.rate_hz))
+        self.consts = _consts(quad, imu, air, physics_hz)
+        b = num_envs
+        self.body = np.zeros((b, 13))
+        self.body[:, 6] = 1.0
+        self.rotor = np.zeros((b, 4))
+        self.aux = np.zeros((b, 14))
+        self.coef = np.zeros((b, 18))
+        self.imu_bias = np.zeros((b, 2, 3))  # rad/s, m/s^2: gyro, accelerometer
+        self.imu_matrix = np.broadcast_to(np.eye(3), (b, 2, 3, 3)).copy()  # sensitivity I + S + C
+        self.imu_temp = np.zeros((b, 2, 3))  # rad/s/K, m/s^2/K
+        self.imu_elapsed = np.zeros(b)  # s since the IMU's reset
+        self.imu_rotor = np.zeros((b, 3, 4))  # amplitude factor, phase [rad], axial phase offset [rad]
+        self.hold = np.zeros((b, 7))
+        self.hold[:, 6] = 1.0
+        self._noise_width = 12 * int(self.consts[_STOCHASTIC]) + 3 * int(self.consts[_AIR_MOVES])
+
+    def reset(self, env: int, pos: np.ndarray, quat: np.ndarray, rpm: float, alloc: np.ndarray,
+              drag_xy: float, drag_z: float, air: np.ndarray, imu: Imu) -> None:
+        """Start env's flight at rest at pos [m] and quat (x, y, z, w) (also its hold pose before frame 0), rotor
+        speeds rpm, the flight's allocation rows alloc (4, 4) and drag coefficients [kg/rad x (rad/s)/rpm], the
+        air velocity air (3,) [m/s] and the IMU state imu (row 0 of a one-env Imu) has just drawn."""
+        q = np.asarray(quat, dtype=np.float64)
+        q = q / np.linalg.norm(q)
+        self.body[env] = 0.0
+        self.body[env, POS] = pos
+        self.body[env, QUAT] = q
+        self.hold[env] = self.body[env, :7]
+        self.rotor[env] = min(max(float(rpm), 0.0), self.params.max_rpm)
+        self.coef[env, ALLOC] = np.asarray(alloc, dtype=np.float64).reshape(16)
+        self.coef[env, DRAG_XY], self.coef[env, DRAG_Z] = drag_xy, drag_z
+        self.aux[env, :12] = 0.0
+        self.aux[env, AIR] = air
+        self.aux[env, FRESH] = 1.0
+        self.aux[env, HAS_PREV_RATE] = 0.0  # as Imu.reset: the lever arm's rate difference starts afresh
+        self.load_imu(env, imu)
+
+    def load_imu(self, env: int, imu: Imu) -> None:
+        """Copy row 0 of a one-env Imu's per-flight state (what its reset drew) into env."""
+        self.imu_bias[env] = (imu.bias_gyro[0], imu.bias_acc[0])
+        self.imu_matrix[env] = (imu.gyro_matrix[0], imu.acc_matrix[0])
+        self.imu_temp[env] = (imu._temp_gyro[0], imu._temp_acc[0])
+        self.imu_elapsed[env] = imu._elapsed[0]
+        self.imu_rotor[env] = (imu._rotor_amp[0], imu._rotor_phase[0], imu._rotor_axial_phase[0])
+
+    def state(self, env: int) -> QuadState:
+        """The true state of env now: position, attitude, world velocity, body rate (copies)."""
+        b = self.body[env]
+        q = b[QUAT]
+        return QuadState(b[POS].copy(), q.copy(), b[VEL].copy(),
+                         np.array(_to_body(q[0], q[1], q[2], q[3], b[10], b[11], b[12])))
+
+    def set_air(self, env: int, air: np.ndarray, drag_airspeed_body: np.ndarray) -> None:
+        """Set env's air velocity air (3,) [m/s, world] and the body-frame airspeed (3,) [m/s] the drag acts on
+        until the next IMU sample (that of the last sample's state against the new air)."""
+        self.aux[env, AIR] = air
+        self.aux[env, DRAG_VB] = drag_airspeed_body
+
+    def draw_noise(self, rng: np.random.Generator, n_samples: int) -> np.ndarray:
+        """(n_samples, 15) standard normal draws for n_samples IMU samples of one env, in the oracle's order
+        (per sample: Imu.measure's (4, 3), then AirCurrent.step's 3; the parts that are off draw nothing)."""
+        out = np.zeros((n_samples, NOISE_DIM))
+        w = self._noise_width
+        if w and n_samples:
+            d = rng.standard_normal((n_samples, w))
+            if w == 15 or w == 12:
+                out[:, :w] = d
+            else:  # air alone
+                out[:, 12:] = d
+        return out
+
+    def fly(self, cmd: np.ndarray, step0: np.ndarray, n_steps: int, sample_first: np.ndarray,
+            noise: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Advance every env by n_steps physics steps from its current step step0 (B,) (int; the step after the
+        last one flown), the motors commanded cmd (B, 4) [rpm] throughout; sample_first (B,) bool takes an IMU
+        sample at step0 before stepping (a flight's first). noise (B, S, 15): the draws of the S samples the run
+        takes at most (FlightCore.draw_noise).
+
+        Returns (imu (B, S, 6) gyro [rad/s], acc [m/s^2]; truth (B, S, 13) at each sample: pos, quat, vel (world),
+        body rate (body); pose (B, n_steps, 7) pos and quat after each step; count (B,) samples taken)."""
+        b = self.num_envs
+        s = noise.shape[1]
+        out_imu = np.empty((b, s, 6))
+        out_truth = np.empty((b, s, TRUTH_DIM))
+        out_pose = np.empty((b, n_steps, 7))
+        count = np.zeros(b, dtype=np.int64)
+        _fly(self.body, self.rotor, self.aux, self.coef, self.consts, self.imu_bias, self.imu_matrix, self.imu_temp,
+             self.imu_elapsed, self.imu_rotor, np.ascontiguousarray(cmd, dtype=np.float64),
+             self.hold, np.ascontiguousarray(step0, dtype=np.int64), int(n_steps),
+             np.ascontiguousarray(sample_first, dtype=np.bool_), np.ascontiguousarray(noise, dtype=np.float64),
+             out_imu, out_truth, out_pose, count)
+        return out_imu, out_truth, out_pose, count
+
+
+def samples_in(step0: int, n_steps: int, steps_per_imu: int) -> int:
+    """IMU samples at the steps step0 + 1 ... step0 + n_steps (those divisible by steps_per_imu)."""
+    return (step0 + n_steps) // steps_per_imu - step0 // steps_per_imu

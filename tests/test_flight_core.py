@@ -1,0 +1,161 @@
+"""The compiled flight core against its oracle, the pybullet-integrated path (Simulation(dynamics="pybullet")).
+
+Tolerances are the issue's: positions within 0.1 mm and IMU samples within 1e-4 m/s^2 and 1e-5 rad/s over 1 s of
+one motor command sequence from rest; 1 mm over a 10 s closed-loop flight on ground truth; a crash at the same frame.
+Both paths integrate the same equations (envs.flight_core's docstring), so they agree to float64 rounding: the
+tolerances are far looser than what the tests see (1e-12 and below), and would catch any change of model.
+"""
+
+import functools
+
+import numpy as np
+import pytest
+
+import envs.flights
+from envs.controller import CascadedController, ControllerConfig, Setpoint
+from envs.realism import sim_config
+from envs.simulation import Simulation
+
+START = np.array([0.3, -0.2, 1.2])
+
+
+def _hover_on_truth(cfg, target, vel=np.zeros(3), yaw_rate=0.0):
+    ctrl = CascadedController(cfg.quad, ControllerConfig())
+
+    def control(t, gyro, acc, truth):
+        sp = Setpoint(pos=target + vel * max(t, 0.0), vel=vel, yaw=0.3 + yaw_rate * max(t, 0.0), yaw_rate=yaw_rate)
+        return ctrl.compute(truth.pos, truth.vel, truth.quat, gyro, sp, 1.0 / 200.0)
+
+    return control
+
+
+def _recorded_commands(cfg, seed):
+    """The rpm commands (n, 4) a truth-fed cascade gives over 5 s of rest and 1 s of flight (a climbing, turning
+    translation), recorded on the oracle: the open-loop sequence both paths then fly."""
+    commands = []
+    inner = _hover_on_truth(cfg, START, vel=np.array([0.4, -0.3, 0.2]), yaw_rate=0.8)
+
+    def control(t, gyro, acc, truth):
+        commands.append(inner(t, gyro, acc, truth))
+        return commands[-1]
+
+    with Simulation("empty_room", 0, cfg, dynamics="pybullet") as sim:
+        sim.reset(START, 0.3, control, seed=seed)
+        for _ in range(15):
+            sim.step_frame(control)
+    return np.array(commands)
+
+
+def _replay(commands):
+    it = iter(commands)
+    return lambda t, gyro, acc, truth: next(it)
+
+
+@pytest.mark.parametrize("realism", ["datasheet", "flight"])
+def test_one_command_sequence_from_rest_flies_the_same_on_the_core_and_on_pybullet(realism):
+    # "flight" turns on every realism term: vibration through the firmware filters, sensitivity and temperature
+    # errors, the lever arm, per-flight drag and thrust spread, moving air, staggered and jittered ToF views.
+    cfg = sim_config(realism)
+    commands = _recorded_commands(cfg, seed=11)
+    runs = {}
+    for dynamics in ("pybullet", "core"):
+        with Simulation("empty_room", 0, cfg, dynamics=dynamics) as sim:
+            control = _replay(commands)
+            frames = [sim.reset(START, 0.3, control, seed=11, record=True)]
+            frames += [sim.step_frame(control) for _ in range(15)]
+            runs[dynamics] = (sim.log.arrays(), frames, sim.rng.bit_generator.state, sim.rest_imu)
+    (oracle, oracle_frames, oracle_rng, oracle_rest), (core, core_frames, core_rng, core_rest) = runs.values()
+    assert oracle["t"][0] == pytest.approx(-5.0) and oracle["t"][-1] == pytest.approx(1.0)
+    flown = oracle["pos"][-1] - oracle["pos"][0]
+    assert np.linalg.norm(flown) > 0.1  # it flew somewhere: a test of motion, not of a still drone
+    np.testing.assert_array_equal(core["t"], oracle["t"])
+    np.testing.assert_allclose(core["pos"], oracle["pos"], rtol=0, atol=1e-4)  # m
+    np.testing.assert_allclose(core["acc"], oracle["acc"], rtol=0, atol=1e-4)  # m/s^2
+    np.testing.assert_allclose(core["gyro"], oracle["gyro"], rtol=0, atol=1e-5)  # rad/s
+    np.testing.assert_allclose(core["quat"], oracle["quat"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(core["vel"], oracle["vel"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(core_rest, oracle_rest, rtol=0, atol=1e-9)
+    for a, b in zip(oracle_frames, core_frames):
+        np.testing.assert_allclose(b.truth.pos, a.truth.pos, rtol=0, atol=1e-4)
+        np.testing.assert_allclose(b.imu, a.imu, rtol=0, atol=1e-4)
+        np.testing.assert_array_equal(b.status, a.status)
+        assert np.abs(b.range_mm.astype(int) - a.range_mm.astype(int)).max() <= 1  # mm: the quantisation step
+        assert (a.view_t is None) == (b.view_t is None)
+        assert not a.crashed and not b.crashed
+    # The same draws in the same order from the flight's generator: the stream ends in the same state.
+    assert core_rng == oracle_rng
+
+
+def _closed_loop_episode(monkeypatch, dynamics, realism, steps):
+    from envs.tio_env import WaypointsEnv
+
+    monkeypatch.setattr(envs.flights, "Simulation", functools.partial(Simulation, dynamics=dynamics))
+    env = WaypointsEnv(state_source="ground_truth", scene="office", realism=realism)
+    try:
+        obs, info = env.reset(seed=3)
+        rng = np.random.default_rng(0)
+        out = [(info["gt_pos"], False, False)]
+        for k in range(steps):
+            # A smooth, varied velocity command: the waypoint direction from the observation plus a wander.
+            rel = obs[10:13]
+            action = np.clip(np.concatenate([rel / max(np.linalg.norm(rel), 1.0), [0.3 * np.sin(0.2 * k)]])
+                             + 0.1 * rng.standard_normal(4), -1.0, 1.0).astype(np.float32)
+            obs, reward, term, trunc, info = env.step(action)
+            out.append((info["gt_pos"], term, info["crashed"]))
+            if term or trunc:
+                break
+        return out
+    finally:
+        env.close()
+
+
+def test_a_closed_loop_flight_on_ground_truth_stays_within_a_millimetre_for_ten_seconds(monkeypatch):
+    oracle = _closed_loop_episode(monkeypatch, "pybullet", "flight", 150)
+    core = _closed_loop_episode(monkeypatch, "core", "flight", 150)
+    # the same outcome: as many frames, the same termination and crash flags
+    assert [(t, c) for _, t, c in core] == [(t, c) for _, t, c in oracle]
+    assert len(oracle) == 151  # 10 s flown
+    err = np.abs(np.array([p for p, _, _ in core]) - np.array([p for p, _, _ in oracle])).max()
+    assert err < 1e-3  # m
+
+
+@pytest.mark.parametrize("speed", [0.5, 1.0, 2.0])
+def test_a_drone_flown_into_a_wall_crashes_at_the_same_frame(speed):
+    cfg = sim_config("datasheet").without_noise()
+    start = np.array([2.2, 0.0, 1.0])  # the empty room's wall at x = 3 m
+    crash = {}
+    for dynamics in ("pybullet", "core"):
+        with Simulation("empty_room", 0, cfg, dynamics=dynamics) as sim:
+            control = _hover_on_truth(cfg, start, vel=np.array([speed, 0.0, 0.0]))
+            sim.reset(start, 0.3, control)
+            for k in range(60):
+                if sim.step_frame(control).crashed:
+                    break
+            crash[dynamics] = (k, sim.crash_body)
+            assert sim.crashed and sim.crash_body in sim.scene.body_ids
+    assert crash["core"] == crash["pybullet"]
+
+
+def test_the_core_is_reproducible_and_keeps_the_world_body_in_step():
+    cfg = sim_config("flight")
+    logs = []
+    for _ in range(2):
+        with Simulation("office", 0, cfg, dynamics="core") as sim:
+            control = _hover_on_truth(cfg, np.array([0.0, 0.0, 1.2]))
+            sim.reset(np.array([0.0, 0.0, 1.2]), 0.3, control, seed=4, record=True)
+            for _ in range(10):
+                frame = sim.step_frame(control)
+            logs.append(sim.log.arrays())
+            # pybullet's body follows the core at every frame, velocities included
+            s = sim.quad.state()
+            np.testing.assert_allclose(s.pos, frame.truth.pos, atol=1e-12)
+            np.testing.assert_allclose(s.vel, frame.truth.vel, atol=1e-12)
+            np.testing.assert_allclose(s.omega_body, frame.truth.omega_body, atol=1e-12)
+            np.testing.assert_allclose(sim.state().pos, frame.truth.pos, atol=0)
+    for key in logs[0]:
+        np.testing.assert_array_equal(logs[0][key], logs[1][key])
+
+
+def test_unknown_dynamics_is_rejected():
+    with pytest.raises(ValueError, match="dynamics"):
+        Simulation("empty_room", 0, dynamics="mujoco")
