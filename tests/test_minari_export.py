@@ -57,6 +57,22 @@ def test_the_dataset_holds_the_flown_episodes(flown, monkeypatch):
         np.testing.assert_array_equal(ep.infos["gt_pos"], pos)
     meta = ds.storage.metadata["tio_gym"]
     assert meta["env_id"] == "tio_gym/Waypoints-v0" and meta["state_source"] == "ground_truth"
+    assert meta["action_max_speed_mps"] == 1.0 and meta["reference_shaping"] is False  # the policy's sidecar
+
+
+def test_the_dataset_recovers_the_env_it_was_flown_in(flown, monkeypatch):
+    ds = _load(flown[0], monkeypatch)
+    first = next(ds.iterate_episodes())
+    env = ds.recover_environment()
+    try:
+        flights = env.unwrapped.flights
+        assert flights.max_episode_steps == 6 and flights.config.action.max_speed_xy_mps == 1.0
+        obs, _ = env.reset(seed=5)
+        np.testing.assert_array_equal(obs, first.observations[0])
+        obs, *_ = env.step(first.actions[0])
+        np.testing.assert_array_equal(obs, first.observations[1])
+    finally:
+        env.close()
 
 
 @pytest.mark.parametrize("dataset_id, says", [

@@ -497,7 +497,8 @@ def fly_cmd(args: argparse.Namespace) -> dict[str, Any]:
 
         check_dataset_id(args.minari)  # before flying: a bad or existing id costs no flight
         log = EpisodeLog()
-    report = fly(fly_config(args), wrap_env=None if log is None else log.wrap)
+    config = fly_config(args)
+    report = fly(config, wrap_env=None if log is None else log.wrap)
     print(report.pop("table"))
     print(f"results.json, table.md and {len(report['plots'])} plots in {args.out}"
           + (f"; {2 * len(report['trajectories'])} TUM files in {Path(args.out) / 'trajectories'}"
@@ -505,7 +506,7 @@ def fly_cmd(args: argparse.Namespace) -> dict[str, Any]:
     if log is not None:
         from tio_gym.minari_export import write_fly_dataset
 
-        report["minari"] = m = write_fly_dataset(args.minari, log, report, realism=args.realism)
+        report["minari"] = m = write_fly_dataset(args.minari, log, config)
         print(f"Minari dataset {m['dataset_id']}: {m['episodes']} episodes, {m['steps']} steps in {m['path']}")
     return report
 

@@ -6,9 +6,10 @@ truncations, and of every info the entries that the reset and each step both car
 velocity, the estimate, its error and the crash flag; envs/tio_env.py's spec). :func:`write_minari` writes them
 with Minari's own ``minari.create_dataset_from_buffers`` (format hdf5) under Minari's path convention: the folder
 of ``$MINARI_DATASETS_PATH``, else ``~/.minari/datasets``, then the dataset id (``[NAMESPACE/]NAME-vVERSION``), so
-``minari.load_dataset(DATASET_ID)`` loads it. The dataset's metadata carries the flight's settings under
-``tio_gym`` (the env id and its keyword arguments, the policy, the onboard settings); it has no env spec, since
-the env's flight settings (an envs.flights.FlightConfig) are not JSON, so ``recover_environment`` is not offered.
+``minari.load_dataset(DATASET_ID)`` loads it. The dataset's metadata carries the run's settings under ``tio_gym``
+(its tio_gym.fly.FlyConfig with the onboard settings resolved, JSON), and its env spec builds the env the episodes
+were flown in from them (entry point :func:`recorded_env`), so ``dataset.recover_environment()`` gives that env:
+the same scene, state source, degradation, realism, episode limit and flight settings.
 
 Minari is the optional extra ``tio-gym[minari]``, imported only here. :func:`check_dataset_id` refuses a
 malformed id or one that already exists before anything is flown; the dataset is written into a hidden folder
@@ -132,11 +133,13 @@ def _datasets_root(path: Path) -> Iterator[None]:
 
 
 def write_minari(dataset_id: str, log: EpisodeLog, settings: dict[str, Any] | None = None,
-                 algorithm_name: str | None = None, description: str | None = None) -> Path:
+                 algorithm_name: str | None = None, description: str | None = None,
+                 env_spec: gym.envs.registration.EnvSpec | None = None) -> Path:
     """Write the logged episodes as the Minari dataset `dataset_id` (module docstring) and return its folder.
 
     settings: JSON-able flight settings recorded in the dataset's metadata under ``tio_gym``; algorithm_name and
-    description: Minari's metadata fields. ValueError for a bad or existing id (check_dataset_id) or an empty log."""
+    description: Minari's metadata fields; env_spec: the spec ``recover_environment`` makes (JSON-able kwargs; the
+    env is not built here). ValueError for a bad or existing id (check_dataset_id) or an empty log."""
     minari = _minari()
     from minari.data_collector.episode_buffer import EpisodeBuffer
     from minari.dataset.minari_dataset import parse_dataset_id
@@ -160,7 +163,10 @@ def write_minari(dataset_id: str, log: EpisodeLog, settings: dict[str, Any] | No
             dataset = minari.create_dataset_from_buffers(
                 dataset_id, buffers, observation_space=log.observation_space, action_space=log.action_space,
                 algorithm_name=algorithm_name, description=description, data_format="hdf5")
-            dataset.storage.update_metadata({"tio_gym": {"producer": f"tio-gym {__version__}", **(settings or {})}})
+            extra: dict[str, Any] = {"tio_gym": {"producer": f"tio-gym {__version__}", **(settings or {})}}
+            if env_spec is not None:  # set after creation: given to create_dataset_from_buffers, it builds the env
+                extra["env_spec"] = env_spec.to_json()
+            dataset.storage.update_metadata(extra)
         built = staging / Path(*dataset_id.split("/"))
         namespace = parse_dataset_id(dataset_id)[0]
         if namespace is not None:
@@ -178,16 +184,42 @@ def write_minari(dataset_id: str, log: EpisodeLog, settings: dict[str, Any] | No
     return final
 
 
-def write_fly_dataset(dataset_id: str, log: EpisodeLog, report: dict[str, Any], realism: str | None = None
-                      ) -> dict[str, Any]:
-    """Write the episodes of a `tio_gym.fly.fly` run (its report, the episodes logged by `log`) as the Minari
-    dataset `dataset_id` (write_minari), its settings in the metadata; returns dataset_id, path, episodes, steps."""
-    keys = ("env_id", "task", "policy", "state_source", "scene", "degradation", "seed", "max_episode_steps",
-            "task_params", "onboard")
-    settings = {**{k: report[k] for k in keys if k in report}, "realism": realism}
-    description = (f"tio-gym fly: {report.get('policy')} on {report.get('env_id')} in {report.get('scene')}, state "
-                   f"source {report.get('state_source')}; infos hold the truth (gt_*) and the estimate (est_*) "
-                   "(envs/tio_env.py)")
-    path = write_minari(dataset_id, log, settings, algorithm_name=str(report.get("policy")), description=description)
+def fly_config_json(config: Any) -> dict[str, Any]:
+    """The JSON form of a tio_gym.fly.FlyConfig with its onboard settings resolved (FlyConfig.resolved)."""
+    import dataclasses
+
+    c = dataclasses.asdict(config.resolved())
+    return {k: (os.fspath(v) if isinstance(v, os.PathLike) else v) for k, v in c.items()}
+
+
+def recorded_env(fly_config: dict[str, Any], tof_obs: bool = False) -> gym.Env:
+    """The env a `tio-gym fly` run flew, from fly_config_json's form of its FlyConfig (the entry point of the Minari
+    dataset's env spec): tio_gym.fly.make_env of the config's env id and keyword arguments."""
+    from envs.onboard import VelocityFilterConfig
+    from tio_gym.fly import FlyConfig, make_env
+
+    fields = dict(fly_config)
+    if isinstance(fields.get("velocity_filter"), dict):
+        fields["velocity_filter"] = VelocityFilterConfig(**fields["velocity_filter"])
+    config = FlyConfig(**fields)
+    return make_env(config.env_id, **config.env_kwargs(tof_obs=tof_obs))
+
+
+def write_fly_dataset(dataset_id: str, log: EpisodeLog, config: Any) -> dict[str, Any]:
+    """Write the episodes of a `tio_gym.fly.fly` run of `config` (a FlyConfig; the episodes logged by `log`) as the
+    Minari dataset `dataset_id` (write_minari) with its settings and env spec (module docstring); returns
+    dataset_id, path, episodes and steps."""
+    from gymnasium.envs.registration import EnvSpec
+
+    from tio_gym.fly import TOF_OBS_DIM
+
+    settings = fly_config_json(config)
+    tof_obs = log.observation_space is not None and log.observation_space.shape == (TOF_OBS_DIM,)
+    spec = EnvSpec(id=config.env_id, entry_point=f"{__name__}:recorded_env",
+                   kwargs={"fly_config": settings, "tof_obs": tof_obs})
+    description = (f"tio-gym fly: {config.policy} on {config.env_id} in {config.scene}, state source "
+                   f"{config.state_source}; infos hold the truth (gt_*) and the estimate (est_*) (envs/tio_env.py)")
+    path = write_minari(dataset_id, log, settings, algorithm_name=str(config.policy), description=description,
+                        env_spec=spec)
     return {"dataset_id": dataset_id, "path": str(path), "episodes": len(log.episodes),
             "steps": sum(len(ep["actions"]) for ep in log.episodes)}
