@@ -89,3 +89,16 @@ def test_bad_policy_trajectories_are_one_line_errors(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
     with pytest.raises(ValueError, match="policy_path"):
         FlightJob("office", "policy:mine", 0, 2.0)
+
+
+def test_a_resumed_collection_refuses_files_another_policy_flew(policy, policy_file, tmp_path, capsys):
+    argv = ["collect", "--scene", "office", "--trajectory", f"policy:{policy}", "--duration", "2", "--seed", "4",
+            "--out", str(policy_file.parent)]
+    assert main(argv) == 0 and "0 written, 1 already complete" in capsys.readouterr().out
+    other = tmp_path / policy.name  # the same name, another policy: the estimator one's weights
+    shutil.copyfile(PRETRAINED / "ppo_waypoints_estimator.zip", other)
+    before = policy_file.read_bytes()
+    assert main(argv[:4] + [f"policy:{other}"] + argv[5:]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "flown by another policy file" in err
+    assert policy_file.read_bytes() == before

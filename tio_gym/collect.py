@@ -66,7 +66,8 @@ def policy_env_id(policy: str | os.PathLike) -> str:
 
 def policy_trajectory(spec: str) -> tuple[str, dict[str, Any]]:
     """The trajectory name (``policy:<name>``, the .zip's stem) and trajectory_params of a ``policy:PATH``
-    trajectory; FileNotFoundError or ValueError for a missing file, one that is not a .zip, a sidecar that does not
+    trajectory (the policy's path and SHA-256, which a resumed collection holds its files to); FileNotFoundError or
+    ValueError for a missing file, one that is not a .zip, a sidecar that does not
     read (policies.rl.read_policy_flight) or a policy whose env cannot be told (policy_env_id)."""
     from policies.rl import read_policy_flight
 
@@ -79,7 +80,12 @@ def policy_trajectory(spec: str) -> tuple[str, dict[str, Any]]:
         raise FileNotFoundError(f"trajectory {spec!r}: policy file {path} does not exist")
     read_policy_flight(path)
     policy_env_id(path)
-    return POLICY_PREFIX + path.stem, {"policy_path": str(path)}
+    return POLICY_PREFIX + path.stem, {"policy_path": str(path), "policy_sha256": file_sha256(path)}
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """The SHA-256 of a file's bytes, hex."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -210,7 +216,11 @@ def fly_policy(job: FlightJob, config: SimConfig) -> FlightRecord:
     env_id = policy_env_id(path)
     model = load_policy(path)
     tof_obs = model.observation_space.shape == (TOF_OBS_DIM,)
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    digest = file_sha256(path)
+    planned = job.trajectory_params.get("policy_sha256", digest)
+    if digest != planned:
+        raise ValueError(f"{job.file}: policy {path} changed since the collection was planned (SHA-256 {digest[:12]}, "
+                         f"planned {planned[:12]})")
 
     def make(steps: int) -> tuple[Any, Any]:
         env = make_env(env_id, scene=job.scene, state_source="ground_truth", tof_obs=tof_obs, max_episode_steps=steps,
@@ -397,6 +407,12 @@ def _is_done(path: Path, job: FlightJob, config_json: Any) -> dict[str, Any] | N
         realism = recorded.get("realism", "datasheet") if isinstance(recorded, dict) else "unknown"
         raise ValueError(f"{path} was recorded with another simulator configuration (realism {realism!r}, "
                          f"this run: {config_json['realism']!r}); collect into another --out folder")
+    if is_policy_trajectory(job.trajectory):
+        params = attrs.get("trajectory_params")
+        params = json.loads(params) if isinstance(params, str) else params or {}
+        if params.get("policy_sha256") != job.trajectory_params.get("policy_sha256"):
+            raise ValueError(f"{path} was flown by another policy file than {job.trajectory_params['policy_path']} "
+                             "(its SHA-256 differs); collect into another --out folder")
     if "duration_s" not in attrs or "length_m" not in attrs:
         return None
     return manifest_entry(path.name, attrs, attrs["duration_s"], attrs["length_m"])
