@@ -422,6 +422,81 @@ def raycast_cost(frames: int = 200, rounds: int = 5, seed: int = 0) -> list[Figu
                    f"compiling into an empty numba cache; {cached_s:.3f} s loading from it (cache=True)")]
 
 
+_FIRST_FLIGHT = """
+import time
+import numpy as np
+from envs.flight_core import FlightCore
+from envs.imu import Imu
+from envs.simulation import SimConfig
+cfg = SimConfig()
+core = FlightCore(cfg.quad, cfg.imu, cfg.air, cfg.physics_hz)
+imu = Imu(cfg.imu)
+imu.reset(np.random.default_rng(0))
+core.reset(0, np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), cfg.quad.hover_rpm, cfg.quad.allocation_matrix, 1e-7, 1e-7,
+           np.zeros(3), imu)
+t0 = time.perf_counter()
+core.fly(np.full((1, 4), cfg.quad.hover_rpm), np.zeros(1, dtype=np.int64), 3, np.ones(1, dtype=bool),
+         core.draw_noise(np.random.default_rng(0), 2)[None])
+print(time.perf_counter() - t0)
+"""
+
+
+def _first_flight_s(cache_dir: str) -> float:
+    """Seconds of the flight core's first call in a fresh process whose numba cache is `cache_dir`."""
+    import os
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _FIRST_FLIGHT], env={**os.environ, "NUMBA_CACHE_DIR": cache_dir},
+                         capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def flight_core_cost(realism: str = "datasheet", rounds: int = 2, flight_s: float = 30.0, steps: int = 300
+                     ) -> list[Figure]:
+    """The compiled flight core (envs.flight_core) beside its oracle, the pybullet-integrated dynamics
+    (Simulation(dynamics="pybullet")), in interleaved rounds on the same minutes (best round each): the simulator
+    flying a recorded random flight in the office, and the Hover env on ground truth (the env's Simulation swapped
+    for the oracle's for its rounds); and the core's first call in a fresh process, compiling into an empty numba
+    cache and then loading from it."""
+    import functools
+    from unittest import mock
+
+    import envs.flights
+    from envs.simulation import Simulation
+    from envs.tio_env import HoverEnv
+
+    with tempfile.TemporaryDirectory() as cache:
+        compile_s = _first_flight_s(cache)
+        cached_s = _first_flight_s(cache)
+    sim = {"core": 0.0, "pybullet": 0.0}
+    env = {"core": 0.0, "pybullet": 0.0}
+    for _ in range(rounds):
+        for dynamics in sim:
+            with mock.patch.object(envs.flights, "Simulation", functools.partial(Simulation, dynamics=dynamics)):
+                sps = _env_steps_per_s(lambda: HoverEnv(scene="office", state_source="ground_truth", realism=realism),
+                                       steps, 1)
+            env[dynamics] = max(env[dynamics], sps / 15.0)
+            with mock.patch("envs.simulation.Simulation", functools.partial(Simulation, dynamics=dynamics)):
+                flight, wall = _timed_flight("office", flight_s, 0, realism)
+            sim[dynamics] = max(sim[dynamics], flight / wall)
+    how = f"best of {rounds} interleaved rounds, {realism}"
+    return [Figure(f"simulator real-time factor, flight core ({realism})", sim["core"], "x", "reported", True,
+                   f"{flight_s:.0f} s random flight in the office, all sensors; {how}"),
+            Figure(f"simulator real-time factor, pybullet-integrated oracle ({realism})", sim["pybullet"], "x",
+                   "reported", True, f"the same flight; {how}"),
+            Figure("simulator, flight core / oracle", sim["core"] / sim["pybullet"], "x", "> 1x",
+                   sim["core"] > sim["pybullet"], how),
+            Figure(f"Hover env real-time factor on ground truth, flight core ({realism})", env["core"], "x", "reported",
+                   True, f"{steps} zero-action steps in the office; {how}"),
+            Figure(f"Hover env real-time factor on ground truth, oracle ({realism})", env["pybullet"], "x", "reported",
+                   True, f"the same steps; {how}"),
+            Figure("Hover env on ground truth, flight core / oracle", env["core"] / env["pybullet"], "x", "> 1x",
+                   env["core"] > env["pybullet"], how),
+            Figure("flight core first call, fresh process", compile_s, "s", "reported", True,
+                   f"compiling into an empty numba cache; {cached_s:.3f} s loading from it (cache=True)")]
+
+
 _FIRST_MAKE = """
 import time
 t0 = time.perf_counter()
@@ -477,6 +552,13 @@ def demo_wall_time() -> Figure:
                   f"{flown:.1f} s flown over {len(figures['rows'])} closed-loop episodes, report and plots")
 
 
+def peer_realtime_factors(realism: str = "datasheet") -> list[Figure]:
+    """The envs' real-time factors beside PyFlyt's QuadX-Waypoints-v4 in the same run (tio_gym.peers)."""
+    from tio_gym.peers import realtime_factors
+
+    return realtime_factors(realism=realism)
+
+
 BENCHES: dict[str, Callable[[], Figure | list[Figure]]] = {
     "sim": sim_realtime_factor,
     "realism": realism_cost,
@@ -485,8 +567,10 @@ BENCHES: dict[str, Callable[[], Figure | list[Figure]]] = {
     "memory": estimator_memory_bound,
     "train": training_throughput,
     "env": env_realtime_factor,
+    "peers": peer_realtime_factors,
     "make": env_construction_time,
     "raycast": raycast_cost,
+    "core": flight_core_cost,
     "demo": demo_wall_time,
 }
 
