@@ -19,11 +19,15 @@ from envs.vector import check_render_mode, flight_batch, render_all
 
 class TioSB3VecEnv(VecEnv):
     """stable-baselines3 VecEnv of N flights of `task` ('hover', 'waypoints', 'explore'), one batched estimator
-    step per frame; kwargs as the single env's. Seeds: `seed(s)` before `reset()` gives env i the seed s + i."""
+    step per frame; kwargs as the single env's. Seeds: `seed(s)` before `reset()` gives env i the seed s + i.
+    workers: processes flying the batch (1, default: this one; W >= 2: envs.workers.WorkerFlightBatch, each worker
+    with its own batched estimator call). Close it to stop them."""
 
-    def __init__(self, task: str, num_envs: int = 1, render_mode: str | None = None, **kwargs: Any) -> None:
+    def __init__(self, task: str, num_envs: int = 1, render_mode: str | None = None, workers: int = 1,
+                 **kwargs: Any) -> None:
         check_render_mode(render_mode)
-        self.flights = flight_batch(task, num_envs, kwargs)
+        self.flights = flight_batch(task, num_envs, kwargs, workers)
+        self.workers = int(workers)
         self.task = task
         self._render_mode = render_mode
         self._camera = ChaseCamera() if render_mode == "rgb_array" else None
@@ -63,6 +67,12 @@ class TioSB3VecEnv(VecEnv):
 
     def close(self) -> None:
         self.flights.close()
+
+    def __enter__(self) -> "TioSB3VecEnv":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
 
     def get_images(self) -> Sequence[np.ndarray | None]:
         if self._camera is None:

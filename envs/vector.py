@@ -8,6 +8,10 @@
   `gymnasium.make(id).reset(seed=s + i)` flies with the same actions.
 - `envs.sb3_vec_env.TioSB3VecEnv`: the same batch as a stable-baselines3 VecEnv (in its own module, so that
   this one imports without stable-baselines3).
+
+Both take `workers=W`: 1 (default) flies the batch in this process; W >= 2 spreads its slots over W worker
+processes (envs.workers.WorkerFlightBatch), each flying a contiguous slice with its own batched estimator call per
+frame, for the same episodes as one process flies. Close the env (or use it in a `with` block) to stop them.
 """
 
 from __future__ import annotations
@@ -22,13 +26,16 @@ from gymnasium.vector.utils import batch_space
 from envs.flights import FlightBatch
 from envs.render import ChaseCamera
 from envs.tio_env import ENV_KWARGS, ExploreEnv, HoverEnv, TioEnv, WaypointsEnv
+from envs.workers import WorkerFlightBatch
 
 _ENV_CLASSES: dict[str, type[TioEnv]] = {"hover": HoverEnv, "waypoints": WaypointsEnv, "explore": ExploreEnv}
 
 
-def flight_batch(task: str, num_envs: int, kwargs: dict[str, Any]) -> FlightBatch:
+def flight_batch(task: str, num_envs: int, kwargs: dict[str, Any], workers: int = 1
+                 ) -> FlightBatch | WorkerFlightBatch:
     """The FlightBatch of num_envs flights of `task` from a vector env's keyword arguments (the single env's,
-    envs.tio_env; render_mode is the vector env's own); ValueError naming an unknown task or argument."""
+    envs.tio_env; render_mode is the vector env's own), or with workers >= 2 its WorkerFlightBatch over that many
+    processes; ValueError naming an unknown task or argument or a bad number of workers."""
     if task not in _ENV_CLASSES:
         raise ValueError(f"unknown task {task!r}; expected one of {', '.join(_ENV_CLASSES)}")
     if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
@@ -40,6 +47,10 @@ def flight_batch(task: str, num_envs: int, kwargs: dict[str, Any]) -> FlightBatc
     kw.pop("render_mode", None)
     if kw.get("max_episode_steps") is None:
         kw["max_episode_steps"] = _ENV_CLASSES[task].default_max_episode_steps
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or not 1 <= workers <= num_envs:
+        raise ValueError(f"workers={workers!r} for {num_envs} env(s): expected an integer from 1 to num_envs")
+    if workers > 1:
+        return WorkerFlightBatch(task, int(num_envs), kw, int(workers))
     return FlightBatch(int(num_envs), task, **kw)
 
 
@@ -49,8 +60,11 @@ def check_render_mode(render_mode: str | None) -> None:
         raise ValueError(f"render_mode={render_mode!r}: expected None or 'rgb_array'")
 
 
-def render_all(flights: FlightBatch, camera: ChaseCamera) -> tuple[np.ndarray, ...]:
-    """Each slot's chase view (240, 320, 3) uint8, with its true and estimated paths."""
+def render_all(flights: FlightBatch | WorkerFlightBatch, camera: ChaseCamera) -> tuple[np.ndarray, ...]:
+    """Each slot's chase view (240, 320, 3) uint8, with its true and estimated paths (a worker batch's rendered in
+    its workers)."""
+    if isinstance(flights, WorkerFlightBatch):
+        return flights.render()
     images = []
     for i, sim in enumerate(flights.sims):
         f = flights.frames[i]
@@ -62,13 +76,16 @@ def render_all(flights: FlightBatch, camera: ChaseCamera) -> tuple[np.ndarray, .
 
 
 class TioVectorEnv(VectorEnv):
-    """N flights of one task in one batch (module docstring); kwargs as the single env's (envs.tio_env)."""
+    """N flights of one task in one batch (module docstring); kwargs as the single env's (envs.tio_env);
+    workers: processes flying the batch (1, default: this one)."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 15, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, task: str, num_envs: int = 1, render_mode: str | None = None, **kwargs: Any) -> None:
+    def __init__(self, task: str, num_envs: int = 1, render_mode: str | None = None, workers: int = 1,
+                 **kwargs: Any) -> None:
         check_render_mode(render_mode)
-        self.flights = flight_batch(task, num_envs, kwargs)
+        self.flights = flight_batch(task, num_envs, kwargs, workers)
+        self.workers = int(workers)
         self.task = task
         self.num_envs = self.flights.num_envs
         self.render_mode = render_mode
@@ -115,6 +132,12 @@ class TioVectorEnv(VectorEnv):
 
     def close_extras(self, **kwargs: Any) -> None:
         self.flights.close()
+
+    def __enter__(self) -> "TioVectorEnv":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
 
 
 class HoverVectorEnv(TioVectorEnv):

@@ -1,7 +1,8 @@
 """stable-baselines3 glue: train PPO or SAC on a tio-gym id with the batched SB3 VecEnv, load it back.
 
 `train_policy` flies `n_envs` simulations in one envs.sb3_vec_env.TioSB3VecEnv (one batched estimator step
-per frame for all of them), logs to TensorBoard (OUT/tb), writes periodic checkpoints
+per frame for all of them; with `workers` >= 2, spread over that many processes, each with its own batched
+estimator step: the same episodes, on more cores), logs to TensorBoard (OUT/tb), writes periodic checkpoints
 (OUT/checkpoints/<algo>_<steps>_steps.zip) and saves the final policy atomically as OUT/policy.zip with
 OUT/policy.json (what it was trained on). `load_policy` reads a saved policy and checks its spaces
 against an env's.
@@ -132,10 +133,11 @@ def _progress_callback(total: int) -> Any:
 def train_policy(env_id: str, algo: str = "ppo", steps: int = 200_000, n_envs: int = 8, seed: int = 0,
                  out_dir: str | os.PathLike = "runs/train-policy", env_kwargs: dict[str, Any] | None = None, *,
                  checkpoint_every: int | None = None, tensorboard: bool = True, progress: bool = False,
-                 metadata: dict[str, Any] | None = None, **config: Any) -> dict[str, Any]:
+                 metadata: dict[str, Any] | None = None, workers: int = 1, **config: Any) -> dict[str, Any]:
     """Train `algo` ('ppo' or 'sac') on `env_id` for `steps` env steps over `n_envs` batched simulations.
 
     env_kwargs are the env's keyword arguments (envs.tio_env; e.g. state_source, scene, tof_obs, model);
+    workers: processes flying the simulations (1: this one; 2 .. n_envs: envs.workers, recorded in policy.json);
     checkpoint_every (env steps) defaults to TrainPolicyConfig's, capped at steps; further TrainPolicyConfig
     fields go in **config; metadata is recorded in OUT/policy.json. Returns a summary with the saved paths
     and the training speed (env steps per second of wall time).
@@ -154,7 +156,7 @@ def train_policy(env_id: str, algo: str = "ppo", steps: int = 200_000, n_envs: i
     kwargs = dict(env_kwargs or {})
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    vec = VecMonitor(TioSB3VecEnv(task, cfg.n_envs, **kwargs))
+    vec = VecMonitor(TioSB3VecEnv(task, cfg.n_envs, workers=workers, **kwargs))
     try:
         model = _algorithm(cfg, vec, out / "tb" if tensorboard else None)
         callbacks = [CheckpointCallback(save_freq=max(cfg.checkpoint_every // cfg.n_envs, 1),
@@ -168,7 +170,8 @@ def train_policy(env_id: str, algo: str = "ppo", steps: int = 200_000, n_envs: i
         tmp = out / f".{POLICY_FILE}.tmp.zip"  # a .zip suffix, so SB3 writes exactly this path
         model.save(tmp)
         os.replace(tmp, final)
-        meta = {"env_id": env_id, "task": task, "config": asdict(cfg), "env_kwargs": _json_able(kwargs),
+        meta = {"env_id": env_id, "task": task, "config": asdict(cfg), "workers": int(workers),
+                "env_kwargs": _json_able(kwargs),
                 "num_timesteps": int(model.num_timesteps), "wall_s": wall,
                 "steps_per_s": model.num_timesteps / wall if wall > 0 else float("nan"),
                 "observation_space": describe_space(model.observation_space),

@@ -426,6 +426,9 @@ def _fly_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--state-source", choices=STATE_SOURCES, default="estimator",
                    help="what the policy flies on (default estimator)")
     p.add_argument("--episodes", type=_positive_int, default=10, help="episodes to fly (default 10)")
+    p.add_argument("--workers", type=_positive_int, default=1,
+                   help="processes flying the episodes, each a share in an env of its own (default 1: this one); "
+                        "the episodes are the same for any count")
     _realism_arg(p)
     p.add_argument("--scene", choices=SCENE_NAMES, default="empty_room", help="scene name (default empty_room)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode k uses seed + k")
@@ -483,7 +486,7 @@ def fly_config(args: argparse.Namespace) -> Any:
                      max_tilt_deg=args.max_tilt_deg, max_speed_mps=args.max_speed,
                      action_max_speed_mps=args.action_max_speed, velocity_tau_s=args.velocity_tau_s,
                      reference_shaping=args.reference_shaping, velocity_filter=args.velocity_filter,
-                     save_trajectories=args.save_trajectories, realism=args.realism)
+                     save_trajectories=args.save_trajectories, realism=args.realism, workers=args.workers)
 
 
 @command("fly", "closed-loop episodes of a policy in an env: success, crashes, true error, ATE, coverage",
@@ -516,6 +519,9 @@ def _train_policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--algo", choices=ALGOS, default="ppo", help="stable-baselines3 algorithm (default ppo)")
     p.add_argument("--steps", type=_positive_int, default=200_000, help="env steps in total (default 200000)")
     p.add_argument("--n-envs", type=_positive_int, default=8, help="simulations in the batch (default 8)")
+    p.add_argument("--workers", type=_positive_int, default=1,
+                   help="processes flying the batch's simulations, each a slice with its own batched estimator "
+                        "step (default 1: this one; at most --n-envs); the same episodes, on more cores")
     p.add_argument("--state-source", choices=STATE_SOURCES, default="estimator",
                    help="what the policy flies on (default estimator)")
     p.add_argument("--scene", default="empty_room",
@@ -582,12 +588,13 @@ def train_policy_cmd(args: argparse.Namespace) -> dict[str, Any]:
         f"--{k.replace('_', '-')}" + ("" if isinstance(v, bool) else f" {shlex.quote(str(v))}")
         for k, v in vars(args).items() if k not in ("command", "json", "ship", "ship_to") and v is not None and v is not False and v != "")
     s = train_policy(args.env, args.algo, args.steps, args.n_envs, args.seed, args.out, env_kwargs,
-                     checkpoint_every=args.checkpoint_every, progress=True,
+                     checkpoint_every=args.checkpoint_every, progress=True, workers=args.workers,
                      metadata={"command": command_line, "estimator_checkpoint": args.estimator_checkpoint,
                                "reference_shaping": args.reference_shaping,
                                "action_max_speed_mps": args.action_max_speed})
-    print(f"{args.algo} on {args.env} ({args.state_source}, {args.scene}): {s['num_timesteps']} steps in "
-          f"{s['wall_s']:.1f} s ({s['steps_per_s']:.0f} env steps/s); policy {s['policy']}, "
+    print(f"{args.algo} on {args.env} ({args.state_source}, {args.scene}, {args.workers} worker(s)): "
+          f"{s['num_timesteps']} steps in {s['wall_s']:.1f} s ({s['steps_per_s']:.0f} env steps/s); "
+          f"policy {s['policy']}, "
           f"{len(s['checkpoints'])} checkpoints, TensorBoard logs in {s['tensorboard']}")
     if ship_to is not None:
         scale = {} if args.action_max_speed is None else {"action_max_speed": args.action_max_speed}

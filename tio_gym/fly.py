@@ -295,6 +295,9 @@ class FlyConfig:
     # OUT/trajectories/<episode>_true.tum and <episode>_estimate.tum (episode_name; time 0 at the reset)
     save_trajectories: bool = False
     realism: str | None = None  # sensing realism, NAME or NAME:ERROR_SCALE (envs.realism; None: the envs' default)
+    # processes flying the episodes, each a contiguous share of them in an env of its own (tio_gym.backend's spawned
+    # pool); 1 flies them here. Every episode is reset(seed=seed + k) in any case, so the records do not depend on it
+    workers: int = 1
 
     def __post_init__(self) -> None:
         if self.env_id not in ENV_IDS:
@@ -330,6 +333,8 @@ class FlyConfig:
         if self.estimator_checkpoint is not None and self.state_source != "estimator":
             raise ValueError(f"an estimator checkpoint is used only with state_source 'estimator', "
                              f"not {self.state_source!r}")
+        if not _is_int(self.workers) or self.workers < 1:
+            raise ValueError(f"FlyConfig.workers={self.workers!r}: expected an integer >= 1")
         if not _is_int(self.plots) or self.plots < 0:
             raise ValueError(f"FlyConfig.plots={self.plots!r}: expected an integer >= 0")
         if self.estimator_runtime not in ESTIMATOR_RUNTIMES:
@@ -425,29 +430,18 @@ class FlyConfig:
                     model=model, flight_config=self.flight_config())
 
 
-def fly(config: FlyConfig, *, model: Any = None, progress: bool = True,
-        wrap_env: Callable[[Any], Any] | None = None) -> dict[str, Any]:
-    """Fly config.episodes episodes of config.policy in config.env_id and write the report (module docstring) to
-    config.out_dir; returns it.
-
-    model: a TIOFormer for the estimator state source (default: the shipped checkpoint, or the one at
-    config.estimator_checkpoint); progress: a progress bar on stderr; wrap_env: applied to the env before the
-    episodes, e.g. tio_gym.minari_export.EpisodeLog.wrap, which logs every step."""
+def _open(c: FlyConfig, model: Any, wrap_env: Callable[[Any], Any] | None = None) -> tuple[Any, Any]:
+    """(env, actor) of a resolved config: the env (wrapped by wrap_env where given) and the policy that flies it."""
     from policies.explore import ReactiveExplorer
     from policies.rl import check_spaces
     from policies.waypoint import WaypointFollower
 
-    if not isinstance(config, FlyConfig):
-        raise ValueError(f"fly() takes a FlyConfig, got {type(config).__name__}")
-    c = config.resolved()
-    kind, task = c.policy_kind, c.task
+    kind = c.policy_kind
     sb3 = load_policy(c.policy) if kind == "sb3" else None
     tof_obs = kind == "explore" or (kind == "sb3" and sb3.observation_space.shape == (TOF_OBS_DIM,))
     env = make_env(c.env_id, **c.env_kwargs(model=model, tof_obs=tof_obs))
     if wrap_env is not None:
         env = wrap_env(env)
-    out = Path(c.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     try:
         if kind == "waypoint":
             actor = WaypointFollower.from_env(env, c.follower_config())
@@ -456,27 +450,87 @@ def fly(config: FlyConfig, *, model: Any = None, progress: bool = True,
         else:
             check_spaces(sb3, env, name=f"policy {c.policy}")
             actor = sb3
-        from tqdm import tqdm
+    except BaseException:
+        env.close()
+        raise
+    return env, actor
 
-        flown, t0 = [], time.perf_counter()
-        for k in tqdm(range(c.episodes), desc="fly", unit="episode", file=sys.stderr, disable=not progress):
-            flown.append(fly_episode(env, actor, c.seed + k, task))
-        wall = time.perf_counter() - t0
-        scene_obj = env.unwrapped.flights.scene
-        env_filter = env.unwrapped.flights.velocity_filter
+
+def _fly_share(item: tuple[FlyConfig, Any, int, int]) -> dict[str, Any]:
+    """Episodes first .. first + count - 1 of a resolved config in one env: the flown episodes (fly_episode's), the
+    scene, the env's velocity filter and the waypoint follower's speed cap (None for the other policies)."""
+    c, model, first, count = item
+    env, actor = _open(c, model)
+    try:
+        flown = [fly_episode(env, actor, c.seed + k, c.task) for k in range(first, first + count)]
+        flights = env.unwrapped.flights
+        return {"first": first, "flown": flown, "scene": flights.scene, "velocity_filter": flights.velocity_filter,
+                "follower_max_speed_mps": actor.config.max_speed_xy_mps if c.policy_kind == "waypoint" else None}
     finally:
         env.close()
+
+
+def fly(config: FlyConfig, *, model: Any = None, progress: bool = True,
+        wrap_env: Callable[[Any], Any] | None = None) -> dict[str, Any]:
+    """Fly config.episodes episodes of config.policy in config.env_id and write the report (module docstring) to
+    config.out_dir; returns it.
+
+    model: a TIOFormer for the estimator state source (default: the shipped checkpoint, or the one at
+    config.estimator_checkpoint); progress: a progress bar on stderr; wrap_env: applied to the env before the
+    episodes, e.g. tio_gym.minari_export.EpisodeLog.wrap, which logs every step (in this process: workers=1 only)."""
+    from tqdm import tqdm
+
+    from tio_gym.backend import run_items
+
+    if not isinstance(config, FlyConfig):
+        raise ValueError(f"fly() takes a FlyConfig, got {type(config).__name__}")
+    c = config.resolved()
+    kind, task = c.policy_kind, c.task
+    workers = min(c.workers, c.episodes)
+    if wrap_env is not None and workers > 1:
+        raise ValueError(f"a wrapped env is flown in this process; workers={c.workers} flies the episodes in "
+                         "others (give workers=1)")
+    out = Path(c.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    bar = tqdm(total=c.episodes, desc="fly", unit="episode", file=sys.stderr, disable=not progress)
+    if workers == 1:
+        env, actor = _open(c, model, wrap_env)
+        t0 = time.perf_counter()  # the env built: the wall time of flying
+        try:
+            flown = []
+            for k in range(c.episodes):
+                flown.append(fly_episode(env, actor, c.seed + k, task))
+                bar.update()
+            flights = env.unwrapped.flights
+            scene_obj, env_filter = flights.scene, flights.velocity_filter
+            follower_max = actor.config.max_speed_xy_mps if kind == "waypoint" else None
+        finally:
+            env.close()
+    else:
+        t0 = time.perf_counter()  # the workers' starts and envs included
+        bounds = np.linspace(0, c.episodes, workers + 1).round().astype(int)
+        items = [(c, model, int(a), int(b - a)) for a, b in zip(bounds[:-1], bounds[1:])]
+        shares = []
+        for share in run_items(_fly_share, items, "local", workers):
+            shares.append(share)
+            bar.update(len(share["flown"]))
+        shares.sort(key=lambda s: s["first"])
+        flown = [ep for s in shares for ep in s["flown"]]
+        scene_obj, env_filter = shares[0]["scene"], shares[0]["velocity_filter"]
+        follower_max = shares[0]["follower_max_speed_mps"]
+    wall = time.perf_counter() - t0
+    bar.close()
     records = [e["record"] for e in flown]
     action = action_config(c.reference_shaping, c.action_max_speed_mps)
     report: dict[str, Any] = {
         "env_id": c.env_id, "task": task, "policy": c.policy, "state_source": c.state_source, "scene": c.scene,
-        "degradation": c.degradation, "seed": c.seed, "max_episode_steps": c.max_episode_steps,
+        "degradation": c.degradation, "seed": c.seed, "max_episode_steps": c.max_episode_steps, "workers": workers,
         "task_params": c.task_params or {},
         "onboard": {"reference_shaping": c.reference_shaping, "max_tilt_deg": c.controller_config().max_tilt_deg,
                     "velocity_filter": dataclasses.asdict(env_filter), "velocity_tau_s": c.velocity_tau_s,
                     "estimator_runtime": c.estimator_runtime, "estimator_rotation": c.estimator_rotation,
                     "action_max_speed_xy_mps": action.max_speed_xy_mps,
-                    "follower_max_speed_mps": None if kind != "waypoint" else actor.config.max_speed_xy_mps},
+                    "follower_max_speed_mps": follower_max},
         "summary": _summary(records, task, wall), "episodes": records}
     names = []
     for k, ep in enumerate(flown[:c.plots]):
