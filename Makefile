@@ -13,6 +13,8 @@ $(STAMP): pyproject.toml
 	# CPU torch first, pinned, so no dependency can pull a CUDA build.
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e '.[dev,rl,onnx,ray,bag,minari]'
+	# The bench extra (PyFlyt, the speed reference) without its numpy<2 pin: pyproject.toml says why.
+	$(BIN)/pip install -q --no-deps pyflyt==0.29.0
 	touch $(STAMP)
 
 install: $(STAMP)
