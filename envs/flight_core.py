@@ -30,6 +30,11 @@ which stays in the code as this core's test oracle (`Simulation(dynamics="pybull
   firmware's Butterworth filters, the bias random walk and saturation; then the air velocity's Gauss-Markov
   step. The white noise, random walk and air draws come in from the caller (`noise`), drawn from the
   flight's generator in the order the oracle draws them, so a seed flies the same flight on both paths.
+- Onboard loop (optional, `fly(onboard=...)`): envs.onboard.OnboardLoop's per-sample work after its start-up
+  calibration, the Mahony filter (envs.attitude), the velocity filter's IMU propagation or the held source
+  velocity, the reference shaper, the cascade and the mixer (envs.controller), commands the motors at each
+  sample, so a whole frame is one call. Its frame-rate work (the action, the state source's update, the
+  velocity filter's correction) stays in Python, between calls; the Python loop is this part's test oracle.
 """
 
 from __future__ import annotations
@@ -67,7 +72,7 @@ NOISE_DIM = 15
  _LEVER_X, _LEVER_Y, _LEVER_Z, _IMU_RATE, _IMU_DT, _WARM_DK, _WARM_TAU, _VIB_ACC, _VIB_GYRO, _VIB_AXIAL, _VIB_REF,
  _SENSOR_RATE, _ACC_B0, _ACC_A1, _ACC_A2, _GYRO_B0, _GYRO_A1, _GYRO_A2, _NOISE_SCALE, _AIR_KEEP, _AIR_KICK_X,
  _AIR_KICK_Y, _AIR_KICK_Z, _STOCHASTIC, _IN_FLIGHT, _VIBRATES, _HAS_LEVER, _ACC_LPF, _GYRO_LPF, _AIR_MOVES,
- _N_IMU, _MAX_COORD, _N_CONSTS) = range(47)
+ _N_IMU, _MAX_COORD, _PHYSICS_HZ, _N_CONSTS) = range(48)
 
 _SPIN = (1.0, -1.0, 1.0, -1.0)  # propeller spin about body +z, M1..M4 (QuadrotorParams.spin_directions)
 
@@ -286,9 +291,11 @@ def _sample(b, body, rotor, aux, consts, imu_bias, imu_matrix, imu_temp, imu_ela
 
 @numba.njit(cache=True, nogil=True)
 def _fly(body, rotor, aux, coef, consts, imu_bias, imu_matrix, imu_temp, imu_elapsed, imu_rotor, cmd, hold, step0,
-         n_steps, sample_first, noise, out_imu, out_truth, out_pose, n_samples):
-    """Advance every env b by n_steps physics steps from its step step0[b] (see FlightCore.fly)."""
+         n_steps, sample_first, noise, out_imu, out_truth, out_pose, n_samples, onboard, onboard_state, onboard_consts):
+    """Advance every env b by n_steps physics steps from its step step0[b] (see FlightCore.fly); with onboard,
+    the compiled onboard loop on onboard_state[b] sets cmd[b] at each IMU sample."""
     n_imu = int(consts[_N_IMU])
+    physics_hz = int(consts[_PHYSICS_HZ])
     for b in range(body.shape[0]):
         s = 0
         if sample_first[b]:
@@ -312,6 +319,8 @@ def _fly(body, rotor, aux, coef, consts, imu_bias, imu_matrix, imu_temp, imu_ela
             elif r == 0:
                 _sample(b, body, rotor, aux, consts, imu_bias, imu_matrix, imu_temp, imu_elapsed, imu_rotor,
                         noise[b, s], out_imu[b, s], out_truth[b, s])
+                if onboard:
+                    _onboard_step(onboard_state[b], onboard_consts, step / physics_hz, out_imu[b, s], cmd[b])
                 s += 1
             for j in range(7):
                 out_pose[b, k, j] = body[b, j]
@@ -344,6 +353,7 @@ def _consts(quad: QuadrotorParams, imu: ImuConfig, air: AirConfig, physics_hz: i
     c[_VIBRATES], c[_HAS_LEVER], c[_AIR_MOVES] = float(imu.vibrates), float(probe._has_lever), float(not air.still)
     c[_N_IMU] = int(round(physics_hz / imu.rate_hz))
     c[_MAX_COORD] = BULLET_MAX_COORDINATE_VELOCITY
+    c[_PHYSICS_HZ] = physics_hz
     return c
 
 
@@ -435,28 +445,263 @@ class FlightCore:
         return out
 
     def fly(self, cmd: np.ndarray, step0: np.ndarray, n_steps: int, sample_first: np.ndarray,
-            noise: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+            noise: np.ndarray, onboard: tuple[np.ndarray, np.ndarray] | None = None
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Advance every env by n_steps physics steps from its current step step0 (B,) (int; the step after the
         last one flown), the motors commanded cmd (B, 4) [rpm] throughout; sample_first (B,) bool takes an IMU
         sample at step0 before stepping (a flight's first). noise (B, S, 15): the draws of the S samples the run
-        takes at most (FlightCore.draw_noise).
+        takes at most (FlightCore.draw_noise). onboard: (state rows (B, ONBOARD_DIM), constants) of the compiled
+        onboard loop (envs.onboard.OnboardLoop.compiled_state), which then commands the motors at every sample
+        (cmd is updated in place; the state rows too); None: cmd holds over the run.
 
         Returns (imu (B, S, 6) gyro [rad/s], acc [m/s^2]; truth (B, S, 13) at each sample: pos, quat, vel (world),
         body rate (body); pose (B, n_steps, 7) pos and quat after each step; count (B,) samples taken)."""
         b = self.num_envs
+        if not (isinstance(cmd, np.ndarray) and cmd.dtype == np.float64 and cmd.shape == (b, 4)
+                and cmd.flags.c_contiguous):
+            raise ValueError(f"FlightCore.fly: cmd must be a C-contiguous float64 ({b}, 4) array (updated in place)")
         s = noise.shape[1]
         out_imu = np.empty((b, s, 6))
         out_truth = np.empty((b, s, TRUTH_DIM))
         out_pose = np.empty((b, n_steps, 7))
         count = np.zeros(b, dtype=np.int64)
+        on = onboard is not None
+        ob_state, ob_consts = onboard if on else (np.zeros((b, ONBOARD_DIM)), np.zeros(ONBOARD_CONSTS))
         _fly(self.body, self.rotor, self.aux, self.coef, self.consts, self.imu_bias, self.imu_matrix, self.imu_temp,
-             self.imu_elapsed, self.imu_rotor, np.ascontiguousarray(cmd, dtype=np.float64),
+             self.imu_elapsed, self.imu_rotor, cmd,
              self.hold, np.ascontiguousarray(step0, dtype=np.int64), int(n_steps),
              np.ascontiguousarray(sample_first, dtype=np.bool_), np.ascontiguousarray(noise, dtype=np.float64),
-             out_imu, out_truth, out_pose, count)
+             out_imu, out_truth, out_pose, count, on, ob_state, ob_consts)
         return out_imu, out_truth, out_pose, count
 
 
 def samples_in(step0: int, n_steps: int, steps_per_imu: int) -> int:
     """IMU samples at the steps step0 + 1 ... step0 + n_steps (those divisible by steps_per_imu)."""
     return (step0 + n_steps) // steps_per_imu - step0 // steps_per_imu
+
+
+# -- the onboard loop (envs.onboard.OnboardLoop at each IMU sample), compiled ------------------------------------
+# Columns of an onboard state row (B, ONBOARD_DIM): the attitude filter, the velocity filter, the cascade's
+# memories, the reference shaper and the frame's setpoint and state-source estimate (OnboardLoop.compiled_state).
+(OB_Q, OB_BIAS, OB_VEL_F, OB_DPOS, OB_F_SUM, OB_F_N, OB_ACC_OFF, OB_RPM_SUM, OB_VEL_INT, OB_RATE_INT,
+ OB_PREV_VEL_ERR, OB_HAS_PREV_VEL_ERR, OB_PREV_OMEGA, OB_HAS_PREV_OMEGA, OB_VEL_REF, OB_ACC_REF, OB_POS_SP,
+ OB_HAS_POS_SP, OB_VEL_SP, OB_YAW_SP0, OB_YAW_RATE, OB_T, OB_POS, OB_VEL) = (
+    0, 4, 7, 10, 13, 15, 16, 19, 20, 23, 26, 29, 30, 33, 34, 37, 40, 43, 44, 47, 48, 49, 50, 53)
+ONBOARD_DIM = 56
+# Indices of the onboard constants (OnboardLoop.compiled_constants).
+(OC_KP, OC_KI, OC_TRUST_LO, OC_TRUST_HI, OC_DT, OC_IMU_PROP, OC_SHAPING, OC_REF_OMEGA, OC_MAX_JERK, OC_MAX_ACC,
+ OC_POS_KP, OC_VEL_KP, OC_VEL_KI, OC_VEL_KD, OC_VEL_INT_LIM, OC_VEL_MAX, OC_ATT_KP, OC_RATE_MAX,
+ OC_RATE_KP, OC_RATE_KI, OC_RATE_KD, OC_RATE_INT_LIM, OC_MASS, OC_WEIGHT, OC_TAN_TILT, OC_F_MIN, OC_F_MAX,
+ OC_INERTIA, OC_MIX, OC_MAX_W2) = (
+    0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 13, 16, 19, 22, 23, 24, 27, 30, 33, 36, 39, 40, 41, 42, 43, 44, 45, 48, 64)
+ONBOARD_CONSTS = 65
+
+
+@numba.njit(cache=True, nogil=True)
+def _clip(x, lim):
+    return -lim if x < -lim else (lim if x > lim else x)
+
+
+@numba.njit(cache=True, nogil=True)
+def _matrix_to_rotvec(m00, m01, m02, m10, m11, m12, m20, m21, m22):
+    """envs.rotations.matrix_to_rotvec: Shepperd's quaternion extraction, then the logarithm."""
+    tr = m00 + m11 + m22
+    if tr >= max(m00, m11, m22):
+        s = 2.0 * math.sqrt(max(1.0 + tr, 1e-12))
+        w, x, y, z = 0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s
+    elif m00 >= m11 and m00 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 1e-12))
+        w, x, y, z = (m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s
+    elif m11 >= m22:
+        s = 2.0 * math.sqrt(max(1.0 - m00 + m11 - m22, 1e-12))
+        w, x, y, z = (m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s
+    else:
+        s = 2.0 * math.sqrt(max(1.0 - m00 - m11 + m22, 1e-12))
+        w, x, y, z = (m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    v = math.sqrt(x * x + y * y + z * z)
+    k = 2.0 * math.atan2(v, w) / v if v > 1e-9 else 2.0 / max(w, 1e-12)
+    return x * k, y * k, z * k
+
+
+@numba.njit(cache=True, nogil=True)
+def _onboard_step(st, oc, t, gyro_acc, cmd):
+    """One IMU sample of the onboard loop (OnboardLoop.__call__ after its start-up calibration): the Mahony
+    update (envs.attitude), the velocity filter's propagation (envs.onboard), the reference shaper, the cascade
+    and the mixer (envs.controller); the rpm command goes to cmd (4,)."""
+    dt = oc[OC_DT]
+    gx, gy, gz, fx, fy, fz = gyro_acc[0], gyro_acc[1], gyro_acc[2], gyro_acc[3], gyro_acc[4], gyro_acc[5]
+    # Mahony (envs.attitude._mahony_step), bias from its integral term
+    qx, qy, qz, qw = st[OB_Q], st[OB_Q + 1], st[OB_Q + 2], st[OB_Q + 3]
+    ki, kp = oc[OC_KI], oc[OC_KP]
+    ux, uy, uz = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
+    norm = (fx * fx + fy * fy + fz * fz) ** 0.5
+    trust = ((norm > oc[OC_TRUST_LO]) and (norm < oc[OC_TRUST_HI])) * 1.0 / max(norm, 1e-9)
+    ax, ay, az = fx * trust, fy * trust, fz * trust
+    ex, ey, ez = ay * uz - az * uy, az * ux - ax * uz, ax * uy - ay * ux
+    bx = st[OB_BIAS] - ki * ex * dt
+    by = st[OB_BIAS + 1] - ki * ey * dt
+    bz = st[OB_BIAS + 2] - ki * ez * dt
+    wx, wy, wz = (gx - bx + kp * ex) * dt, (gy - by + kp * ey) * dt, (gz - bz + kp * ez) * dt
+    angle = (wx * wx + wy * wy + wz * wz) ** 0.5
+    half = 0.5 * angle
+    k = math.sin(half) / max(angle, 1e-12) if angle > 1e-8 else 0.5 - angle * angle / 48.0
+    dx, dy, dz, dw = wx * k, wy * k, wz * k, math.cos(half)
+    rx = qw * dx + qx * dw + qy * dz - qz * dy
+    ry = qw * dy - qx * dz + qy * dw + qz * dx
+    rz = qw * dz + qx * dy - qy * dx + qz * dw
+    rw = qw * dw - qx * dx - qy * dy - qz * dz
+    n = (rx * rx + ry * ry + rz * rz + rw * rw) ** 0.5
+    qx, qy, qz, qw = rx / n, ry / n, rz / n, rw / n
+    st[OB_Q], st[OB_Q + 1], st[OB_Q + 2], st[OB_Q + 3] = qx, qy, qz, qw
+    st[OB_BIAS], st[OB_BIAS + 1], st[OB_BIAS + 2] = bx, by, bz
+
+    # the velocity filter (OnboardLoop._propagate) or the source's velocity held over the frame
+    if oc[OC_IMU_PROP] != 0.0:
+        st[OB_F_SUM] += fx
+        st[OB_F_SUM + 1] += fy
+        st[OB_F_N] += 1.0
+        awx, awy, awz = _to_world(qx, qy, qz, qw, fx - st[OB_ACC_OFF], fy - st[OB_ACC_OFF + 1],
+                                  fz - st[OB_ACC_OFF + 2])
+        st[OB_VEL_F] += awx * dt
+        st[OB_VEL_F + 1] += awy * dt
+        st[OB_VEL_F + 2] += (awz - GRAVITY_MPS2) * dt
+        st[OB_DPOS] += st[OB_VEL_F] * dt
+        st[OB_DPOS + 1] += st[OB_VEL_F + 1] * dt
+        st[OB_DPOS + 2] += st[OB_VEL_F + 2] * dt
+        px, py, pz = st[OB_POS] + st[OB_DPOS], st[OB_POS + 1] + st[OB_DPOS + 1], st[OB_POS + 2] + st[OB_DPOS + 2]
+        vx, vy, vz = st[OB_VEL_F], st[OB_VEL_F + 1], st[OB_VEL_F + 2]
+    else:
+        h = t - st[OB_T]
+        vx, vy, vz = st[OB_VEL], st[OB_VEL + 1], st[OB_VEL + 2]
+        px, py, pz = st[OB_POS] + vx * h, st[OB_POS + 1] + vy * h, st[OB_POS + 2] + vz * h
+
+    # the setpoint: the shaped velocity reference (OnboardLoop._shape_reference) or the frame's setpoint
+    yaw_sp = st[OB_YAW_SP0] + st[OB_YAW_RATE] * (t - st[OB_T])
+    has_pos = st[OB_HAS_POS_SP] != 0.0
+    if not has_pos and oc[OC_SHAPING] != 0.0:
+        w = oc[OC_REF_OMEGA]
+        j0 = w * w * (st[OB_VEL_SP] - st[OB_VEL_REF]) - 2.0 * w * st[OB_ACC_REF]
+        j1 = w * w * (st[OB_VEL_SP + 1] - st[OB_VEL_REF + 1]) - 2.0 * w * st[OB_ACC_REF + 1]
+        j2 = w * w * (st[OB_VEL_SP + 2] - st[OB_VEL_REF + 2]) - 2.0 * w * st[OB_ACC_REF + 2]
+        s = min(1.0, oc[OC_MAX_JERK] / max(math.sqrt(j0 * j0 + j1 * j1 + j2 * j2), 1e-12))
+        st[OB_ACC_REF] += j0 * s * dt
+        st[OB_ACC_REF + 1] += j1 * s * dt
+        st[OB_ACC_REF + 2] += j2 * s * dt
+        a0, a1, a2 = st[OB_ACC_REF], st[OB_ACC_REF + 1], st[OB_ACC_REF + 2]
+        s = min(1.0, oc[OC_MAX_ACC] / max(math.sqrt(a0 * a0 + a1 * a1 + a2 * a2), 1e-12))
+        st[OB_ACC_REF], st[OB_ACC_REF + 1], st[OB_ACC_REF + 2] = a0 * s, a1 * s, a2 * s
+        st[OB_VEL_REF] += st[OB_ACC_REF] * dt
+        st[OB_VEL_REF + 1] += st[OB_ACC_REF + 1] * dt
+        st[OB_VEL_REF + 2] += st[OB_ACC_REF + 2] * dt
+        cx, cy, cz = st[OB_VEL_REF], st[OB_VEL_REF + 1], st[OB_VEL_REF + 2]
+        ffx, ffy, ffz = st[OB_ACC_REF], st[OB_ACC_REF + 1], st[OB_ACC_REF + 2]
+    else:
+        ffx = ffy = ffz = 0.0
+        if has_pos:
+            cx = oc[OC_POS_KP] * (st[OB_POS_SP] - px) + st[OB_VEL_SP]
+            cy = oc[OC_POS_KP + 1] * (st[OB_POS_SP + 1] - py) + st[OB_VEL_SP + 1]
+            cz = oc[OC_POS_KP + 2] * (st[OB_POS_SP + 2] - pz) + st[OB_VEL_SP + 2]
+            speed = math.sqrt(cx * cx + cy * cy + cz * cz)
+            if speed > oc[OC_VEL_MAX]:
+                s = oc[OC_VEL_MAX] / speed
+                cx, cy, cz = cx * s, cy * s, cz * s
+        else:
+            cx, cy, cz = st[OB_VEL_SP], st[OB_VEL_SP + 1], st[OB_VEL_SP + 2]
+
+    # velocity PID -> acceleration command (CascadedController.compute)
+    ex, ey, ez = cx - vx, cy - vy, cz - vz
+    lim = oc[OC_VEL_INT_LIM]
+    ix = _clip(st[OB_VEL_INT] + oc[OC_VEL_KI] * ex * dt, lim)
+    iy = _clip(st[OB_VEL_INT + 1] + oc[OC_VEL_KI + 1] * ey * dt, lim)
+    iz = _clip(st[OB_VEL_INT + 2] + oc[OC_VEL_KI + 2] * ez * dt, lim)
+    st[OB_VEL_INT], st[OB_VEL_INT + 1], st[OB_VEL_INT + 2] = ix, iy, iz
+    ax = oc[OC_VEL_KP] * ex + ix + ffx
+    ay = oc[OC_VEL_KP + 1] * ey + iy + ffy
+    az = oc[OC_VEL_KP + 2] * ez + iz + ffz
+    if st[OB_HAS_PREV_VEL_ERR] != 0.0 and dt > 0.0:
+        ax = ax + oc[OC_VEL_KD] * (ex - st[OB_PREV_VEL_ERR]) / dt
+        ay = ay + oc[OC_VEL_KD + 1] * (ey - st[OB_PREV_VEL_ERR + 1]) / dt
+        az = az + oc[OC_VEL_KD + 2] * (ez - st[OB_PREV_VEL_ERR + 2]) / dt
+    st[OB_PREV_VEL_ERR], st[OB_PREV_VEL_ERR + 1], st[OB_PREV_VEL_ERR + 2] = ex, ey, ez
+    st[OB_HAS_PREV_VEL_ERR] = 1.0
+
+    # thrust vector within the tilt and thrust limits; desired attitude; collective thrust
+    m = oc[OC_MASS]
+    f_max = oc[OC_F_MAX]
+    tz_ = min(max(m * az + oc[OC_WEIGHT], oc[OC_F_MIN]), f_max)
+    tx_, ty_ = m * ax, m * ay
+    fxy = math.hypot(tx_, ty_)
+    fxy_max = min(tz_ * oc[OC_TAN_TILT], math.sqrt(max(f_max * f_max - tz_ * tz_, 0.0)))
+    if fxy > fxy_max:
+        s = fxy_max / fxy
+        tx_, ty_ = tx_ * s, ty_ * s
+    n = math.sqrt(tx_ * tx_ + ty_ * ty_ + tz_ * tz_)
+    zx, zy, zz = tx_ / n, ty_ / n, tz_ / n
+    hx, hy = math.cos(yaw_sp), math.sin(yaw_sp)
+    yx, yy, yz = -zz * hy, zz * hx, zx * hy - zy * hx
+    n = math.sqrt(yx * yx + yy * yy + yz * yz)
+    yx, yy, yz = yx / n, yy / n, yz / n
+    xx, xy, xz = yy * zz - yz * zy, yz * zx - yx * zz, yx * zy - yy * zx
+    r00, r01, r02 = 1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qw * qz), 2 * (qx * qz + qw * qy)
+    r10, r11, r12 = 2 * (qx * qy + qw * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qw * qx)
+    r20, r21, r22 = 2 * (qx * qz - qw * qy), 2 * (qy * qz + qw * qx), 1 - 2 * (qx * qx + qy * qy)
+    thrust = max(tx_ * r02 + ty_ * r12 + tz_ * r22, 0.0)
+    ex, ey, ez = _matrix_to_rotvec(
+        r00 * xx + r10 * xy + r20 * xz, r00 * yx + r10 * yy + r20 * yz, r00 * zx + r10 * zy + r20 * zz,
+        r01 * xx + r11 * xy + r21 * xz, r01 * yx + r11 * yy + r21 * yz, r01 * zx + r11 * zy + r21 * zz,
+        r02 * xx + r12 * xy + r22 * xz, r02 * yx + r12 * yy + r22 * yz, r02 * zx + r12 * zy + r22 * zz)
+
+    # attitude P -> body-rate command, body-rate PID (D on the gyro) -> torque J alpha + w x J w
+    ff = st[OB_YAW_RATE]
+    cx = _clip(oc[OC_ATT_KP] * ex + ff * r20, oc[OC_RATE_MAX])
+    cy = _clip(oc[OC_ATT_KP + 1] * ey + ff * r21, oc[OC_RATE_MAX + 1])
+    cz = _clip(oc[OC_ATT_KP + 2] * ez + ff * r22, oc[OC_RATE_MAX + 2])
+    ex, ey, ez = cx - gx, cy - gy, cz - gz
+    lim = oc[OC_RATE_INT_LIM]
+    ix = _clip(st[OB_RATE_INT] + oc[OC_RATE_KI] * ex * dt, lim)
+    iy = _clip(st[OB_RATE_INT + 1] + oc[OC_RATE_KI + 1] * ey * dt, lim)
+    iz = _clip(st[OB_RATE_INT + 2] + oc[OC_RATE_KI + 2] * ez * dt, lim)
+    st[OB_RATE_INT], st[OB_RATE_INT + 1], st[OB_RATE_INT + 2] = ix, iy, iz
+    ax = oc[OC_RATE_KP] * ex + ix
+    ay = oc[OC_RATE_KP + 1] * ey + iy
+    az = oc[OC_RATE_KP + 2] * ez + iz
+    if st[OB_HAS_PREV_OMEGA] != 0.0 and dt > 0.0:
+        ax = ax - oc[OC_RATE_KD] * (gx - st[OB_PREV_OMEGA]) / dt
+        ay = ay - oc[OC_RATE_KD + 1] * (gy - st[OB_PREV_OMEGA + 1]) / dt
+        az = az - oc[OC_RATE_KD + 2] * (gz - st[OB_PREV_OMEGA + 2]) / dt
+    st[OB_PREV_OMEGA], st[OB_PREV_OMEGA + 1], st[OB_PREV_OMEGA + 2] = gx, gy, gz
+    st[OB_HAS_PREV_OMEGA] = 1.0
+    jx, jy, jz = oc[OC_INERTIA], oc[OC_INERTIA + 1], oc[OC_INERTIA + 2]
+    tau_x = jx * ax + gy * jz * gz - gz * jy * gy
+    tau_y = jy * ay + gz * jx * gx - gx * jz * gz
+    tau_z = jz * az + gx * jy * gy - gy * jx * gx
+
+    # mixer (CascadedController.mix): yaw torque reduced first when a motor would leave [0, max_rpm]
+    top = oc[OC_MAX_W2]
+    base = np.empty(4)
+    yaw = np.empty(4)
+    lo_ok = True
+    for i in range(4):
+        r = OC_MIX + 4 * i
+        base[i] = oc[r] * thrust + oc[r + 1] * tau_x + oc[r + 2] * tau_y
+        yaw[i] = oc[r + 3] * tau_z
+        w2 = base[i] + yaw[i]
+        if w2 < 0.0 or w2 > top:
+            lo_ok = False
+    s = 1.0
+    if not lo_ok:
+        for i in range(4):
+            if yaw[i] > 0.0:
+                s = min(s, (top - base[i]) / yaw[i])
+            elif yaw[i] < 0.0:
+                s = min(s, -base[i] / yaw[i])
+        s = max(s, 0.0)
+    total = 0.0
+    for i in range(4):
+        w2 = base[i] + s * yaw[i] if not lo_ok else base[i] + yaw[i]
+        w2 = top if w2 > top else (w2 if w2 > 0.0 else 0.0)
+        cmd[i] = math.sqrt(w2)
+        total += cmd[i]
+    st[OB_RPM_SUM] = total

@@ -10,7 +10,9 @@ The dynamics and the IMU run in the compiled flight core (envs.flight_core, `dyn
 the world: the scene, the drone's collision body (placed at every IMU sample, where its contacts are asked for, and
 at every frame with its velocities), the ToF reference caster and rendering. `dynamics="pybullet"`, which has
 pybullet integrate the body (envs.quadrotor.Quadrotor.apply before each stepSimulation) and envs.imu.Imu sample
-it, is the core's test oracle (tests/test_flight_core.py), not a product setting. Contacts end a flight
+it, is the core's test oracle (tests/test_flight_core.py), not a product setting. A controller with a compiled
+form (envs.onboard.OnboardLoop.compiled_state) flies each frame inside the core in one call; any other controller
+is called at every IMU sample between the core's runs. Contacts end a flight
 (`Frame.crashed`, latched): the core applies no contact response, so after a crash the body flies on through the
 obstacle, where the oracle's would bounce; every user of a flight stops or resets it at its crash.
 """
@@ -312,10 +314,34 @@ class Simulation:
 
     def _core_sample(self, sample: np.ndarray, truth: np.ndarray, controller: Controller) -> None:
         """What follows an IMU sample of the core: the stream, the log, the contacts, the controller's command."""
+        state = self._take_sample(self.time, sample, truth)
+        ctrl_truth = state if self._controller_truth is None else self._controller_truth
+        self._rpm_cmd = np.asarray(controller(self.time, sample[:3], sample[3:], ctrl_truth), dtype=np.float64).tolist()
+
+    def _fly_compiled(self, n_steps: int, onboard: Any, row: np.ndarray, poses: np.ndarray | None) -> None:
+        """Fly n_steps physics steps in one core call with the onboard loop compiled in (OnboardLoop.compiled_state
+        gave its state row); the samples' stream, log and contacts follow, sample by sample."""
+        n_imu, hz = self.config.steps_per_imu, self.config.physics_hz
+        core = self.core
+        noise = core.draw_noise(self.rng, samples_in(self._step, n_steps, n_imu))
+        cmd = np.array([self._rpm_cmd], dtype=np.float64)
+        state = row[None].copy()
+        imu, truth, pose, count = core.fly(cmd, np.array([self._step]), n_steps, np.zeros(1, dtype=bool),
+                                           noise[None], onboard=(state, onboard.compiled_constants))
+        onboard.load_compiled_state(state[0])
+        if poses is not None:
+            poses[:] = pose[0]
+        first = (self._step // n_imu + 1) * n_imu  # the run's first sample step
+        self._step += n_steps
+        for j in range(int(count[0])):
+            self._take_sample((first + j * n_imu) / hz, imu[0, j], truth[0, j])
+        self._rpm_cmd = cmd[0].tolist()
+
+    def _take_sample(self, t: float, sample: np.ndarray, truth: np.ndarray) -> QuadState:
+        """One core IMU sample at time t [s]: into the stream and the log, and the body's contacts at its pose."""
         state = QuadState(truth[0:3], truth[3:7], truth[7:10], truth[10:13])
         self._state = state
         gyro, acc = sample[:3], sample[3:]
-        t = self.time
         self._imu_buf_t.append(t)
         self._imu_buf.append(sample)
         if self._frame < 0:
@@ -327,7 +353,7 @@ class Simulation:
             log.t.append(t), log.gyro.append(gyro), log.acc.append(acc), log.pos.append(state.pos)
             log.quat.append(state.quat), log.vel.append(state.vel), log.omega.append(state.omega_body)
         # Held still before frame 0, the body sits at one pose: its contacts are asked for once, at the reset.
-        if not self.crashed and (self._step > 0 or len(self._imu_buf_t) == 1):
+        if not self.crashed and (t > 0.0 or len(self._imu_buf_t) == 1):
             cid = self.client
             p.resetBasePositionAndOrientation(self.quad.body_id, state.pos.tolist(), state.quat.tolist(),
                                               physicsClientId=cid)
@@ -335,15 +361,19 @@ class Simulation:
             touched = self.quad.contacts()
             if touched:
                 self.crashed, self.crash_body = True, touched[0]
-        ctrl_truth = state if self._controller_truth is None else self._controller_truth
-        self._rpm_cmd = np.asarray(controller(t, gyro, acc, ctrl_truth), dtype=np.float64).tolist()
+        return state
 
     def _advance_core(self, n_steps: int, controller: Controller) -> Frame:
         """_advance on the core: n_steps physics steps, then the frame (views, ToF capture)."""
         cfg = self.config
         view_steps = self._draw_view_steps()
         poses = np.empty((n_steps, 7)) if view_steps is not None else None
-        self._fly_core(n_steps, controller, poses=poses)
+        # An onboard loop with a compiled form (envs.onboard.OnboardLoop) flies the frame in one core call.
+        row = controller.compiled_state() if hasattr(controller, "compiled_state") else None
+        if row is None:
+            self._fly_core(n_steps, controller, poses=poses)
+        else:
+            self._fly_compiled(n_steps, controller, row, poses)
         self._frame += 1
         truth = self.core.state(0)
         # pybullet's body follows the core's at every frame, velocities included (renderers, readers of the world).

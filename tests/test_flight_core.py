@@ -86,11 +86,17 @@ def test_one_command_sequence_from_rest_flies_the_same_on_the_core_and_on_pybull
     assert core_rng == oracle_rng
 
 
-def _closed_loop_episode(monkeypatch, dynamics, realism, steps):
+def _closed_loop_episode(monkeypatch, dynamics, realism, steps, source="ground_truth", mode="velocity",
+                         shaping=False, compiled_loop=True):
+    from envs.flights import FlightConfig
+    from envs.onboard import ActionConfig, OnboardLoop
     from envs.tio_env import WaypointsEnv
 
     monkeypatch.setattr(envs.flights, "Simulation", functools.partial(Simulation, dynamics=dynamics))
-    env = WaypointsEnv(state_source="ground_truth", scene="office", realism=realism)
+    if not compiled_loop:
+        monkeypatch.setattr(OnboardLoop, "compiled_state", lambda self: None)
+    env = WaypointsEnv(state_source=source, scene="office", realism=realism, action_mode=mode,
+                       flight_config=FlightConfig(action=ActionConfig(reference_shaping=shaping)))
     try:
         obs, info = env.reset(seed=3)
         rng = np.random.default_rng(0)
@@ -107,15 +113,32 @@ def _closed_loop_episode(monkeypatch, dynamics, realism, steps):
         return out
     finally:
         env.close()
+        monkeypatch.undo()
 
 
 def test_a_closed_loop_flight_on_ground_truth_stays_within_a_millimetre_for_ten_seconds(monkeypatch):
+    # The oracle flies the onboard loop in Python at every IMU sample; the core flies it compiled, the frame in
+    # one call (envs.flight_core._onboard_step).
     oracle = _closed_loop_episode(monkeypatch, "pybullet", "flight", 150)
     core = _closed_loop_episode(monkeypatch, "core", "flight", 150)
     # the same outcome: as many frames, the same termination and crash flags
     assert [(t, c) for _, t, c in core] == [(t, c) for _, t, c in oracle]
     assert len(oracle) == 151  # 10 s flown
     err = np.abs(np.array([p for p, _, _ in core]) - np.array([p for p, _, _ in oracle])).max()
+    assert err < 1e-3  # m
+
+
+@pytest.mark.parametrize("source, mode, shaping", [
+    ("ground_truth", "velocity", True),  # the reference shaper
+    ("ground_truth", "position", False),  # position setpoints
+    ("imu_only", "velocity", False),  # the IMU-propagated velocity filter with its drag term
+])
+def test_the_compiled_onboard_loop_flies_as_the_python_one(monkeypatch, source, mode, shaping):
+    python = _closed_loop_episode(monkeypatch, "core", "flight", 150, source, mode, shaping, compiled_loop=False)
+    compiled = _closed_loop_episode(monkeypatch, "core", "flight", 150, source, mode, shaping)
+    assert [(t, c) for _, t, c in compiled] == [(t, c) for _, t, c in python]
+    assert len(python) > 20
+    err = np.abs(np.array([p for p, _, _ in compiled]) - np.array([p for p, _, _ in python])).max()
     assert err < 1e-3  # m
 
 
