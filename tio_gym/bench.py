@@ -462,25 +462,35 @@ def flight_core_cost(realism: str = "datasheet", rounds: int = 2, flight_s: floa
     import functools
     from unittest import mock
 
+    import torch
+
     import envs.flights
     from envs.simulation import Simulation
+    from envs.state_source import DEFAULT_ESTIMATOR_RUNTIME
     from envs.tio_env import HoverEnv
 
+    torch.set_num_threads(1)
+    model, which = _bench_model()
     with tempfile.TemporaryDirectory() as cache:
         compile_s = _first_flight_s(cache)
         cached_s = _first_flight_s(cache)
     sim = {"core": 0.0, "pybullet": 0.0}
     env = {"core": 0.0, "pybullet": 0.0}
+    est = {"core": 0.0, "pybullet": 0.0}
     for _ in range(rounds):
         for dynamics in sim:
             with mock.patch.object(envs.flights, "Simulation", functools.partial(Simulation, dynamics=dynamics)):
                 sps = _env_steps_per_s(lambda: HoverEnv(scene="office", state_source="ground_truth", realism=realism),
                                        steps, 1)
-            env[dynamics] = max(env[dynamics], sps / 15.0)
+                env[dynamics] = max(env[dynamics], sps / 15.0)
+                sps = _env_steps_per_s(lambda: HoverEnv(scene="office", state_source="estimator", model=model,
+                                                        realism=realism), steps, 1)
+                est[dynamics] = max(est[dynamics], sps / 15.0)
             with mock.patch("envs.simulation.Simulation", functools.partial(Simulation, dynamics=dynamics)):
                 flight, wall = _timed_flight("office", flight_s, 0, realism)
             sim[dynamics] = max(sim[dynamics], flight / wall)
     how = f"best of {rounds} interleaved rounds, {realism}"
+    est_how = f"{steps} zero-action steps in the office, {which} estimator on {DEFAULT_ESTIMATOR_RUNTIME}; {how}"
     return [Figure(f"simulator real-time factor, flight core ({realism})", sim["core"], "x", "reported", True,
                    f"{flight_s:.0f} s random flight in the office, all sensors; {how}"),
             Figure(f"simulator real-time factor, pybullet-integrated oracle ({realism})", sim["pybullet"], "x",
@@ -493,6 +503,12 @@ def flight_core_cost(realism: str = "datasheet", rounds: int = 2, flight_s: floa
                    True, f"the same steps; {how}"),
             Figure("Hover env on ground truth, flight core / oracle", env["core"] / env["pybullet"], "x", "> 1x",
                    env["core"] > env["pybullet"], how),
+            Figure(f"Hover env real-time factor with the estimator, flight core ({realism})", est["core"], "x",
+                   "reported", True, est_how),
+            Figure(f"Hover env real-time factor with the estimator, oracle ({realism})", est["pybullet"], "x",
+                   "reported", True, est_how),
+            Figure("Hover env with the estimator, flight core / oracle", est["core"] / est["pybullet"], "x", "> 1x",
+                   est["core"] > est["pybullet"], how),
             Figure("flight core first call, fresh process", compile_s, "s", "reported", True,
                    f"compiling into an empty numba cache; {cached_s:.3f} s loading from it (cache=True)")]
 
