@@ -80,10 +80,10 @@ def _serve(conn: Connection, task: str, num_envs: int, kwargs: dict[str, Any], t
         if torch is not None:
             torch.set_num_threads(threads)
         space = flights.observation_space
-        conn.send(("ok", {"observation_space": space, "action_space": flights.action_space,
-                          **{name: getattr(flights, name) for name in SHARED_ATTRS}}))
+        conn.send((0, "ok", {"observation_space": space, "action_space": flights.action_space,
+                             **{name: getattr(flights, name) for name in SHARED_ATTRS}}))
     except BaseException as e:  # noqa: BLE001 - every failure goes back to the parent
-        conn.send(("error", _describe(e)))
+        conn.send((0, "error", _describe(e)))
         if flights is not None:
             flights.close()
         conn.close()
@@ -92,7 +92,7 @@ def _serve(conn: Connection, task: str, num_envs: int, kwargs: dict[str, Any], t
     try:
         while True:
             try:
-                command, payload = conn.recv()
+                seq, command, payload = conn.recv()
             except (EOFError, OSError):  # the parent is gone
                 break
             if command == "close":
@@ -113,9 +113,9 @@ def _serve(conn: Connection, task: str, num_envs: int, kwargs: dict[str, Any], t
                     result = getattr(flights, payload)
                 else:
                     raise ValueError(f"unknown worker command {command!r}")
-                conn.send(("ok", result))
+                conn.send((seq, "ok", result))
             except Exception as e:  # noqa: BLE001 - raised in the parent
-                conn.send(("error", _describe(e)))
+                conn.send((seq, "error", _describe(e)))
     finally:
         flights.close()
         conn.close()
@@ -152,6 +152,10 @@ class WorkerFlightBatch:
         self.slices = slot_slices(self.num_envs, self.workers)
         self._conns: list[Connection] = []
         self._procs: list[Any] = []
+        # Each command carries a number that its answer echoes: an answer a Ctrl-C in the parent left unread in a
+        # pipe is skipped, never taken for the answer to the next command.
+        self._seq = 0
+        self._expect = [0] * self.workers  # the number of the answer each worker owes (0: its start)
         self._closed = False
         ctx = mp.get_context(start_method)
         try:
@@ -181,15 +185,18 @@ class WorkerFlightBatch:
     # -- the pipe ---------------------------------------------------------------------------------
     def _receive(self, w: int) -> tuple[str, Any]:
         conn, proc = self._conns[w], self._procs[w]
-        while not conn.poll(POLL_S):
-            if not proc.is_alive():
-                break
-        try:
-            return conn.recv()
-        except (EOFError, OSError):
-            proc.join(1.0)
-            raise RuntimeError(f"worker {w} of {self.workers} exited (code {proc.exitcode}) "
-                               "without answering") from None
+        while True:
+            while not conn.poll(POLL_S):
+                if not proc.is_alive():
+                    break
+            try:
+                seq, status, value = conn.recv()
+            except (EOFError, OSError):
+                proc.join(1.0)
+                raise RuntimeError(f"worker {w} of {self.workers} exited (code {proc.exitcode}) "
+                                   "without answering") from None
+            if seq == self._expect[w]:
+                return status, value
 
     def _gather(self, ws: Sequence[int]) -> list[Any]:
         """Every answer of the workers ws (all read, so the pipes stay in step), then the first error raised."""
@@ -200,8 +207,10 @@ class WorkerFlightBatch:
         return [value for _, value in answers]
 
     def _send(self, w: int, command: str, payload: Any = None) -> None:
+        self._seq += 1
+        self._expect[w] = self._seq
         try:
-            self._conns[w].send((command, payload))
+            self._conns[w].send((self._seq, command, payload))
         except (BrokenPipeError, OSError):
             raise RuntimeError(f"worker {w} of {self.workers} is gone (code {self._procs[w].exitcode})") from None
 
@@ -266,7 +275,7 @@ class WorkerFlightBatch:
         self._closed = True
         for conn in self._conns:
             try:
-                conn.send(("close", None))
+                conn.send((-1, "close", None))
             except (BrokenPipeError, OSError):
                 pass
         for conn, proc in zip(self._conns, self._procs):
@@ -295,4 +304,7 @@ class WorkerFlightBatch:
 
     def __del__(self) -> None:
         if not getattr(self, "_closed", True):
-            self.close()
+            try:
+                self.close()
+            except Exception:  # noqa: BLE001 - at interpreter exit multiprocessing may be gone already
+                pass

@@ -114,6 +114,29 @@ def test_workers_ignore_ctrl_c_and_close_leaves_no_process():
         env.flights.advance(None, np.ones(2, dtype=bool), [np.random.default_rng(0)] * 2)
 
 
+def test_a_step_interrupted_in_the_parent_leaves_the_pipes_in_step():
+    zero = np.zeros((2, 4), dtype=np.float32)
+
+    def interrupt(*_):
+        raise KeyboardInterrupt
+
+    with TioVectorEnv("hover", 2, workers=2, state_source="ground_truth") as env:
+        env.reset(seed=0)
+        previous = signal.signal(signal.SIGALRM, interrupt)
+        try:
+            signal.setitimer(signal.ITIMER_REAL, 0.003)  # a Ctrl-C while the workers fly a step
+            with pytest.raises(KeyboardInterrupt):
+                for _ in range(10_000):
+                    env.step(zero)
+        finally:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+            signal.signal(signal.SIGALRM, previous)
+        steps = env.flights.worker_attr("steps")  # not the interrupted step's answer left in a pipe
+        assert all(isinstance(v, np.ndarray) and v.shape == (1,) for v in steps)
+        assert env.step(zero)[0].shape == (2, 13)
+    assert mp.active_children() == []
+
+
 def test_a_dead_worker_is_reported_not_waited_on():
     with TioVectorEnv("hover", 2, workers=2, state_source="ground_truth") as env:
         env.reset(seed=0)

@@ -42,18 +42,23 @@ def pyflyt_installed() -> bool:
 
 
 @contextlib.contextmanager
-def _quiet_stdout() -> Iterator[None]:
-    """File descriptor 1 to /dev/null: pybullet's C code prints a line on every connect of PyFlyt's resets."""
-    sys.stdout.flush()
-    saved = os.dup(1)
+def _quiet() -> Iterator[None]:
+    """File descriptors 1 and 2 to /dev/null: pybullet's C code prints on every connect of PyFlyt's resets (an
+    exception still propagates; its traceback prints after)."""
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    saved = [os.dup(1), os.dup(2)]
     devnull = os.open(os.devnull, os.O_WRONLY)
     try:
         os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
         yield
     finally:
-        sys.stdout.flush()
-        os.dup2(saved, 1)
-        os.close(saved)
+        for stream in (sys.stdout, sys.stderr):
+            stream.flush()
+        for fd, copy in zip((1, 2), saved):
+            os.dup2(copy, fd)
+            os.close(copy)
         os.close(devnull)
 
 
@@ -68,7 +73,7 @@ class _Timed:
     pyflyt: bool = False
 
     def open(self, warmup: int) -> None:
-        ctx = _quiet_stdout() if self.pyflyt else contextlib.nullcontext()
+        ctx = _quiet() if self.pyflyt else contextlib.nullcontext()
         with ctx:
             self.env = self.make()
             self.env.reset(seed=0)
@@ -84,7 +89,7 @@ class _Timed:
             _, _, term, trunc, _ = env.step(action)
             if single and (term or trunc):
                 if self.pyflyt:
-                    with _quiet_stdout():
+                    with _quiet():
                         env.reset()
                 else:
                     env.reset()
