@@ -458,13 +458,16 @@ def _open(c: FlyConfig, model: Any, wrap_env: Callable[[Any], Any] | None = None
 
 def _fly_share(item: tuple[FlyConfig, Any, int, int]) -> dict[str, Any]:
     """Episodes first .. first + count - 1 of a resolved config in one env: the flown episodes (fly_episode's), the
-    scene, the env's velocity filter and the waypoint follower's speed cap (None for the other policies)."""
+    scene, the env's velocity filter, the waypoint follower's speed cap (None for the other policies) and the wall
+    clock [s, time.time()] when the flying started and ended."""
     c, model, first, count = item
     env, actor = _open(c, model)
     try:
+        start = time.time()
         flown = [fly_episode(env, actor, c.seed + k, c.task) for k in range(first, first + count)]
         flights = env.unwrapped.flights
         return {"first": first, "flown": flown, "scene": flights.scene, "velocity_filter": flights.velocity_filter,
+                "start": start, "end": time.time(),
                 "follower_max_speed_mps": actor.config.max_speed_xy_mps if c.policy_kind == "waypoint" else None}
     finally:
         env.close()
@@ -504,10 +507,10 @@ def fly(config: FlyConfig, *, model: Any = None, progress: bool = True,
             flights = env.unwrapped.flights
             scene_obj, env_filter = flights.scene, flights.velocity_filter
             follower_max = actor.config.max_speed_xy_mps if kind == "waypoint" else None
+            wall = time.perf_counter() - t0
         finally:
             env.close()
     else:
-        t0 = time.perf_counter()  # the workers' starts and envs included
         bounds = np.linspace(0, c.episodes, workers + 1).round().astype(int)
         items = [(c, model, int(a), int(b - a)) for a, b in zip(bounds[:-1], bounds[1:])]
         shares = []
@@ -518,7 +521,9 @@ def fly(config: FlyConfig, *, model: Any = None, progress: bool = True,
         flown = [ep for s in shares for ep in s["flown"]]
         scene_obj, env_filter = shares[0]["scene"], shares[0]["velocity_filter"]
         follower_max = shares[0]["follower_max_speed_mps"]
-    wall = time.perf_counter() - t0
+        # the wall time of flying: from the first share's first step to the last share's last (the workers' starts
+        # and envs left out, as the env of one process is built before its clock starts)
+        wall = max(s["end"] for s in shares) - min(s["start"] for s in shares)
     bar.close()
     records = [e["record"] for e in flown]
     action = action_config(c.reference_shaping, c.action_max_speed_mps)
