@@ -199,3 +199,17 @@ def test_collecting_one_split_flies_the_flights_a_full_collection_puts_there(tmp
     assert [r["file"] for r in rows] == want and all(r["split"] == "test" for r in rows)
     with pytest.raises(ValueError, match="only_split"):
         collect(jobs, tmp_path, workers=1, progress=False, only_split="holdout")
+
+
+def test_collecting_another_split_into_the_folder_keeps_the_splits_already_there(tmp_path):
+    from tio_gym.dataset import assign_splits, read_manifest
+
+    jobs = plan_jobs("empty_room", "random", 7, 0, 10.0)
+    planned = assign_splits([{"file": j.file, "scene": j.scene, "trajectory": j.trajectory} for j in jobs])
+    by_split = {s: sorted(e["file"] for e in planned if e["split"] == s) for s in ("val", "test")}
+    collect(jobs, tmp_path, workers=1, progress=False, only_split="test")
+    collect(jobs, tmp_path, workers=1, progress=False, only_split="val")
+    rows = {r["file"]: r["split"] for r in read_manifest(tmp_path)}
+    assert rows == {**{f: "test" for f in by_split["test"]}, **{f: "val" for f in by_split["val"]}}
+    with pytest.raises(ValueError, match="another simulator configuration"):
+        collect(jobs, tmp_path, config=SimConfig(rest_s=1.0), workers=1, progress=False, only_split="train")

@@ -23,7 +23,8 @@ from policies.trajectories import TRAJECTORY_KINDS, make_trajectory
 from tio_gym import __version__
 from tio_gym.backend import check_backend, run_items
 from tio_gym.dataset import (
-    SPLITS, DatasetError, FlightRecord, assign_splits, manifest_entry, read_attrs, write_manifest, write_sequence,
+    MANIFEST, SPLITS, DatasetError, FlightRecord, assign_splits, manifest_entry, read_attrs, read_manifest,
+    write_manifest, write_sequence,
 )
 
 MAX_ATTEMPTS = 4  # new trajectory draws per flight before a crash is reported as a failure
@@ -418,6 +419,26 @@ def _is_done(path: Path, job: FlightJob, config_json: Any) -> dict[str, Any] | N
     return manifest_entry(path.name, attrs, attrs["duration_s"], attrs["length_m"])
 
 
+def _fixed_split_entries(out: Path, planned: set[str], config_json: Any) -> list[dict[str, Any]]:
+    """The manifest entries of `out` that an earlier `collect --split` run fixed to their split and that this
+    run does not plan, each file still present; ValueError when one was recorded with another simulator
+    configuration (one folder holds one configuration)."""
+    if not (out / MANIFEST).is_file():
+        return []
+    kept = []
+    for e in read_manifest(out):
+        if not e.get("split_fixed") or e["file"] in planned or not (out / e["file"]).is_file():
+            continue
+        attrs = read_attrs(out / e["file"])
+        recorded = json.loads(attrs["config"]) if isinstance(attrs.get("config"), str) else attrs.get("config")
+        if recorded != config_json:
+            realism = recorded.get("realism", "datasheet") if isinstance(recorded, dict) else "unknown"
+            raise ValueError(f"{out / e['file']} was recorded with another simulator configuration (realism "
+                             f"{realism!r}, this run: {config_json['realism']!r}); collect into another --out folder")
+        kept.append(e)
+    return kept
+
+
 def _worker(args: tuple[FlightJob, SimConfig, str]) -> dict[str, Any]:
     job, config, out = args
     try:
@@ -466,8 +487,10 @@ def collect(jobs: Iterable[FlightJob], out_dir: str | os.PathLike, config: SimCo
         raise OSError(f"output folder {out} is not writable ({e.strerror})") from None
     for stale in out.glob("*.h5.tmp"):
         stale.unlink()
-    entries, todo = [], []
     config_json = json.loads(json.dumps(config.to_dict()))
+    # The other splits recorded into this folder by earlier `--split` runs stay in its manifest.
+    kept = _fixed_split_entries(out, {j.file for j in jobs}, config_json)
+    entries, todo = [], []
     for job in jobs:
         done = _is_done(out / job.file, job, config_json)
         (entries.append(entry(done)) if done else todo.append(job))
@@ -481,13 +504,13 @@ def collect(jobs: Iterable[FlightJob], out_dir: str | os.PathLike, config: SimCo
                 failures.append(res["error"])
             else:
                 entries.append(entry(res))
-                write_manifest(out, entries, split_seed)
+                write_manifest(out, kept + entries, split_seed)
             bar.update(1)
             bar.set_postfix(flight_s=f"{sum(e['duration_s'] for e in entries):.0f}")
     finally:
         bar.close()
         results.close()
-    write_manifest(out, entries, split_seed)
+    write_manifest(out, kept + entries, split_seed)
     return {"files": len(entries), "written": len(entries) - skipped, "skipped": skipped,
             "failed": failures, "flight_s": sum(e["duration_s"] for e in entries),
             "length_m": sum(e["length_m"] for e in entries), "out": str(out)}
