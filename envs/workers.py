@@ -2,13 +2,14 @@
 
 Each worker holds an envs.flights.FlightBatch of its contiguous slice of the slots (its own simulations, onboard
 loops and tasks) and its own state source, so the estimator runs one batched call per frame for the worker's
-slice: on a machine of W cores the workers fly and estimate their slices at the same time. (The alternative, one
-estimator call for all slots in the parent, takes two round trips a frame and leaves the workers idle while the
-parent estimates.) The parent keeps what the envs read
-between steps (the spaces, the flight settings) and the random generators of the slots: a reset slot's generator
-travels to its worker and its advanced state comes back, so slot i draws exactly what it draws in one process,
-and a batch of W workers flies every slot as a FlightBatch of all the slots flies it (up to the batched
-estimator's float rounding; exactly on ground truth or IMU dead reckoning).
+slice: on a machine of W cores the workers fly and estimate their slices at the same time. One estimator call for
+all slots in the parent would take two round trips a frame and leave the workers idle while it ran, to save little:
+the estimator's step costs nearly in proportion to its batch (`tio-gym bench --only latency`, batch 1 and 8).
+
+The parent keeps what the envs read between steps (the spaces, the flight settings) and the random generators of
+the slots: a reset slot's generator travels to its worker and its advanced state comes back, so slot i draws
+exactly what it draws in one process, and a batch of W workers flies every slot as a FlightBatch of all the slots
+flies it (up to the batched estimator's float rounding; exactly on ground truth or IMU dead reckoning).
 
 Workers are started with the 'spawn' method (pybullet is not fork-safe with a live client), talk to the parent
 over one pipe each, ignore SIGINT (the parent owns Ctrl-C and closes them) and exit when the parent closes them or
@@ -20,6 +21,7 @@ terminated, then killed.
 
 from __future__ import annotations
 
+import importlib
 import multiprocessing as mp
 import signal
 import sys
@@ -60,8 +62,11 @@ def _scenes_of_slice(scene: Any, first: int, count: int) -> Any:
     return rotated[:min(len(names), count)]
 
 
-def _describe(e: BaseException) -> tuple[type, str, str]:
-    return type(e), str(e), "".join(traceback.format_exception(type(e), e, e.__traceback__))
+def _describe(e: BaseException) -> tuple[str, str, str, str]:
+    """(module, name of the exception's type, message, traceback text): names, so that a type the parent cannot
+    import still reaches it."""
+    kind = type(e)
+    return kind.__module__, kind.__qualname__, str(e), "".join(traceback.format_exception(kind, e, e.__traceback__))
 
 
 def _serve(conn: Connection, task: str, num_envs: int, kwargs: dict[str, Any], threads: int) -> None:
@@ -121,13 +126,17 @@ def _serve(conn: Connection, task: str, num_envs: int, kwargs: dict[str, Any], t
         conn.close()
 
 
-def _raise_remote(worker: int, workers: int, kind: type, message: str, text: str) -> None:
-    """Raise a worker's exception in the parent: its type where that type takes one message, else RuntimeError."""
+def _raise_remote(worker: int, workers: int, module: str, name: str, message: str, text: str) -> None:
+    """Raise a worker's exception in the parent: as its type where the parent can import it and it takes one
+    message, else as RuntimeError naming the type; the worker's traceback chained."""
     msg = f"{message} (in worker {worker} of {workers})"
+    exc: Exception = RuntimeError(f"{module}.{name}: {msg}")
     try:
-        exc = kind(msg) if issubclass(kind, Exception) else RuntimeError(f"{kind.__name__}: {msg}")
-    except Exception:  # noqa: BLE001 - a type whose constructor wants other arguments
-        exc = RuntimeError(f"{kind.__name__}: {msg}")
+        kind = getattr(importlib.import_module(module), name)
+        if isinstance(kind, type) and issubclass(kind, Exception):
+            exc = kind(msg)
+    except Exception:  # noqa: BLE001 - a type the parent cannot import or build from a message
+        pass
     raise exc from WorkerTraceback(text)
 
 
