@@ -78,7 +78,7 @@ def test_options_of_fixed_names_refuse_another_in_one_line(argv, option, tmp_pat
     assert main(argv + [option, "bogus", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"tio-gym {argv[0]}: error: argument {option}"), err
-    assert "invalid choice: 'bogus' (choose from '" in err[0]
+    assert "invalid choice: 'bogus' (choose from '" in err[0] or "invalid choice: 'bogus' (expected one of " in err[0]
 
 
 def test_help_names_the_choices_and_building_the_parser_loads_no_torch():
