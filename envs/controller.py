@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
+from typing import Any
 
 import numpy as np
 
@@ -246,3 +247,55 @@ def _integrate(integ: tuple[float, float, float], ki: tuple[float, float, float]
 def _clip(x: float, lim: float) -> float:
     """x clipped to [-lim, lim]."""
     return -lim if x < -lim else (lim if x > lim else x)
+
+
+class SetpointTracker:
+    """Controller callback `(t, gyro, acc, truth) -> rpm (4,)` of a motion-capture lab: the cascade on the true
+    position, velocity and attitude and the gyro's body rates, towards setpoints sampled at the control rate.
+
+    Args:
+        params: the vehicle.
+        setpoints: (K, 11) rows at t_k = k / rate_hz: position [m], velocity [m/s], acceleration feed-forward
+            [m/s^2] (world), yaw [rad], yaw rate [rad/s]; a call at time t takes the row nearest t (the first
+            before 0, the last after the table).
+        rate_hz: the control rate [Hz] (the IMU's), also the integrators' step.
+        config: gains and limits.
+
+    `compiled` gives it to the compiled flight core (envs.flight_core), which then flies a whole frame in one call.
+    """
+
+    def __init__(self, params: QuadrotorParams, setpoints: np.ndarray, rate_hz: float,
+                 config: ControllerConfig | None = None) -> None:
+        from envs import flight_core as fc
+
+        table = np.ascontiguousarray(setpoints, dtype=np.float64)
+        if table.ndim != 2 or table.shape[1] != fc.SETPOINT_DIM or len(table) == 0 or not np.all(np.isfinite(table)):
+            raise ValueError(f"SetpointTracker setpoints: expected finite (K, {fc.SETPOINT_DIM}) rows (K >= 1), "
+                             f"got shape {table.shape}")
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"SetpointTracker rate_hz={rate_hz!r}: expected a finite rate > 0")
+        self.controller = CascadedController(params, config)
+        self.rate_hz = float(rate_hz)
+        self.dt = 1.0 / self.rate_hz
+        self.table = table
+        self._rows = table.tolist()  # Python floats for the per-sample call
+        self._consts = fc.cascade_constants(self.controller, self.dt)
+
+    def __call__(self, t: float, gyro: np.ndarray, acc: np.ndarray, truth: Any) -> np.ndarray:
+        r = self._rows[min(max(int(round(t * self.rate_hz)), 0), len(self._rows) - 1)]
+        target = Setpoint(pos=r[0:3], vel=r[3:6], acc=r[6:9], yaw=r[9], yaw_rate=r[10])
+        return self.controller.compute(truth.pos, truth.vel, truth.quat, gyro, target, self.dt)
+
+    def compiled(self) -> Any:
+        """This tracker for the compiled flight core: an envs.flight_core.CompiledController."""
+        from envs import flight_core as fc
+
+        row = np.zeros(fc.ONBOARD_DIM)
+        fc.cascade_state(self.controller, row)
+        return fc.CompiledController(fc.CONTROLLER_TRACKER, row[None], self._consts, self.table)
+
+    def load_compiled(self, compiled: Any) -> None:
+        """Take back the cascade's memories the compiled run advanced (from `compiled`)."""
+        from envs import flight_core as fc
+
+        fc.load_cascade_state(self.controller, compiled.state[0].tolist())

@@ -40,6 +40,8 @@ which stays in the code as this core's test oracle (`Simulation(dynamics="pybull
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+from typing import Any
 
 import numba
 import numpy as np
@@ -61,7 +63,8 @@ PREV_VEL, DRAG_VB, AIR, PREV_RATE = slice(0, 3), slice(3, 6), slice(6, 9), slice
 FRESH, HAS_PREV_RATE = 12, 13  # 1.0: the next sample is a flight's first; the IMU holds a previous body rate
 # Columns of `FlightCore.coef` (B, 18): the flight's vehicle coefficients (Quadrotor.vary).
 ALLOC, DRAG_XY, DRAG_Z = slice(0, 16), 16, 17  # 4x4 row-major allocation rows; kg/rad x (rad/s)/rpm
-# Columns of a truth row (FlightCore.fly's `truth`, (B, S, 13)): pos, quat, vel (world), body rate (body).
+# Columns of a truth row (FlightCore.fly's `truth`, (B, S, 13)): pos, quat (as pybullet reports it), vel (world), body
+# rate (body).
 TRUTH_DIM = 13
 # Per-sample random draws (FlightCore.fly's `noise`, (B, S, 15)): gyro white, acc white, gyro bias walk, acc
 # bias walk (standard normal, Imu.measure's (4, 3) draw) and the air process's three.
@@ -91,6 +94,46 @@ def _to_world(qx, qy, qz, qw, vx, vy, vz):
     return ((1 - 2 * (qy * qy + qz * qz)) * vx + 2 * (qx * qy - qw * qz) * vy + 2 * (qx * qz + qw * qy) * vz,
             2 * (qx * qy + qw * qz) * vx + (1 - 2 * (qx * qx + qz * qz)) * vy + 2 * (qy * qz - qw * qx) * vz,
             2 * (qx * qz - qw * qy) * vx + 2 * (qy * qz + qw * qx) * vy + (1 - 2 * (qx * qx + qy * qy)) * vz)
+
+
+@numba.njit(cache=True, nogil=True)
+def _reported_quat(qx, qy, qz, qw):
+    """The quaternion pybullet reports for a body at attitude q: q through btTransform's rotation matrix and back
+    (btMatrix3x3::setRotation, then getRotation, bullet3 src/LinearMath/btMatrix3x3.h, double precision), as
+    getBasePositionAndOrientation returns it. The same rotation as q; the sign is the one Bullet's extraction
+    picks, so the reported quaternion jumps between q and -q where its branch changes."""
+    s = 2.0 / (qx * qx + qy * qy + qz * qz + qw * qw)
+    xs, ys, zs = qx * s, qy * s, qz * s
+    wx, wy, wz = qw * xs, qw * ys, qw * zs
+    xx, xy, xz = qx * xs, qx * ys, qx * zs
+    yy, yz, zz = qy * ys, qy * zs, qz * zs
+    m = np.empty((3, 3))
+    m[0, 0], m[0, 1], m[0, 2] = 1.0 - (yy + zz), xy - wz, xz + wy
+    m[1, 0], m[1, 1], m[1, 2] = xy + wz, 1.0 - (xx + zz), yz - wx
+    m[2, 0], m[2, 1], m[2, 2] = xz - wy, yz + wx, 1.0 - (xx + yy)
+    t = np.empty(4)
+    trace = m[0, 0] + m[1, 1] + m[2, 2]
+    if trace > 0.0:
+        r = math.sqrt(trace + 1.0)
+        t[3] = r * 0.5
+        r = 0.5 / r
+        t[0] = (m[2, 1] - m[1, 2]) * r
+        t[1] = (m[0, 2] - m[2, 0]) * r
+        t[2] = (m[1, 0] - m[0, 1]) * r
+    else:
+        if m[0, 0] < m[1, 1]:
+            i = 2 if m[1, 1] < m[2, 2] else 1
+        else:
+            i = 2 if m[0, 0] < m[2, 2] else 0
+        j = (i + 1) % 3
+        k = (i + 2) % 3
+        r = math.sqrt(m[i, i] - m[j, j] - m[k, k] + 1.0)
+        t[i] = r * 0.5
+        r = 0.5 / r
+        t[3] = (m[k, j] - m[j, k]) * r
+        t[j] = (m[j, i] + m[i, j]) * r
+        t[k] = (m[k, i] + m[i, k]) * r
+    return t[0], t[1], t[2], t[3]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -189,8 +232,10 @@ def _sample(b, body, rotor, aux, consts, imu_bias, imu_matrix, imu_temp, imu_ela
         az = (body[b, 9] - aux[b, 2]) * hz
     fx, fy, fz = _to_body(qx, qy, qz, qw, ax, ay, az + consts[_G])
     wx, wy, wz = _to_body(qx, qy, qz, qw, body[b, 10], body[b, 11], body[b, 12])
-    for k in range(7):
-        out_truth[k] = body[b, k]
+    out_truth[0] = body[b, 0]
+    out_truth[1] = body[b, 1]
+    out_truth[2] = body[b, 2]
+    out_truth[3], out_truth[4], out_truth[5], out_truth[6] = _reported_quat(qx, qy, qz, qw)
     out_truth[7] = body[b, 7]
     out_truth[8] = body[b, 8]
     out_truth[9] = body[b, 9]
@@ -291,9 +336,10 @@ def _sample(b, body, rotor, aux, consts, imu_bias, imu_matrix, imu_temp, imu_ela
 
 @numba.njit(cache=True, nogil=True)
 def _fly(body, rotor, aux, coef, consts, imu_bias, imu_matrix, imu_temp, imu_elapsed, imu_rotor, cmd, hold, step0,
-         n_steps, sample_first, noise, out_imu, out_truth, out_pose, n_samples, onboard, onboard_state, onboard_consts):
-    """Advance every env b by n_steps physics steps from its step step0[b] (see FlightCore.fly); with onboard,
-    the compiled onboard loop on onboard_state[b] sets cmd[b] at each IMU sample."""
+         n_steps, sample_first, noise, out_imu, out_truth, out_pose, n_samples, ctrl_kind, ctrl_state, ctrl_consts,
+         ctrl_table):
+    """Advance every env b by n_steps physics steps from its step step0[b] (see FlightCore.fly); a compiled
+    controller (ctrl_kind CONTROLLER_ONBOARD or CONTROLLER_TRACKER) on ctrl_state[b] sets cmd[b] at each sample."""
     n_imu = int(consts[_N_IMU])
     physics_hz = int(consts[_PHYSICS_HZ])
     for b in range(body.shape[0]):
@@ -319,12 +365,72 @@ def _fly(body, rotor, aux, coef, consts, imu_bias, imu_matrix, imu_temp, imu_ela
             elif r == 0:
                 _sample(b, body, rotor, aux, consts, imu_bias, imu_matrix, imu_temp, imu_elapsed, imu_rotor,
                         noise[b, s], out_imu[b, s], out_truth[b, s])
-                if onboard:
-                    _onboard_step(onboard_state[b], onboard_consts, step / physics_hz, out_imu[b, s], cmd[b])
+                if ctrl_kind == CONTROLLER_ONBOARD:
+                    _onboard_step(ctrl_state[b], ctrl_consts, step / physics_hz, out_imu[b, s], cmd[b])
+                elif ctrl_kind == CONTROLLER_TRACKER:
+                    _track_step(ctrl_state[b], ctrl_consts, ctrl_table, consts[_IMU_RATE], step / physics_hz,
+                                out_truth[b, s], out_imu[b, s], cmd[b])
                 s += 1
             for j in range(7):
                 out_pose[b, k, j] = body[b, j]
         n_samples[b] = s
+
+
+# Which compiled controller commands the motors in a core run (FlightCore.fly's `controller`).
+CONTROLLER_NONE, CONTROLLER_ONBOARD, CONTROLLER_TRACKER = 0, 1, 2
+
+
+@dataclass
+class CompiledController:
+    """A controller flown inside the core: kind (CONTROLLER_ONBOARD: envs.onboard.OnboardLoop; CONTROLLER_TRACKER:
+    envs.controller.SetpointTracker), its state rows (B, ONBOARD_DIM) (advanced in place), constants
+    (ONBOARD_CONSTS,) and, for the tracker, its setpoint table (K, SETPOINT_DIM) at the IMU rate."""
+
+    kind: int
+    state: np.ndarray
+    constants: np.ndarray
+    table: np.ndarray | None = None
+
+
+def cascade_constants(ctrl: Any, dt: float) -> np.ndarray:
+    """(ONBOARD_CONSTS,) with the OC_ fields of a CascadedController ctrl (gains, limits, vehicle, mixer) and the
+    control period dt [s]; the onboard loop's own fields are left zero."""
+    c = np.zeros(ONBOARD_CONSTS)
+    cfg, prm = ctrl.config, ctrl.params
+    c[OC_DT] = dt
+    for name, at in (("pos_kp", OC_POS_KP), ("vel_kp", OC_VEL_KP), ("vel_ki", OC_VEL_KI), ("vel_kd", OC_VEL_KD),
+                     ("att_kp", OC_ATT_KP), ("rate_max_rad_s", OC_RATE_MAX), ("rate_kp", OC_RATE_KP),
+                     ("rate_ki", OC_RATE_KI), ("rate_kd", OC_RATE_KD)):
+        c[at:at + 3] = getattr(cfg, name)
+    c[OC_VEL_INT_LIM], c[OC_VEL_MAX], c[OC_RATE_INT_LIM] = cfg.vel_int_limit, cfg.vel_max_mps, cfg.rate_int_limit
+    c[OC_MASS], c[OC_WEIGHT], c[OC_TAN_TILT] = prm.mass_kg, ctrl._weight, ctrl._tan_tilt
+    c[OC_F_MIN], c[OC_F_MAX] = ctrl._f_min, ctrl._f_max
+    c[OC_INERTIA:OC_INERTIA + 3] = prm.inertia_kg_m2
+    c[OC_MIX:OC_MIX + 16] = np.array(ctrl._mix_rows).reshape(16)
+    c[OC_MAX_W2] = ctrl._max_w2
+    return c
+
+
+def cascade_state(ctrl: Any, row: np.ndarray) -> None:
+    """Write a CascadedController's memories (integrators, previous errors) into a state row's OB_ columns."""
+    row[OB_VEL_INT:OB_VEL_INT + 3] = ctrl._vel_int
+    row[OB_RATE_INT:OB_RATE_INT + 3] = ctrl._rate_int
+    if ctrl._prev_vel_err is not None:
+        row[OB_PREV_VEL_ERR:OB_PREV_VEL_ERR + 3] = ctrl._prev_vel_err
+        row[OB_HAS_PREV_VEL_ERR] = 1.0
+    if ctrl._prev_omega is not None:
+        row[OB_PREV_OMEGA:OB_PREV_OMEGA + 3] = ctrl._prev_omega
+        row[OB_HAS_PREV_OMEGA] = 1.0
+
+
+def load_cascade_state(ctrl: Any, r: list[float]) -> None:
+    """Take a CascadedController's memories back from a state row (as a list of floats)."""
+    ctrl._vel_int = tuple(r[OB_VEL_INT:OB_VEL_INT + 3])
+    ctrl._rate_int = tuple(r[OB_RATE_INT:OB_RATE_INT + 3])
+    if r[OB_HAS_PREV_VEL_ERR]:
+        ctrl._prev_vel_err = tuple(r[OB_PREV_VEL_ERR:OB_PREV_VEL_ERR + 3])
+    if r[OB_HAS_PREV_OMEGA]:
+        ctrl._prev_omega = tuple(r[OB_PREV_OMEGA:OB_PREV_OMEGA + 3])
 
 
 def _consts(quad: QuadrotorParams, imu: ImuConfig, air: AirConfig, physics_hz: int) -> np.ndarray:
@@ -419,10 +525,11 @@ class FlightCore:
         self.imu_rotor[env] = (imu._rotor_amp[0], imu._rotor_phase[0], imu._rotor_axial_phase[0])
 
     def state(self, env: int) -> QuadState:
-        """The true state of env now: position, attitude, world velocity, body rate (copies)."""
+        """The true state of env now: position, attitude (as pybullet reports it, `_reported_quat`), world velocity,
+        body rate (copies)."""
         b = self.body[env]
         q = b[QUAT]
-        return QuadState(b[POS].copy(), q.copy(), b[VEL].copy(),
+        return QuadState(b[POS].copy(), np.array(_reported_quat(q[0], q[1], q[2], q[3])), b[VEL].copy(),
                          np.array(_to_body(q[0], q[1], q[2], q[3], b[10], b[11], b[12])))
 
     def set_air(self, env: int, air: np.ndarray, drag_airspeed_body: np.ndarray) -> None:
@@ -445,14 +552,13 @@ class FlightCore:
         return out
 
     def fly(self, cmd: np.ndarray, step0: np.ndarray, n_steps: int, sample_first: np.ndarray,
-            noise: np.ndarray, onboard: tuple[np.ndarray, np.ndarray] | None = None
+            noise: np.ndarray, controller: "CompiledController | None" = None
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Advance every env by n_steps physics steps from its current step step0 (B,) (int; the step after the
         last one flown), the motors commanded cmd (B, 4) [rpm] throughout; sample_first (B,) bool takes an IMU
         sample at step0 before stepping (a flight's first). noise (B, S, 15): the draws of the S samples the run
-        takes at most (FlightCore.draw_noise). onboard: (state rows (B, ONBOARD_DIM), constants) of the compiled
-        onboard loop (envs.onboard.OnboardLoop.compiled_state), which then commands the motors at every sample
-        (cmd is updated in place; the state rows too); None: cmd holds over the run.
+        takes at most (FlightCore.draw_noise). controller: a compiled controller (CompiledController) that then
+        commands the motors at every sample (cmd is updated in place, and its state rows); None: cmd holds.
 
         Returns (imu (B, S, 6) gyro [rad/s], acc [m/s^2]; truth (B, S, 13) at each sample: pos, quat, vel (world),
         body rate (body); pose (B, n_steps, 7) pos and quat after each step; count (B,) samples taken)."""
@@ -465,13 +571,16 @@ class FlightCore:
         out_truth = np.empty((b, s, TRUTH_DIM))
         out_pose = np.empty((b, n_steps, 7))
         count = np.zeros(b, dtype=np.int64)
-        on = onboard is not None
-        ob_state, ob_consts = onboard if on else (np.zeros((b, ONBOARD_DIM)), np.zeros(ONBOARD_CONSTS))
+        if controller is None:
+            kind, ob_state, ob_consts, table = CONTROLLER_NONE, np.zeros((b, ONBOARD_DIM)), _NO_CONSTS, _NO_TABLE
+        else:
+            kind, ob_state, ob_consts = controller.kind, controller.state, controller.constants
+            table = _NO_TABLE if controller.table is None else controller.table
         _fly(self.body, self.rotor, self.aux, self.coef, self.consts, self.imu_bias, self.imu_matrix, self.imu_temp,
              self.imu_elapsed, self.imu_rotor, cmd,
              self.hold, np.ascontiguousarray(step0, dtype=np.int64), int(n_steps),
              np.ascontiguousarray(sample_first, dtype=np.bool_), np.ascontiguousarray(noise, dtype=np.float64),
-             out_imu, out_truth, out_pose, count, on, ob_state, ob_consts)
+             out_imu, out_truth, out_pose, count, kind, ob_state, ob_consts, table)
         return out_imu, out_truth, out_pose, count
 
 
@@ -482,13 +591,13 @@ def samples_in(step0: int, n_steps: int, steps_per_imu: int) -> int:
 
 # -- the onboard loop (envs.onboard.OnboardLoop at each IMU sample), compiled ------------------------------------
 # Columns of an onboard state row (B, ONBOARD_DIM): the attitude filter, the velocity filter, the cascade's
-# memories, the reference shaper and the frame's setpoint and state-source estimate (OnboardLoop.compiled_state).
+# memories, the reference shaper and the frame's setpoint and state-source estimate (OnboardLoop.compiled).
 (OB_Q, OB_BIAS, OB_VEL_F, OB_DPOS, OB_F_SUM, OB_F_N, OB_ACC_OFF, OB_RPM_SUM, OB_VEL_INT, OB_RATE_INT,
  OB_PREV_VEL_ERR, OB_HAS_PREV_VEL_ERR, OB_PREV_OMEGA, OB_HAS_PREV_OMEGA, OB_VEL_REF, OB_ACC_REF, OB_POS_SP,
  OB_HAS_POS_SP, OB_VEL_SP, OB_YAW_SP0, OB_YAW_RATE, OB_T, OB_POS, OB_VEL) = (
     0, 4, 7, 10, 13, 15, 16, 19, 20, 23, 26, 29, 30, 33, 34, 37, 40, 43, 44, 47, 48, 49, 50, 53)
 ONBOARD_DIM = 56
-# Indices of the onboard constants (OnboardLoop.compiled_constants).
+# Indices of the compiled controllers' constants (cascade_constants, OnboardLoop.compiled).
 (OC_KP, OC_KI, OC_TRUST_LO, OC_TRUST_HI, OC_DT, OC_IMU_PROP, OC_SHAPING, OC_REF_OMEGA, OC_MAX_JERK, OC_MAX_ACC,
  OC_POS_KP, OC_VEL_KP, OC_VEL_KI, OC_VEL_KD, OC_VEL_INT_LIM, OC_VEL_MAX, OC_ATT_KP, OC_RATE_MAX,
  OC_RATE_KP, OC_RATE_KI, OC_RATE_KD, OC_RATE_INT_LIM, OC_MASS, OC_WEIGHT, OC_TAN_TILT, OC_F_MIN, OC_F_MAX,
@@ -600,16 +709,21 @@ def _onboard_step(st, oc, t, gyro_acc, cmd):
     else:
         ffx = ffy = ffz = 0.0
         if has_pos:
-            cx = oc[OC_POS_KP] * (st[OB_POS_SP] - px) + st[OB_VEL_SP]
-            cy = oc[OC_POS_KP + 1] * (st[OB_POS_SP + 1] - py) + st[OB_VEL_SP + 1]
-            cz = oc[OC_POS_KP + 2] * (st[OB_POS_SP + 2] - pz) + st[OB_VEL_SP + 2]
-            speed = math.sqrt(cx * cx + cy * cy + cz * cz)
-            if speed > oc[OC_VEL_MAX]:
-                s = oc[OC_VEL_MAX] / speed
-                cx, cy, cz = cx * s, cy * s, cz * s
+            cx, cy, cz = _position_command(oc, st[OB_POS_SP], st[OB_POS_SP + 1], st[OB_POS_SP + 2], st[OB_VEL_SP],
+                                           st[OB_VEL_SP + 1], st[OB_VEL_SP + 2], px, py, pz)
         else:
             cx, cy, cz = st[OB_VEL_SP], st[OB_VEL_SP + 1], st[OB_VEL_SP + 2]
 
+    st[OB_RPM_SUM] = _cascade(st, oc, dt, vx, vy, vz, qx, qy, qz, qw, gx, gy, gz, cx, cy, cz, ffx, ffy, ffz, yaw_sp,
+                              st[OB_YAW_RATE], cmd)
+
+
+@numba.njit(cache=True, nogil=True)
+def _cascade(st, oc, dt, vx, vy, vz, qx, qy, qz, qw, gx, gy, gz, cx, cy, cz, ffx, ffy, ffz, yaw_sp, yaw_rate, cmd):
+    """CascadedController.compute from its velocity command (cx, cy, cz) [m/s] on: the velocity PID with the
+    acceleration feed-forward ff [m/s^2], the thrust vector and desired attitude at yaw_sp [rad], the attitude and
+    body-rate loops (yaw_rate [rad/s] feed-forward) and the mixer; the memories in st's OB_ columns, the rpm
+    command into cmd (4,); returns the command's sum [rpm]."""
     # velocity PID -> acceleration command (CascadedController.compute)
     ex, ey, ez = cx - vx, cy - vy, cz - vz
     lim = oc[OC_VEL_INT_LIM]
@@ -654,7 +768,7 @@ def _onboard_step(st, oc, t, gyro_acc, cmd):
         r02 * xx + r12 * xy + r22 * xz, r02 * yx + r12 * yy + r22 * yz, r02 * zx + r12 * zy + r22 * zz)
 
     # attitude P -> body-rate command, body-rate PID (D on the gyro) -> torque J alpha + w x J w
-    ff = st[OB_YAW_RATE]
+    ff = yaw_rate
     cx = _clip(oc[OC_ATT_KP] * ex + ff * r20, oc[OC_RATE_MAX])
     cy = _clip(oc[OC_ATT_KP + 1] * ey + ff * r21, oc[OC_RATE_MAX + 1])
     cz = _clip(oc[OC_ATT_KP + 2] * ez + ff * r22, oc[OC_RATE_MAX + 2])
@@ -704,4 +818,40 @@ def _onboard_step(st, oc, t, gyro_acc, cmd):
         w2 = top if w2 > top else (w2 if w2 > 0.0 else 0.0)
         cmd[i] = math.sqrt(w2)
         total += cmd[i]
-    st[OB_RPM_SUM] = total
+    return total
+
+
+@numba.njit(cache=True, nogil=True)
+def _position_command(oc, tx, ty, tz, fx, fy, fz, px, py, pz):
+    """The cascade's position loop: pos_kp (target - pos) + the velocity feed-forward, its norm bounded by
+    vel_max_mps (CascadedController.compute with a position setpoint)."""
+    cx = oc[OC_POS_KP] * (tx - px) + fx
+    cy = oc[OC_POS_KP + 1] * (ty - py) + fy
+    cz = oc[OC_POS_KP + 2] * (tz - pz) + fz
+    speed = math.sqrt(cx * cx + cy * cy + cz * cz)
+    if speed > oc[OC_VEL_MAX]:
+        s = oc[OC_VEL_MAX] / speed
+        cx, cy, cz = cx * s, cy * s, cz * s
+    return cx, cy, cz
+
+
+# Columns of a setpoint table row (SetpointTracker): position [m], velocity [m/s], acceleration [m/s^2] (world),
+# yaw [rad], yaw rate [rad/s].
+SETPOINT_DIM = 11
+
+
+@numba.njit(cache=True, nogil=True)
+def _track_step(st, oc, table, rate_hz, t, truth, gyro_acc, cmd):
+    """One IMU sample of envs.controller.SetpointTracker: the cascade on the true position, velocity and attitude
+    truth (13,) and the gyro, towards the table's row nearest t [s] at rate_hz; the rpm command into cmd (4,)."""
+    last = table.shape[0] - 1
+    k = min(max(int(round(t * rate_hz)), 0), last)
+    sp = table[k]
+    cx, cy, cz = _position_command(oc, sp[0], sp[1], sp[2], sp[3], sp[4], sp[5], truth[0], truth[1], truth[2])
+    st[OB_RPM_SUM] = _cascade(st, oc, oc[OC_DT], truth[7], truth[8], truth[9], truth[3], truth[4], truth[5],
+                              truth[6], gyro_acc[0], gyro_acc[1], gyro_acc[2], cx, cy, cz, sp[6], sp[7], sp[8],
+                              sp[9], sp[10], cmd)
+
+
+_NO_CONSTS = np.zeros(ONBOARD_CONSTS)  # the kernels' arguments of a run without a compiled controller
+_NO_TABLE = np.zeros((1, SETPOINT_DIM))

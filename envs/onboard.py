@@ -49,10 +49,12 @@ from typing import Any
 
 import numpy as np
 
+from envs import flight_core as fc
 from envs.attitude import AttitudeConfig, AttitudeFilter
 from envs.quadrotor import RPM_TO_RAD_S, QuadrotorParams
 from envs.rotations import quat_to_yaw, rotate_to_body, rotate_to_world, yaw_to_quat
 from envs.controller import CascadedController, ControllerConfig, Setpoint
+from envs.flight_core import CompiledController
 from estimator.constants import GRAVITY_MPS2
 
 ACTION_MODES = ("velocity", "position")
@@ -273,12 +275,10 @@ class OnboardLoop:
 
         return imu_rest_offset(np.stack(self._rest_imu))[3:].tolist()
 
-    def compiled_state(self) -> np.ndarray | None:
-        """This loop's state as a row (ONBOARD_DIM,) for the compiled onboard step (envs.flight_core), which flies
-        a whole frame in one call; None while the attitude filter calibrates (that stays with `__call__`).
-        `load_compiled_state` takes the row back after the frame."""
-        from envs import flight_core as fc
-
+    def compiled(self) -> CompiledController | None:
+        """This loop for the compiled flight core (envs.flight_core), which flies a whole frame in one call: its
+        state row, constants and kind; None while the attitude filter calibrates (that stays with `__call__`).
+        `load_compiled` takes the advanced state back after the frame."""
         if bool(self.filter.calibrating[0]):
             return None
         if self.velocity_filter.imu_propagation and self._acc_off is None:
@@ -293,15 +293,7 @@ class OnboardLoop:
         if self._acc_off is not None:
             row[fc.OB_ACC_OFF:fc.OB_ACC_OFF + 3] = self._acc_off
         row[fc.OB_RPM_SUM] = self._rpm_sum
-        ctrl = self.controller
-        row[fc.OB_VEL_INT:fc.OB_VEL_INT + 3] = ctrl._vel_int
-        row[fc.OB_RATE_INT:fc.OB_RATE_INT + 3] = ctrl._rate_int
-        if ctrl._prev_vel_err is not None:
-            row[fc.OB_PREV_VEL_ERR:fc.OB_PREV_VEL_ERR + 3] = ctrl._prev_vel_err
-            row[fc.OB_HAS_PREV_VEL_ERR] = 1.0
-        if ctrl._prev_omega is not None:
-            row[fc.OB_PREV_OMEGA:fc.OB_PREV_OMEGA + 3] = ctrl._prev_omega
-            row[fc.OB_HAS_PREV_OMEGA] = 1.0
+        fc.cascade_state(self.controller, row)
         row[fc.OB_VEL_REF:fc.OB_VEL_REF + 3] = self._vel_ref
         row[fc.OB_ACC_REF:fc.OB_ACC_REF + 3] = self._acc_ref
         if self._pos_sp is not None:
@@ -311,13 +303,20 @@ class OnboardLoop:
         row[fc.OB_YAW_SP0], row[fc.OB_YAW_RATE], row[fc.OB_T] = self._yaw_sp0, self._yaw_rate, self._t
         row[fc.OB_POS:fc.OB_POS + 3] = self._pos
         row[fc.OB_VEL:fc.OB_VEL + 3] = self._vel
-        return row
+        if self._compiled_consts is None:
+            c = fc.cascade_constants(self.controller, self.dt)
+            att, act = self.filter.config, self.action_config
+            c[fc.OC_KP], c[fc.OC_KI] = att.kp, att.ki
+            c[fc.OC_TRUST_LO], c[fc.OC_TRUST_HI] = att.acc_trust_lo * GRAVITY_MPS2, att.acc_trust_hi * GRAVITY_MPS2
+            c[fc.OC_IMU_PROP] = float(self.velocity_filter.imu_propagation)
+            c[fc.OC_SHAPING], c[fc.OC_REF_OMEGA] = float(act.reference_shaping), act.reference_omega_rad_s
+            c[fc.OC_MAX_JERK], c[fc.OC_MAX_ACC] = act.max_jerk_mps3, act.max_accel_mps2
+            self._compiled_consts = c
+        return fc.CompiledController(fc.CONTROLLER_ONBOARD, row[None], self._compiled_consts)
 
-    def load_compiled_state(self, row: np.ndarray) -> None:
-        """Take back the state row the compiled onboard step advanced (from `compiled_state`)."""
-        from envs import flight_core as fc
-
-        r = row.tolist()
+    def load_compiled(self, compiled: CompiledController) -> None:
+        """Take back the state the compiled onboard step advanced (from `compiled`)."""
+        r = compiled.state[0].tolist()
         self.filter.quat = np.array([r[fc.OB_Q:fc.OB_Q + 4]])
         self.filter.bias = np.array([r[fc.OB_BIAS:fc.OB_BIAS + 3]])
         self._vel_f = r[fc.OB_VEL_F:fc.OB_VEL_F + 3]
@@ -325,43 +324,9 @@ class OnboardLoop:
         self._f_sum = r[fc.OB_F_SUM:fc.OB_F_SUM + 2]
         self._f_n = int(r[fc.OB_F_N])
         self._rpm_sum = r[fc.OB_RPM_SUM]
-        ctrl = self.controller
-        ctrl._vel_int = tuple(r[fc.OB_VEL_INT:fc.OB_VEL_INT + 3])
-        ctrl._rate_int = tuple(r[fc.OB_RATE_INT:fc.OB_RATE_INT + 3])
-        if r[fc.OB_HAS_PREV_VEL_ERR]:
-            ctrl._prev_vel_err = tuple(r[fc.OB_PREV_VEL_ERR:fc.OB_PREV_VEL_ERR + 3])
-        if r[fc.OB_HAS_PREV_OMEGA]:
-            ctrl._prev_omega = tuple(r[fc.OB_PREV_OMEGA:fc.OB_PREV_OMEGA + 3])
+        fc.load_cascade_state(self.controller, r)
         self._vel_ref = np.array(r[fc.OB_VEL_REF:fc.OB_VEL_REF + 3])
         self._acc_ref = np.array(r[fc.OB_ACC_REF:fc.OB_ACC_REF + 3])
-
-    @property
-    def compiled_constants(self) -> np.ndarray:
-        """(ONBOARD_CONSTS,) the gains, limits and vehicle constants of the compiled onboard step."""
-        if self._compiled_consts is None:
-            from envs import flight_core as fc
-
-            c = np.zeros(fc.ONBOARD_CONSTS)
-            att, act, ctl = self.filter.config, self.action_config, self.controller.config
-            ctrl, prm = self.controller, self._params
-            c[fc.OC_KP], c[fc.OC_KI] = att.kp, att.ki
-            c[fc.OC_TRUST_LO], c[fc.OC_TRUST_HI] = att.acc_trust_lo * GRAVITY_MPS2, att.acc_trust_hi * GRAVITY_MPS2
-            c[fc.OC_DT], c[fc.OC_IMU_PROP] = self.dt, float(self.velocity_filter.imu_propagation)
-            c[fc.OC_SHAPING], c[fc.OC_REF_OMEGA] = float(act.reference_shaping), act.reference_omega_rad_s
-            c[fc.OC_MAX_JERK], c[fc.OC_MAX_ACC] = act.max_jerk_mps3, act.max_accel_mps2
-            for name, at in (("pos_kp", fc.OC_POS_KP), ("vel_kp", fc.OC_VEL_KP), ("vel_ki", fc.OC_VEL_KI),
-                             ("vel_kd", fc.OC_VEL_KD), ("att_kp", fc.OC_ATT_KP), ("rate_max_rad_s", fc.OC_RATE_MAX),
-                             ("rate_kp", fc.OC_RATE_KP), ("rate_ki", fc.OC_RATE_KI), ("rate_kd", fc.OC_RATE_KD)):
-                c[at:at + 3] = getattr(ctl, name)
-            c[fc.OC_VEL_INT_LIM], c[fc.OC_VEL_MAX], c[fc.OC_RATE_INT_LIM] = (ctl.vel_int_limit, ctl.vel_max_mps,
-                                                                             ctl.rate_int_limit)
-            c[fc.OC_MASS], c[fc.OC_WEIGHT], c[fc.OC_TAN_TILT] = prm.mass_kg, ctrl._weight, ctrl._tan_tilt
-            c[fc.OC_F_MIN], c[fc.OC_F_MAX] = ctrl._f_min, ctrl._f_max
-            c[fc.OC_INERTIA:fc.OC_INERTIA + 3] = prm.inertia_kg_m2
-            c[fc.OC_MIX:fc.OC_MIX + 16] = np.array(ctrl._mix_rows).reshape(16)
-            c[fc.OC_MAX_W2] = ctrl._max_w2
-            self._compiled_consts = c
-        return self._compiled_consts
 
     @property
     def filtered_velocity(self) -> np.ndarray:

@@ -11,7 +11,8 @@ the world: the scene, the drone's collision body (placed at every IMU sample, wh
 at every frame with its velocities), the ToF reference caster and rendering. `dynamics="pybullet"`, which has
 pybullet integrate the body (envs.quadrotor.Quadrotor.apply before each stepSimulation) and envs.imu.Imu sample
 it, is the core's test oracle (tests/test_flight_core.py), not a product setting. A controller with a compiled
-form (envs.onboard.OnboardLoop.compiled_state) flies each frame inside the core in one call; any other controller
+form (`compiled()`: envs.onboard.OnboardLoop, envs.controller.SetpointTracker) flies each frame inside the core
+in one call; any other controller
 is called at every IMU sample between the core's runs. Contacts end a flight
 (`Frame.crashed`, latched): the core applies no contact response, so after a crash the body flies on through the
 obstacle, where the oracle's would bounce; every user of a flight stops or resets it at its crash.
@@ -318,17 +319,16 @@ class Simulation:
         ctrl_truth = state if self._controller_truth is None else self._controller_truth
         self._rpm_cmd = np.asarray(controller(self.time, sample[:3], sample[3:], ctrl_truth), dtype=np.float64).tolist()
 
-    def _fly_compiled(self, n_steps: int, onboard: Any, row: np.ndarray, poses: np.ndarray | None) -> None:
-        """Fly n_steps physics steps in one core call with the onboard loop compiled in (OnboardLoop.compiled_state
-        gave its state row); the samples' stream, log and contacts follow, sample by sample."""
+    def _fly_compiled(self, n_steps: int, controller: Any, compiled: Any, poses: np.ndarray | None) -> None:
+        """Fly n_steps physics steps in one core call with the controller compiled in (its `compiled()`, an
+        envs.flight_core.CompiledController); the samples' stream, log and contacts follow, sample by sample."""
         n_imu, hz = self.config.steps_per_imu, self.config.physics_hz
         core = self.core
         noise = core.draw_noise(self.rng, samples_in(self._step, n_steps, n_imu))
         cmd = np.array([self._rpm_cmd], dtype=np.float64)
-        state = row[None].copy()
         imu, truth, pose, count = core.fly(cmd, np.array([self._step]), n_steps, np.zeros(1, dtype=bool),
-                                           noise[None], onboard=(state, onboard.compiled_constants))
-        onboard.load_compiled_state(state[0])
+                                           noise[None], controller=compiled)
+        controller.load_compiled(compiled)
         if poses is not None:
             poses[:] = pose[0]
         first = (self._step // n_imu + 1) * n_imu  # the run's first sample step
@@ -368,12 +368,13 @@ class Simulation:
         cfg = self.config
         view_steps = self._draw_view_steps()
         poses = np.empty((n_steps, 7)) if view_steps is not None else None
-        # An onboard loop with a compiled form (envs.onboard.OnboardLoop) flies the frame in one core call.
-        row = controller.compiled_state() if hasattr(controller, "compiled_state") else None
-        if row is None:
+        # A controller with a compiled form (envs.onboard.OnboardLoop, envs.controller.SetpointTracker) flies the
+        # frame in one core call.
+        compiled = controller.compiled() if hasattr(controller, "compiled") else None
+        if compiled is None:
             self._fly_core(n_steps, controller, poses=poses)
         else:
-            self._fly_compiled(n_steps, controller, row, poses)
+            self._fly_compiled(n_steps, controller, compiled, poses)
         self._frame += 1
         truth = self.core.state(0)
         # pybullet's body follows the core's at every frame, velocities included (renderers, readers of the world).

@@ -94,7 +94,7 @@ def _closed_loop_episode(monkeypatch, dynamics, realism, steps, source="ground_t
 
     monkeypatch.setattr(envs.flights, "Simulation", functools.partial(Simulation, dynamics=dynamics))
     if not compiled_loop:
-        monkeypatch.setattr(OnboardLoop, "compiled_state", lambda self: None)
+        monkeypatch.setattr(OnboardLoop, "compiled", lambda self: None)
     env = WaypointsEnv(state_source=source, scene="office", realism=realism, action_mode=mode,
                        flight_config=FlightConfig(action=ActionConfig(reference_shaping=shaping)))
     try:
@@ -182,3 +182,33 @@ def test_the_core_is_reproducible_and_keeps_the_world_body_in_step():
 def test_unknown_dynamics_is_rejected():
     with pytest.raises(ValueError, match="dynamics"):
         Simulation("empty_room", 0, dynamics="mujoco")
+
+
+def test_a_recorded_flight_is_the_oracles_on_the_compiled_setpoint_tracker():
+    # The collector's motion-capture controller (envs.controller.SetpointTracker, compiled into the core) against
+    # the Python one on the oracle: a 20 s random flight in the office on every realism term. It turns through
+    # several half turns, where pybullet's reported quaternion changes sign (flight_core._reported_quat).
+    from policies.trajectories import make_trajectory
+    from tio_gym.collect import FlightJob, record_flight
+
+    cfg = sim_config("flight")
+    job = FlightJob("office", "random", 0, 20.0)
+    runs = {}
+    for dynamics in ("pybullet", "core"):
+        with Simulation("office", 0, cfg, dynamics=dynamics) as sim:
+            traj = make_trajectory("random", sim.scene, np.random.default_rng(0), duration_s=20.0)
+            rec = record_flight(sim, traj, job, cfg, 0, 20.0)
+            assert rec is not None
+            runs[dynamics] = (sim.log.arrays(), rec)
+    (oracle, oracle_rec), (core, core_rec) = runs["pybullet"], runs["core"]
+    assert (oracle["quat"][:, 3] < 0).any() and (oracle["quat"][:, 3] > 0).any()
+    np.testing.assert_allclose(core["pos"], oracle["pos"], rtol=0, atol=1e-3)  # m, closed loop
+    np.testing.assert_allclose(core["quat"], oracle["quat"], rtol=0, atol=1e-9)  # the reported sign too
+    np.testing.assert_allclose(core["acc"], oracle["acc"], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(core["gyro"], oracle["gyro"], rtol=0, atol=1e-5)
+    # the recorded sequence: frames, ToF and windows as the oracle's
+    np.testing.assert_array_equal(core_rec.frame_t, oracle_rec.frame_t)
+    np.testing.assert_allclose(core_rec.frame_quat, oracle_rec.frame_quat, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(core_rec.frame_imu, oracle_rec.frame_imu, rtol=0, atol=1e-4)
+    np.testing.assert_array_equal(core_rec.status, oracle_rec.status)
+    assert np.abs(core_rec.range_mm.astype(int) - oracle_rec.range_mm.astype(int)).max() <= 1  # mm

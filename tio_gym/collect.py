@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from envs.scenes import SCENE_NAMES
 from envs.simulation import SimConfig, Simulation
-from envs.controller import CascadedController, ControllerConfig, Setpoint
+from envs.controller import ControllerConfig, SetpointTracker
 from policies.trajectories import TRAJECTORY_KINDS, make_trajectory
 from tio_gym import __version__
 from tio_gym.backend import check_backend, run_items
@@ -151,22 +151,13 @@ def record_flight(sim: Simulation, traj: Any, job: FlightJob, config: SimConfig,
                   duration_s: float) -> FlightRecord | None:
     """Fly `traj` for `duration_s` [s] on ground truth (motion-capture lab: position, velocity and attitude
     from the truth, body rates from the gyro) and return the record, or None if the drone crashed."""
-    ctrl = CascadedController(config.quad, ControllerConfig())
     rate = config.imu.rate_hz
-    dt = 1.0 / rate
     # The setpoints at every control time, sampled in one vectorised call (per-call sampling cost a third
-    # of the simulation's time, measured).
-    sp = traj.sample(np.arange(int(np.ceil(duration_s * rate)) + 2) * dt)
-    # As Python floats: the controller works on floats, and numpy views cost more than the arithmetic.
-    pos, vel, acc_ff = sp.pos.tolist(), sp.vel.tolist(), sp.acc.tolist()
-    yaw, yaw_rate = sp.yaw.tolist(), sp.yaw_rate.tolist()
-    last = len(yaw) - 1
-
-    def controller(t: float, gyro: np.ndarray, acc: np.ndarray, truth: Any) -> np.ndarray:
-        k = min(max(int(round(t * rate)), 0), last)
-        target = Setpoint(pos=pos[k], vel=vel[k], acc=acc_ff[k], yaw=yaw[k], yaw_rate=yaw_rate[k])
-        # Motion-capture lab: position, velocity and attitude from the truth, body rates from the gyro.
-        return ctrl.compute(truth.pos, truth.vel, truth.quat, gyro, target, dt)
+    # of the simulation's time, measured). Motion-capture lab: position, velocity and attitude from the truth,
+    # body rates from the gyro (SetpointTracker, which the flight core flies compiled).
+    sp = traj.sample(np.arange(int(np.ceil(duration_s * rate)) + 2) * (1.0 / rate))
+    table = np.column_stack([sp.pos, sp.vel, sp.acc, sp.yaw, sp.yaw_rate])
+    controller = SetpointTracker(config.quad, table, rate, ControllerConfig())
 
     start = traj.sample(0.0)
     n_frames = int(round(duration_s * config.tof_hz)) + 1
