@@ -179,9 +179,21 @@ def test_the_core_is_reproducible_and_keeps_the_world_body_in_step():
         np.testing.assert_array_equal(logs[0][key], logs[1][key])
 
 
-def test_unknown_dynamics_is_rejected():
+def test_unknown_dynamics_and_bad_core_inputs_are_rejected():
+    from envs.controller import SetpointTracker
+    from envs.flight_core import FlightCore
+
     with pytest.raises(ValueError, match="dynamics"):
         Simulation("empty_room", 0, dynamics="mujoco")
+    cfg = sim_config("datasheet")
+    core = FlightCore(cfg.quad, cfg.imu, cfg.air, cfg.physics_hz)
+    with pytest.raises(ValueError, match="cmd"):  # the command is updated in place: a float64 (B, 4) array
+        core.fly(np.zeros((1, 4), dtype=np.float32), np.zeros(1, dtype=np.int64), 3, np.zeros(1, dtype=bool),
+                 np.zeros((1, 1, 15)))
+    with pytest.raises(ValueError, match="num_envs"):
+        FlightCore(cfg.quad, cfg.imu, cfg.air, cfg.physics_hz, num_envs=0)
+    with pytest.raises(ValueError, match="setpoints"):
+        SetpointTracker(cfg.quad, np.zeros((5, 10)), 200.0)
 
 
 def test_a_recorded_flight_is_the_oracles_on_the_compiled_setpoint_tracker():
