@@ -294,8 +294,9 @@ class SetpointTracker:
         fc.cascade_state(self.controller, row)
         return fc.CompiledController(fc.CONTROLLER_TRACKER, row[None], self._consts, self.table)
 
-    def load_compiled(self, compiled: Any) -> None:
-        """Take back the cascade's memories the compiled run advanced (from `compiled`)."""
+    def load_compiled(self, compiled: Any, samples: np.ndarray) -> None:
+        """Take back the cascade's memories the compiled run advanced (from `compiled`); the run's IMU samples
+        (n, 6) are not kept (the tracker reads only each sample's gyro, in the run)."""
         from envs import flight_core as fc
 
         fc.load_cascade_state(self.controller, compiled.state[0].tolist())

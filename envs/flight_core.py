@@ -30,11 +30,13 @@ which stays in the code as this core's test oracle (`Simulation(dynamics="pybull
   firmware's Butterworth filters, the bias random walk and saturation; then the air velocity's Gauss-Markov
   step. The white noise, random walk and air draws come in from the caller (`noise`), drawn from the
   flight's generator in the order the oracle draws them, so a seed flies the same flight on both paths.
-- Onboard loop (optional, `fly(onboard=...)`): envs.onboard.OnboardLoop's per-sample work after its start-up
-  calibration, the Mahony filter (envs.attitude), the velocity filter's IMU propagation or the held source
-  velocity, the reference shaper, the cascade and the mixer (envs.controller), commands the motors at each
-  sample, so a whole frame is one call. Its frame-rate work (the action, the state source's update, the
-  velocity filter's correction) stays in Python, between calls; the Python loop is this part's test oracle.
+- Controllers (optional, `fly(controller=...)`, a CompiledController): envs.onboard.OnboardLoop's per-sample
+  work (the start-up calibration's gyro mean and hover hold, the Mahony filter of envs.attitude, the velocity
+  filter's IMU propagation or the held source velocity, the reference shaper, the cascade and the mixer of
+  envs.controller), or envs.controller.SetpointTracker's (the cascade on the truth towards a setpoint table),
+  commands the motors at each sample, so a whole frame, or the whole start-up, is one call. The onboard loop's
+  frame-rate work (the action, the state source's update, the velocity filter's correction) stays in Python,
+  between calls; the Python controllers are this part's test oracle.
 """
 
 from __future__ import annotations
@@ -596,14 +598,20 @@ def samples_in(step0: int, n_steps: int, steps_per_imu: int) -> int:
  OB_PREV_VEL_ERR, OB_HAS_PREV_VEL_ERR, OB_PREV_OMEGA, OB_HAS_PREV_OMEGA, OB_VEL_REF, OB_ACC_REF, OB_POS_SP,
  OB_HAS_POS_SP, OB_VEL_SP, OB_YAW_SP0, OB_YAW_RATE, OB_T, OB_POS, OB_VEL) = (
     0, 4, 7, 10, 13, 15, 16, 19, 20, 23, 26, 29, 30, 33, 34, 37, 40, 43, 44, 47, 48, 49, 50, 53)
-ONBOARD_DIM = 56
+# The start-up calibration: s left, samples so far, the still samples' accelerometer sum [m/s^2] and count, and
+# whether the accelerometer offset (OB_ACC_OFF) is known.
+OB_CALIB_LEFT, OB_CALIB_N, OB_REST_SUM, OB_REST_N, OB_HAS_ACC_OFF = 56, 57, 58, 61, 62
+ONBOARD_DIM = 63
 # Indices of the compiled controllers' constants (cascade_constants, OnboardLoop.compiled).
 (OC_KP, OC_KI, OC_TRUST_LO, OC_TRUST_HI, OC_DT, OC_IMU_PROP, OC_SHAPING, OC_REF_OMEGA, OC_MAX_JERK, OC_MAX_ACC,
  OC_POS_KP, OC_VEL_KP, OC_VEL_KI, OC_VEL_KD, OC_VEL_INT_LIM, OC_VEL_MAX, OC_ATT_KP, OC_RATE_MAX,
  OC_RATE_KP, OC_RATE_KI, OC_RATE_KD, OC_RATE_INT_LIM, OC_MASS, OC_WEIGHT, OC_TAN_TILT, OC_F_MIN, OC_F_MAX,
  OC_INERTIA, OC_MIX, OC_MAX_W2) = (
     0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 13, 16, 19, 22, 23, 24, 27, 30, 33, 36, 39, 40, 41, 42, 43, 44, 45, 48, 64)
-ONBOARD_CONSTS = 65
+# The onboard loop's start-up: the hover speed it holds [rpm] and the accelerometer's reading at rest [m/s^2]
+# (estimator.imu_calibration.IMU_AT_REST).
+OC_HOVER, OC_ACC_AT_REST = 65, 66
+ONBOARD_CONSTS = 69
 
 
 @numba.njit(cache=True, nogil=True)
@@ -641,9 +649,25 @@ def _onboard_step(st, oc, t, gyro_acc, cmd):
     and the mixer (envs.controller); the rpm command goes to cmd (4,)."""
     dt = oc[OC_DT]
     gx, gy, gz, fx, fy, fz = gyro_acc[0], gyro_acc[1], gyro_acc[2], gyro_acc[3], gyro_acc[4], gyro_acc[5]
+    ki, kp = oc[OC_KI], oc[OC_KP]
+    # The start-up calibration (AttitudeFilter.update): the gyro bias is the still samples' running mean, no
+    # integral term; the onboard loop keeps the still samples for the accelerometer offset.
+    calibrating = st[OB_CALIB_LEFT] > 1e-12
+    if calibrating:
+        if oc[OC_IMU_PROP] != 0.0:
+            st[OB_REST_SUM] += fx
+            st[OB_REST_SUM + 1] += fy
+            st[OB_REST_SUM + 2] += fz
+            st[OB_REST_N] += 1.0
+        st[OB_CALIB_N] += 1.0
+        n = st[OB_CALIB_N]
+        st[OB_BIAS] += (gx - st[OB_BIAS]) / n
+        st[OB_BIAS + 1] += (gy - st[OB_BIAS + 1]) / n
+        st[OB_BIAS + 2] += (gz - st[OB_BIAS + 2]) / n
+        st[OB_CALIB_LEFT] -= dt
+        ki = 0.0
     # Mahony (envs.attitude._mahony_step), bias from its integral term
     qx, qy, qz, qw = st[OB_Q], st[OB_Q + 1], st[OB_Q + 2], st[OB_Q + 3]
-    ki, kp = oc[OC_KI], oc[OC_KP]
     ux, uy, uz = 2.0 * (qx * qz - qw * qy), 2.0 * (qy * qz + qw * qx), 1.0 - 2.0 * (qx * qx + qy * qy)
     norm = (fx * fx + fy * fy + fz * fz) ** 0.5
     trust = ((norm > oc[OC_TRUST_LO]) and (norm < oc[OC_TRUST_HI])) * 1.0 / max(norm, 1e-9)
@@ -665,9 +689,18 @@ def _onboard_step(st, oc, t, gyro_acc, cmd):
     qx, qy, qz, qw = rx / n, ry / n, rz / n, rw / n
     st[OB_Q], st[OB_Q + 1], st[OB_Q + 2], st[OB_Q + 3] = qx, qy, qz, qw
     st[OB_BIAS], st[OB_BIAS + 1], st[OB_BIAS + 2] = bx, by, bz
+    if calibrating:  # held still: the hover speed open loop
+        for i in range(4):
+            cmd[i] = oc[OC_HOVER]
+        return
 
     # the velocity filter (OnboardLoop._propagate) or the source's velocity held over the frame
     if oc[OC_IMU_PROP] != 0.0:
+        if st[OB_HAS_ACC_OFF] == 0.0:  # the first sample after the calibration: the still samples' mean offset
+            n = st[OB_REST_N]
+            for i in range(3):
+                st[OB_ACC_OFF + i] = st[OB_REST_SUM + i] / n - oc[OC_ACC_AT_REST + i] if n > 0.0 else 0.0
+            st[OB_HAS_ACC_OFF] = 1.0
         st[OB_F_SUM] += fx
         st[OB_F_SUM + 1] += fy
         st[OB_F_N] += 1.0

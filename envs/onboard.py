@@ -277,13 +277,19 @@ class OnboardLoop:
 
     def compiled(self) -> CompiledController | None:
         """This loop for the compiled flight core (envs.flight_core), which flies a whole frame in one call: its
-        state row, constants and kind; None while the attitude filter calibrates (that stays with `__call__`).
-        `load_compiled` takes the advanced state back after the frame."""
-        if bool(self.filter.calibrating[0]):
-            return None
-        if self.velocity_filter.imu_propagation and self._acc_off is None:
+        state row, constants and kind. `load_compiled` takes the advanced state back after the run."""
+        calibrating = bool(self.filter.calibrating[0])
+        if self.velocity_filter.imu_propagation and self._acc_off is None and not calibrating:
             self._acc_off = self._rest_offset()  # what the first call after the calibration reads
         row = np.zeros(fc.ONBOARD_DIM)
+        row[fc.OB_CALIB_LEFT], row[fc.OB_CALIB_N] = self.filter._calib_left[0], self.filter._calib_n[0]
+        acc_sum = [0.0, 0.0, 0.0]
+        for sample in self._rest_imu:  # in order: the sum numpy's mean over the samples forms
+            a = sample[3:].tolist()
+            acc_sum = [acc_sum[0] + a[0], acc_sum[1] + a[1], acc_sum[2] + a[2]]
+        row[fc.OB_REST_SUM:fc.OB_REST_SUM + 3] = acc_sum
+        row[fc.OB_REST_N] = len(self._rest_imu)
+        row[fc.OB_HAS_ACC_OFF] = float(self._acc_off is not None)
         row[fc.OB_Q:fc.OB_Q + 4] = self.filter.quat[0]
         row[fc.OB_BIAS:fc.OB_BIAS + 3] = self.filter.bias[0]
         row[fc.OB_VEL_F:fc.OB_VEL_F + 3] = self._vel_f
@@ -311,12 +317,23 @@ class OnboardLoop:
             c[fc.OC_IMU_PROP] = float(self.velocity_filter.imu_propagation)
             c[fc.OC_SHAPING], c[fc.OC_REF_OMEGA] = float(act.reference_shaping), act.reference_omega_rad_s
             c[fc.OC_MAX_JERK], c[fc.OC_MAX_ACC] = act.max_jerk_mps3, act.max_accel_mps2
+            c[fc.OC_HOVER] = self._hover_rpm[0]
+            if self.velocity_filter.imu_propagation:  # the offset _rest_offset reads (torch is loaded already)
+                from estimator.imu_calibration import IMU_AT_REST
+
+                c[fc.OC_ACC_AT_REST:fc.OC_ACC_AT_REST + 3] = IMU_AT_REST[3:]
             self._compiled_consts = c
         return fc.CompiledController(fc.CONTROLLER_ONBOARD, row[None], self._compiled_consts)
 
-    def load_compiled(self, compiled: CompiledController) -> None:
-        """Take back the state the compiled onboard step advanced (from `compiled`)."""
+    def load_compiled(self, compiled: CompiledController, samples: np.ndarray) -> None:
+        """Take back the state the compiled onboard step advanced (from `compiled`) over a run whose IMU samples
+        were samples (n, 6): those of its start-up calibration join the still samples."""
         r = compiled.state[0].tolist()
+        kept = int(r[fc.OB_REST_N]) - len(self._rest_imu)
+        self._rest_imu.extend(np.array(samples[i], dtype=np.float64) for i in range(kept))
+        self.filter._calib_left[0], self.filter._calib_n[0] = r[fc.OB_CALIB_LEFT], r[fc.OB_CALIB_N]
+        if r[fc.OB_HAS_ACC_OFF] and self._acc_off is None:
+            self._acc_off = r[fc.OB_ACC_OFF:fc.OB_ACC_OFF + 3]
         self.filter.quat = np.array([r[fc.OB_Q:fc.OB_Q + 4]])
         self.filter.bias = np.array([r[fc.OB_BIAS:fc.OB_BIAS + 3]])
         self._vel_f = r[fc.OB_VEL_F:fc.OB_VEL_F + 3]

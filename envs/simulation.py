@@ -328,7 +328,7 @@ class Simulation:
         cmd = np.array([self._rpm_cmd], dtype=np.float64)
         imu, truth, pose, count = core.fly(cmd, np.array([self._step]), n_steps, np.zeros(1, dtype=bool),
                                            noise[None], controller=compiled)
-        controller.load_compiled(compiled)
+        controller.load_compiled(compiled, imu[0, :count[0]])
         if poses is not None:
             poses[:] = pose[0]
         first = (self._step // n_imu + 1) * n_imu  # the run's first sample step
