@@ -224,3 +224,39 @@ def test_a_recorded_flight_is_the_oracles_on_the_compiled_setpoint_tracker():
     np.testing.assert_allclose(core_rec.frame_imu, oracle_rec.frame_imu, rtol=0, atol=1e-4)
     np.testing.assert_array_equal(core_rec.status, oracle_rec.status)
     assert np.abs(core_rec.range_mm.astype(int) - oracle_rec.range_mm.astype(int)).max() <= 1  # mm
+
+
+def test_a_batch_of_envs_flies_as_its_envs_one_by_one():
+    from envs.flight_core import FlightCore
+    from envs.imu import Imu
+
+    cfg = sim_config("flight")
+    n, steps = 3, 120
+    rng = np.random.default_rng(7)
+    starts = rng.uniform(-1.0, 1.0, (n, 3)) + np.array([0.0, 0.0, 1.5])
+    quats = rng.standard_normal((n, 4))
+    cmds = cfg.quad.hover_rpm * (1.0 + 0.01 * rng.standard_normal((n, 4)))
+    noise = rng.standard_normal((n, steps // 3 + 1, 15))
+    step0 = np.array([0, 1, 2])  # each env at its own phase of the IMU clock
+
+    def core_of(ids):
+        core = FlightCore(cfg.quad, cfg.imu, cfg.air, cfg.physics_hz, num_envs=len(ids))
+        for row, i in enumerate(ids):
+            imu = Imu(cfg.imu)
+            imu.reset(np.random.default_rng(100 + i))
+            core.reset(row, starts[i], quats[i], cfg.quad.hover_rpm, cfg.quad.allocation_matrix, 1e-7, 1.1e-7,
+                       np.array([0.05 * i, 0.0, 0.0]), imu)
+        return core
+
+    batch = core_of(range(n))
+    out = batch.fly(cmds.copy(), step0, steps, np.ones(n, dtype=bool), noise)
+    for i in range(n):
+        one = core_of([i])
+        single = one.fly(cmds[i:i + 1].copy(), step0[i:i + 1], steps, np.ones(1, dtype=bool), noise[i:i + 1])
+        assert single[3][0] == out[3][i] and out[3][i] == 1 + (step0[i] + steps) // 3 - step0[i] // 3
+        k = single[3][0]
+        np.testing.assert_array_equal(single[0][0, :k], out[0][i, :k])  # IMU samples
+        np.testing.assert_array_equal(single[1][0, :k], out[1][i, :k])  # truth at the samples
+        np.testing.assert_array_equal(single[2][0], out[2][i])  # poses after every step
+        np.testing.assert_array_equal(one.body[0], batch.body[i])
+    assert np.ptp(batch.body[:, 2]) > 0.1  # the envs flew apart
