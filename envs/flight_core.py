@@ -586,6 +586,26 @@ class FlightCore:
         return out_imu, out_truth, out_pose, count
 
 
+@numba.njit(cache=True, nogil=True)
+def _inside_any(points, lo, hi, out):
+    for i in range(points.shape[0]):
+        inside = False
+        for k in range(lo.shape[0]):
+            if (lo[k, 0] < points[i, 0] < hi[k, 0] and lo[k, 1] < points[i, 1] < hi[k, 1]
+                    and lo[k, 2] < points[i, 2] < hi[k, 2]):
+                inside = True
+                break
+        out[i] = inside
+
+
+def inside_any(points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(n,) bool: whether each point (n, 3) [m] lies inside any of the boxes lo, hi (K, 3) [m] (compiled: the
+    per-frame test of which IMU samples' poses need pybullet's contact query)."""
+    out = np.empty(len(points), dtype=np.bool_)
+    _inside_any(np.ascontiguousarray(points, dtype=np.float64), lo, hi, out)
+    return out
+
+
 def samples_in(step0: int, n_steps: int, steps_per_imu: int) -> int:
     """IMU samples at the steps step0 + 1 ... step0 + n_steps (those divisible by steps_per_imu)."""
     return (step0 + n_steps) // steps_per_imu - step0 // steps_per_imu

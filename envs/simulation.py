@@ -29,7 +29,7 @@ import numpy as np
 import pybullet as p
 
 from envs.air import AirConfig, AirCurrent
-from envs.flight_core import FlightCore, samples_in
+from envs.flight_core import FlightCore, inside_any, samples_in
 from envs.imu import Imu, ImuConfig
 from envs.quadrotor import Quadrotor, QuadrotorParams, QuadState
 from envs.rotations import rotate_to_body, yaw_to_quat
@@ -47,6 +47,10 @@ Controller = Callable[[float, np.ndarray, np.ndarray, QuadState], np.ndarray]
 
 # Who integrates the rigid body and samples the IMU (module docstring): the compiled core, or pybullet as its oracle.
 DYNAMICS = ("core", "pybullet")
+# m, clearance beyond the hull's bounding sphere past which a core sample does not ask pybullet for contacts in a
+# scene of boxes alone: five times Bullet's default contact breaking threshold (0.02 m, gContactBreakingThreshold),
+# the farthest from a surface that pybullet reports a contact point.
+CONTACT_QUERY_MARGIN_M = 0.1
 
 
 class SealedTruth:
@@ -169,6 +173,13 @@ class Simulation:
         self.air = AirCurrent(self.config.air, self.config.imu.dt_s)
         cfg = self.config
         self.core = FlightCore(cfg.quad, cfg.imu, cfg.air, cfg.physics_hz) if dynamics == "core" else None
+        # The boxes grown by the hull's reach: a core sample whose centre of mass lies outside all of them touches
+        # nothing, in a scene whose boxes are its whole geometry (Scene.boxes_only); None: ask at every sample.
+        self._near_lo = self._near_hi = None
+        if self.scene.boxes_only and self.scene.boxes:
+            reach = float(np.linalg.norm(cfg.quad.collision_half_extents_m)) + CONTACT_QUERY_MARGIN_M
+            self._near_lo = np.array([b.lo for b in self.scene.boxes]) - reach
+            self._near_hi = np.array([b.hi for b in self.scene.boxes]) + reach
         self.rng = np.random.default_rng(seed)
         self._state: QuadState | None = None
         self.log = StreamLog()
@@ -333,12 +344,16 @@ class Simulation:
             poses[:] = pose[0]
         first = (self._step // n_imu + 1) * n_imu  # the run's first sample step
         self._step += n_steps
-        for j in range(int(count[0])):
-            self._take_sample((first + j * n_imu) / hz, imu[0, j], truth[0, j])
+        n = int(count[0])
+        near = np.ones(n, dtype=bool) if self._near_lo is None else inside_any(truth[0, :n, :3], self._near_lo,
+                                                                                self._near_hi)
+        for j in range(n):
+            self._take_sample((first + j * n_imu) / hz, imu[0, j], truth[0, j], bool(near[j]))
         self._rpm_cmd = cmd[0].tolist()
 
-    def _take_sample(self, t: float, sample: np.ndarray, truth: np.ndarray) -> QuadState:
-        """One core IMU sample at time t [s]: into the stream and the log, and the body's contacts at its pose."""
+    def _take_sample(self, t: float, sample: np.ndarray, truth: np.ndarray, near: bool = True) -> QuadState:
+        """One core IMU sample at time t [s]: into the stream and the log, and the body's contacts at its pose
+        (asked of pybullet where `near`: the hull may reach the scene)."""
         state = QuadState(truth[0:3], truth[3:7], truth[7:10], truth[10:13])
         self._state = state
         gyro, acc = sample[:3], sample[3:]
@@ -353,7 +368,7 @@ class Simulation:
             log.t.append(t), log.gyro.append(gyro), log.acc.append(acc), log.pos.append(state.pos)
             log.quat.append(state.quat), log.vel.append(state.vel), log.omega.append(state.omega_body)
         # Held still before frame 0, the body sits at one pose: its contacts are asked for once, at the reset.
-        if not self.crashed and (t > 0.0 or len(self._imu_buf_t) == 1):
+        if near and not self.crashed and (t > 0.0 or len(self._imu_buf_t) == 1):
             cid = self.client
             p.resetBasePositionAndOrientation(self.quad.body_id, state.pos.tolist(), state.quat.tolist(),
                                               physicsClientId=cid)

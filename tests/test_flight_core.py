@@ -260,3 +260,26 @@ def test_a_batch_of_envs_flies_as_its_envs_one_by_one():
         np.testing.assert_array_equal(single[2][0], out[2][i])  # poses after every step
         np.testing.assert_array_equal(one.body[0], batch.body[i])
     assert np.ptp(batch.body[:, 2]) > 0.1  # the envs flew apart
+
+
+@pytest.mark.parametrize("scene", ["empty_room", "office"])
+def test_an_env_flown_into_the_scene_crashes_at_the_same_step_on_the_core(monkeypatch, scene):
+    # The compiled onboard loop's frames: contacts asked at every sample whose pose may reach a box.
+    from envs.tio_env import HoverEnv
+
+    outcome = {}
+    for dynamics in ("pybullet", "core"):
+        monkeypatch.setattr(envs.flights, "Simulation", functools.partial(Simulation, dynamics=dynamics))
+        env = HoverEnv(state_source="ground_truth", scene=scene)
+        try:
+            env.reset(seed=1)
+            for k in range(300):
+                *_, term, trunc, info = env.step(np.array([1.0, 0.3, 0.0, 0.0], dtype=np.float32))
+                if term or trunc:
+                    break
+            outcome[dynamics] = (k, bool(info["crashed"]), env.unwrapped.flights.sims[0].crash_body)
+        finally:
+            env.close()
+        monkeypatch.undo()
+    assert outcome["pybullet"][1]  # it did crash
+    assert outcome["core"] == outcome["pybullet"]
