@@ -19,9 +19,10 @@ Per frame pair (t-1, t):
    than the depth gate, or whose zone has no usable normal, are rejected.
 4. Gauss-Newton on r = n^T (q - y) over (dphi, dp) (6-DoF, mode a) or dp alone with dR from a prior (mode b),
    Huber weights, and a Gaussian prior on each parameter that holds unconstrained directions at the prior (zero,
-   or the given rotation) instead of letting them explode. A body axis is reported degenerate in a frame when the
-   data alone constrain it less than ``degenerate_min_points`` perfectly aligned points would (the marginal
-   information of that axis, the rotation block eliminated).
+   or the given rotation) instead of letting them explode. A translation eigen-direction is unconstrained when the
+   data alone (the rotation block eliminated) give it less information than ``degenerate_min_points`` perfectly
+   aligned points would; a body axis is reported degenerate in a frame when more than half of it (squared) lies in
+   the unconstrained directions (a corridor's long axis, 45 deg or less away from the body axis).
 
 All frame pairs of a flight are solved at once (arrays over frames, views and zones). :func:`icp_increments` is
 numpy only; :func:`evaluate_icp` scores it with the project's 4-7 m segments, Eq. 1 and metrics (estimator.data,
@@ -259,7 +260,8 @@ def icp_increments(range_mm: np.ndarray, status: np.ndarray, rot_prior: np.ndarr
 
     Returns:
         delta_p (T-1, 3) [m] and delta_phi (T-1, 3) [rad], the body-frame increments of estimator.data.relative_motion
-        for t = 1..T-1, and ``info``: ``degenerate`` (T-1, 3) bool per body axis, ``info_points`` (T-1, 3) the
+        for t = 1..T-1, and ``info``: ``degenerate`` (T-1, 3) bool per body axis (more than half of it, squared, in
+        the unconstrained translation directions), ``info_points`` (T-1, 3) the
         marginal information of each translation axis in point-equivalents, ``weak_directions`` (T-1,) the number
         of translation eigen-directions below ``degenerate_min_points`` and ``weak_projector`` (T-1, 3, 3) the
         projector onto them, ``pairs`` (T-1,) and
@@ -353,7 +355,7 @@ def _solve(geom: dict, rot_prior: np.ndarray | None, config: IcpConfig) -> tuple
     weak_projector = (evecs * weak[:, None, :]) @ np.swapaxes(evecs, 1, 2)
     delta_phi = phi if six_dof else rot_prior.copy()
     info = {
-        "degenerate": info_points < config.degenerate_min_points,
+        "degenerate": np.diagonal(weak_projector, axis1=1, axis2=2) > 0.5,
         "info_points": info_points,
         "weak_directions": weak.sum(axis=1),
         "weak_projector": weak_projector,
