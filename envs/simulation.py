@@ -7,13 +7,12 @@ whose IMU samples are kept (`Simulation.rest_imu`, the recorded stream from t = 
 is frame 0's IMU window (docs/design.md section 5; the least, one frame early, is rest_s = 1/15 s).
 
 The dynamics and the IMU run in the compiled flight core (envs.flight_core, `dynamics="core"`); pybullet holds
-the world: the scene, the drone's collision body (placed at every IMU sample, where its contacts are asked for, and
-at every frame with its velocities), the ToF reference caster and rendering. `dynamics="pybullet"`, which has
+the world: the scene, the drone's collision body (placed at every IMU sample whose pose may reach the scene, where
+its contacts are asked for, and at every frame with its velocities), the ToF reference caster and rendering. `dynamics="pybullet"`, which has
 pybullet integrate the body (envs.quadrotor.Quadrotor.apply before each stepSimulation) and envs.imu.Imu sample
 it, is the core's test oracle (tests/test_flight_core.py), not a product setting. A controller with a compiled
 form (`compiled()`: envs.onboard.OnboardLoop, envs.controller.SetpointTracker) flies each frame inside the core
-in one call; any other controller
-is called at every IMU sample between the core's runs. Contacts end a flight
+in one call; any other controller is called at every IMU sample between the core's runs. Contacts end a flight
 (`Frame.crashed`, latched): the core applies no contact response, so after a crash the body flies on through the
 obstacle, where the oracle's would bounce; every user of a flight stops or resets it at its crash.
 """
