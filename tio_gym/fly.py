@@ -495,9 +495,12 @@ def fly(config: FlyConfig, *, model: Any = None, progress: bool = True,
                          "others (give workers=1)")
     out = Path(c.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    bar = tqdm(total=c.episodes, desc="fly", unit="episode", file=sys.stderr, disable=not progress)
+    def progress_bar() -> Any:  # started once the env and the policy are open: a bad policy errors in one line
+        return tqdm(total=c.episodes, desc="fly", unit="episode", file=sys.stderr, disable=not progress)
+
     if workers == 1:
         env, actor = _open(c, model, wrap_env)
+        bar = progress_bar()
         t0 = time.perf_counter()  # the env built: the wall time of flying
         try:
             flown = []
@@ -514,6 +517,7 @@ def fly(config: FlyConfig, *, model: Any = None, progress: bool = True,
         bounds = np.linspace(0, c.episodes, workers + 1).round().astype(int)
         items = [(c, model, int(a), int(b - a)) for a, b in zip(bounds[:-1], bounds[1:])]
         shares = []
+        bar = progress_bar()
         for share in run_items(_fly_share, items, "local", workers):
             shares.append(share)
             bar.update(len(share["flown"]))
