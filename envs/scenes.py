@@ -11,9 +11,19 @@ Conventions: world z up, floor at z = 0, the room centred on the origin in x and
 A scene is a pure function of (name, seed, params): the layout is drawn from
 `numpy.random.default_rng(seed)` only. The `Box` and `Scene` types and the free-space queries are envs.scene.
 
+The rooms are furnished as such rooms are at the drone's flight heights (0.5-2 m): the office with
+cubicle pods (BIFMA panel heights 1.07-1.68 m, desks with monitors, overhead bins), tall storage
+(bookcases and cupboards 1.95-2.0 m) along the walls and in islands, structural columns on the aisle grid
+and as pilasters, printers, plants and coat stands; every furnished room with doors set back in reveals
+behind architraves, and windows in reveals with sills, blinds and radiators; the corridor with doors,
+notice boards, fire extinguishers and radiators along its walls and nothing in its free width. Each
+dimension's source or estimate is given where it is defined. Reveals reach beyond the interior bounds
+(into the walls, which are as thick as their deepest reveal); everything else lies inside them.
+
 Each builder accepts `size=(x, y, z)` (the room interior) and the materials of the shell
-(`wall_material`, `floor_material`, `ceiling_material`); `random` also takes `n_furniture` and
-`n_partitions`. An unknown scene, an unknown parameter or a bad value raises ValueError naming it.
+(`wall_material`, `floor_material`, `ceiling_material`); `random` also takes `n_furniture` (pieces tried;
+default one per RANDOM_FURNITURE_AREA_M2 of floor, at most 40) and `n_partitions`. An unknown scene, an
+unknown parameter or a bad value raises ValueError naming it.
 """
 
 from __future__ import annotations
@@ -184,27 +194,414 @@ def _boxes(parts: list[tuple]) -> list[Box]:
     return [Box(c, he, m) for (c, he, m) in parts]
 
 
-def _against_wall(rng: np.random.Generator, fp: _Footprints, w: float, d: float, clearance: float
-                  ) -> tuple[float, float, bool] | None:
-    """Centre (x, y) of a w (along the wall) x d (depth) footprint with its back on a random wall;
-    the bool says whether it was turned (w along y)."""
-    hx, hy = fp.half
-    for _ in range(40):
-        side = int(rng.integers(4))
-        turned = side >= 2
-        ww, dd = (d, w) if turned else (w, d)
-        if side == 0:
-            region = (-hx, hy - dd, hx, hy)
-        elif side == 1:
-            region = (-hx, -hy, hx, -hy + dd)
-        elif side == 2:
-            region = (hx - ww, -hy, hx, hy)
-        else:
-            region = (-hx, -hy, -hx + ww, hy)
-        c = fp.place(rng, ww, dd, clearance, region, tries=8)
+# ----------------------------------------------------------------------------------------------
+# Fittings: doors, windows and wall-mounted items, placed along a wall of the room
+
+_SIDES = ("+x", "-x", "+y", "-y")
+DOOR_W_M = 0.9  # m, single door leaf width (EN 14351 / US 36 in nominal 0.91 m)
+DOOR_H_M = 2.1  # m, door leaf height (EN nominal 2.04-2.1 m; US 84 in = 2.13 m)
+ARCHITRAVE_W_M = 0.07  # m, door-frame architrave face width (engineering estimate, 60-90 mm moulding)
+ARCHITRAVE_D_M = 0.02  # m, how far the architrave stands proud of the wall (engineering estimate)
+DOOR_APPROACH_M = 1.0  # m, floor kept clear in front of a door (its swing, 0.9 m, plus a hand)
+SILL_H_M = 0.9  # m, window sill height above the floor (typical office glazing 0.8-1.0 m)
+RADIATOR_H_M = (0.15, 0.75)  # m, panel radiator bottom / top: 600 mm panel 150 mm above the floor (EN 442 sizes)
+RADIATOR_D_M = (0.04, 0.14)  # m, its depth off the wall: 40 mm brackets, 100 mm type-22 double panel
+
+
+class _Walls:
+    """The four walls of a room: along-wall intervals taken by fittings, and boxes placed on a wall.
+
+    A wall is named by the side of the room it bounds ("+x": the wall at x = +size_x/2). Along-wall
+    coordinate u runs along +y on the x walls and along +x on the y walls; depth d is measured from the
+    wall's face into the room (negative: into the wall)."""
+
+    def __init__(self, size: tuple[float, float, float], fp: "_Footprints"):
+        self.hx, self.hy, self.z = 0.5 * size[0], 0.5 * size[1], size[2]
+        self.fp = fp
+        self.taken: dict[str, list[tuple[float, float]]] = {s: [] for s in _SIDES}
+        # Openings cut through each wall: (u, width, reveal depth, bottom, top) [m]; a door's bottom is 0.
+        self.openings: dict[str, list[tuple[float, float, float, float, float]]] = {s: [] for s in _SIDES}
+
+    def length(self, side: str) -> float:
+        return 2.0 * (self.hy if side[1] == "x" else self.hx)
+
+    def box(self, side: str, u0: float, u1: float, d0: float, d1: float, z0: float, z1: float, mat: str) -> Box:
+        """The box spanning [u0, u1] along the wall, [d0, d1] from its face, [z0, z1] in height [m]."""
+        uc, hu, dc, hd = 0.5 * (u0 + u1), 0.5 * (u1 - u0), 0.5 * (d0 + d1), 0.5 * (d1 - d0)
+        zc, hz = 0.5 * (z0 + z1), 0.5 * (z1 - z0)
+        if side == "+x":
+            return Box((self.hx - dc, uc, zc), (hd, hu, hz), mat)
+        if side == "-x":
+            return Box((-self.hx + dc, uc, zc), (hd, hu, hz), mat)
+        if side == "+y":
+            return Box((uc, self.hy - dc, zc), (hu, hd, hz), mat)
+        return Box((uc, -self.hy + dc, zc), (hu, hd, hz), mat)
+
+    def footprint(self, side: str, u0: float, u1: float, depth: float) -> tuple[float, float, float, float]:
+        b = self.box(side, u0, u1, 0.0, depth, 0.0, 1.0, "grey")
+        return (float(b.lo[0]), float(b.lo[1]), float(b.hi[0]), float(b.hi[1]))
+
+    def reserve(self, rng: np.random.Generator, side: str, width: float, gap: float, end_clear: float = 0.3,
+                depth: float = 0.0, tries: int = 20) -> float | None:
+        """Centre u [m] of a free interval `width` wide on `side`, `gap` from other fittings and
+        `end_clear` from the corners; its floor strip `depth` deep goes into the footprints. None if full."""
+        half = 0.5 * self.length(side)
+        lo, hi = -half + end_clear + 0.5 * width, half - end_clear - 0.5 * width
+        if hi < lo:
+            return None
+        for _ in range(tries):
+            u = float(rng.uniform(lo, hi))
+            a, b = u - 0.5 * width, u + 0.5 * width
+            if any(a < q1 + gap and q0 - gap < b for q0, q1 in self.taken[side]):
+                continue
+            if depth > 0.0:
+                r = self.footprint(side, a, b, depth)
+                if not self.fp.free(r, 0.0):
+                    continue
+                self.fp.add(r)
+            self.taken[side].append((a, b))
+            return u
+        return None
+
+    def door(self, rng: np.random.Generator, side: str, depth: float, leaf: str, frame: str,
+             width: float = DOOR_W_M) -> list[Box]:
+        """A door leaf `depth` [m] back in the wall (its reveal), architrave around the opening, the floor in
+        front kept clear. The wall itself is cut around it by `_shell_with_openings`."""
+        h = min(DOOR_H_M, self.z - 0.2)
+        aw = ARCHITRAVE_W_M
+        u = self.reserve(rng, side, width + 2 * aw, 0.3, depth=0.0)
+        if u is None:
+            return []
+        clear = self.footprint(side, u - 0.5 * width, u + 0.5 * width, DOOR_APPROACH_M)
+        if not self.fp.free(clear, 0.0):
+            self.taken[side].pop()
+            return []
+        self.fp.add(clear)
+        self.openings[side].append((u, width, depth, 0.0, h))
+        a, b = u - 0.5 * width, u + 0.5 * width
+        boxes = [self.box(side, a, b, -depth - 0.04, -depth, 0.0, h, leaf)]
+        ad = ARCHITRAVE_D_M
+        boxes.append(self.box(side, a - aw, a, 0.0, ad, 0.0, h + aw, frame))
+        boxes.append(self.box(side, b, b + aw, 0.0, ad, 0.0, h + aw, frame))
+        boxes.append(self.box(side, a, b, 0.0, ad, h, h + aw, frame))
+        return boxes
+
+    def window(self, rng: np.random.Generator, side: str, width: float, blind: str,
+               radiator: bool = True) -> list[Box]:
+        """A window from the sill to 2.1 m: the pane (specular glass) 0.15-0.3 m back in its reveal (an
+        external wall's depth, engineering estimate), a sill board 0.2 m into the room, a blind lowered a
+        random share of the glazing, and a panel radiator under it."""
+        u = self.reserve(rng, side, width + 0.1, 0.2, depth=0.2)
+        if u is None:
+            return []
+        a, b = u - 0.5 * width, u + 0.5 * width
+        head = min(2.1, self.z - 0.2)
+        depth = float(rng.uniform(0.15, 0.3))
+        self.openings[side].append((u, width, depth, SILL_H_M, head))
+        boxes = [self.box(side, a, b, -depth - 0.04, -depth, SILL_H_M, head, "glass"),
+                 # sill board 25 mm thick, 0.2 m into the room (timber / stone board, engineering estimate)
+                 self.box(side, a - 0.05, b + 0.05, 0.0, 0.2, SILL_H_M - 0.025, SILL_H_M, "white_paint")]
+        drop = float(rng.uniform(0.0, 0.9)) * (head - SILL_H_M)
+        if drop > 0.05:
+            # The blind hangs in the reveal just inside the pane.
+            boxes.append(self.box(side, a, b, -depth + 0.01, -depth + 0.03, head - drop, head, blind))
+        if radiator:
+            boxes.append(self.box(side, a + 0.05, b - 0.05, RADIATOR_D_M[0], RADIATOR_D_M[1],
+                                  RADIATOR_H_M[0], RADIATOR_H_M[1], "white_paint"))
+        return boxes
+
+    def pilaster(self, side: str, u: float, width: float = 0.4, depth: float = 0.25) -> list[Box]:
+        """A structural column engaged in the wall at `u`, `depth` [m] proud (plastered, painted), if free."""
+        a, b = u - 0.5 * width, u + 0.5 * width
+        half = 0.5 * self.length(side)
+        if a < -half + 0.05 or b > half - 0.05 or any(a < q1 + 0.05 and q0 - 0.05 < b for q0, q1 in self.taken[side]):
+            return []
+        r = self.footprint(side, a, b, depth)
+        if not self.fp.free(r, 0.0):
+            return []
+        self.fp.add(r)
+        self.taken[side].append((a, b))
+        return [self.box(side, a, b, 0.0, depth, 0.0, self.z, "white_paint")]
+
+    def flat(self, rng: np.random.Generator, side: str, width: float, z0: float, z1: float, depth: float,
+             mat: str) -> list[Box]:
+        """A flat wall-mounted item (whiteboard, notice board, screen) `depth` [m] proud of the wall."""
+        u = self.reserve(rng, side, width, 0.2)
+        if u is None:
+            return []
+        return [self.box(side, u - 0.5 * width, u + 0.5 * width, 0.0, depth, z0, min(z1, self.z - 0.1), mat)]
+
+    def standing(self, rng: np.random.Generator, side: str, width: float, depth: float, height: float, mat: str,
+                 gap: float = 0.05) -> list[Box]:
+        """A floor-standing item (bookcase, cupboard, printer) `width` x `depth` [m] with its back on the wall."""
+        u = self.reserve(rng, side, width, gap, depth=depth)
+        if u is None:
+            return []
+        return [self.box(side, u - 0.5 * width, u + 0.5 * width, 0.0, depth, 0.0, min(height, self.z - 0.3), mat)]
+
+
+def _shell_with_openings(size: tuple[float, float, float], wall: str, floor: str, ceiling: str, walls: _Walls
+                         ) -> list[Box]:
+    """The room's floor, ceiling and four walls, each wall cut around its openings (doors, windows): a wall
+    with openings is thick enough to hold its deepest reveal plus the leaf or pane, and the floor and
+    ceiling reach under it."""
+    t = WALL_THICKNESS_M
+    thick = {s: max([t] + [o[2] + 0.04 for o in walls.openings[s]]) for s in _SIDES}
+    tx, ty = max(thick["+x"], thick["-x"]), max(thick["+y"], thick["-y"])
+    x, y, z = walls.hx, walls.hy, walls.z
+    out = [Box((0, 0, -0.5 * t), (x + tx, y + ty, 0.5 * t), floor),
+           Box((0, 0, z + 0.5 * t), (x + tx, y + ty, 0.5 * t), ceiling)]
+    for side in _SIDES:
+        # The x walls run past the corners (|u| <= y + t), the y walls between them, as in _shell.
+        half = y + t if side[1] == "x" else x
+        th = thick[side]
+        u0 = -half
+        for (u, w, _, z0, z1) in sorted(walls.openings[side]):
+            a, b = u - 0.5 * w, u + 0.5 * w
+            if a - u0 > 1e-6:
+                out.append(walls.box(side, u0, a, -th, 0.0, 0.0, z, wall))
+            if z0 > 0.0:
+                out.append(walls.box(side, a, b, -th, 0.0, 0.0, z0, wall))
+            out.append(walls.box(side, a, b, -th, 0.0, z1, z, wall))
+            u0 = b
+        if half - u0 > 1e-6:
+            out.append(walls.box(side, u0, half, -th, 0.0, 0.0, z, wall))
+    return out
+
+
+def _plant(cx: float, cy: float, height: float, pot: str) -> list[Box]:
+    """Floor plant: a 0.35 m pot (0.4 m high) and foliage 0.6 m across up to `height` [m] (office floor
+    plants 1.2-1.8 m, engineering estimate). Foliage as wood: green leaves reflect ~0.45-0.55 at 940 nm
+    (the near-infrared plateau), wood's 0.5."""
+    return [Box((cx, cy, 0.2), (0.175, 0.175, 0.2), pot),
+            Box((cx, cy, 0.5 * (0.4 + height)), (0.3, 0.3, 0.5 * (height - 0.4)), "wood")]
+
+
+def _coat_stand(cx: float, cy: float, coats: bool) -> list[Box]:
+    """Coat stand 1.8 m high (catalogue range 1.7-1.85 m): 0.4 m base, 40 mm pole, and hung coats (fabric,
+    0.5 m across, 1.0-1.7 m) when `coats`."""
+    out = [Box((cx, cy, 0.015), (0.2, 0.2, 0.015), "steel"), Box((cx, cy, 0.9), (0.02, 0.02, 0.87), "black")]
+    if coats:
+        out.append(Box((cx, cy, 1.35), (0.25, 0.25, 0.35), "fabric"))
+    return out
+
+
+def _monitor(cx: float, cy: float, facing_y: float, top_z: float = 0.74) -> list[tuple]:
+    """24 in 16:9 monitor (0.54 x 0.33 m with bezel, 50 mm deep) on its stand, screen bottom 0.1 m above
+    the desk top at `top_z` [m] (manufacturer data sheets); black plastic front."""
+    return [((cx, cy, top_z + 0.1 + 0.165), (0.27, 0.025, 0.165), "black"),
+            ((cx, cy - facing_y * 0.06, top_z + 0.05), (0.12, 0.09, 0.05), "black")]
+
+
+# m, cubicle panel heights: 42, 54 and 66 in, the nominal range of US systems furniture (BIFMA X5.6 panels)
+PANEL_HEIGHTS_M = (1.07, 1.37, 1.68)
+PANEL_T_M = 0.07  # m, panel thickness (systems panels 2.5-3 in; engineering estimate)
+DESK_W_M, DESK_D_M = 1.6, 0.8  # m, workstation desk top (EN 527-1 common 1600 x 800 mm), top at 0.74 m
+BOOKCASE_M = (0.8, 0.3, 2.0)  # m, w x d x h: IKEA BILLY 80 x 28 x 202 cm, rounded
+CUPBOARD_M = (1.0, 0.45, 1.95)  # m, steel two-door storage cupboard (catalogue range 1.8-2.0 m high, 0.4-0.47 m deep)
+# m, floor-standing A3 multifunction printer on its cabinet (engineering estimate, ~0.6 x 0.7 x 1.1-1.2 m)
+PRINTER_M = (0.6, 0.7, 1.15)
+
+
+def _pod(n: int, panel_h: float, panel: str, rng: np.random.Generator) -> list[tuple]:
+    """A cluster of 2 x n cubicle workstations in a local frame (long axis x, centred on 0): desks back
+    to back on either side of a spine panel, a side panel between neighbours and at both ends (all
+    `panel_h` high), a monitor on each desk, overhead bins on some desks of the tallest panels, chairs
+    pulled out a random amount."""
+    half_w = 0.5 * n * DESK_W_M
+    t = 0.5 * PANEL_T_M
+    parts: list[tuple] = [((0.0, 0.0, 0.5 * panel_h), (half_w, t, 0.5 * panel_h), panel)]
+    for k in range(n + 1):
+        x = -half_w + k * DESK_W_M
+        parts.append(((x, 0.0, 0.5 * panel_h), (t, DESK_D_M + t, 0.5 * panel_h), panel))
+    for k in range(n):
+        x = -half_w + (k + 0.5) * DESK_W_M
+        for sy in (-1.0, 1.0):
+            y = sy * (t + 0.5 * DESK_D_M)
+            parts.append(((x, y, 0.725), (0.5 * DESK_W_M - t, 0.5 * DESK_D_M, 0.015), "wood"))
+            parts += _monitor(x + rng.uniform(-0.3, 0.3), sy * (t + 0.2), 0.0)
+            if panel_h >= 1.6 and rng.random() < 0.5:
+                # Overhead storage bin hung on the spine over the desk: 0.37 m deep, 0.38 m high, its top
+                # 0.05 m under the panel's (engineering estimate from systems furniture catalogues).
+                parts.append(((x, sy * (t + 0.185), panel_h - 0.24), (0.5 * DESK_W_M - t - 0.05, 0.185, 0.19),
+                              panel))
+            if rng.random() < 0.85:
+                parts += _office_chair(x + rng.uniform(-0.3, 0.3), sy * (t + DESK_D_M + rng.uniform(0.05, 0.25)),
+                                       facing_y=-sy)
+    return parts
+
+
+def _storage_island(rng: np.random.Generator, units: int) -> tuple[list[tuple], float, float]:
+    """Back-to-back bookcases / cupboards, `units` wide, in a local frame (long axis x). Returns the parts and
+    the footprint (w, d) [m]."""
+    kind = BOOKCASE_M if rng.random() < 0.5 else CUPBOARD_M
+    w, d, h = kind
+    mat = str(rng.choice(["wood", "white_paint"])) if kind is BOOKCASE_M else str(rng.choice(["steel", "white_paint"]))
+    x0 = -0.5 * units * w
+    parts = [((x0 + (k + 0.5) * w, sy * 0.5 * d, 0.5 * h), (0.5 * w, 0.5 * d, 0.5 * h), mat)
+             for k in range(units) for sy in (-1.0, 1.0)]
+    return parts, units * w, 2 * d
+
+
+def _furnish_walls(rng: np.random.Generator, walls: _Walls, window_side: str, n_storage: int,
+                   extras: bool = True) -> list[Box]:
+    """Perimeter fittings of an office-type room: windows with sills, radiators and blinds along
+    `window_side`, and on the other walls bookcases and cupboards (in runs), a whiteboard, a printer, a
+    coat stand by the door and plants in the corners. Doors are placed before (walls.door)."""
+    boxes: list[Box] = []
+    wl = walls.length(window_side)
+    n_win = max(1, int((wl - 0.6) // 2.2))
+    for _ in range(n_win):
+        boxes += walls.window(rng, window_side, float(rng.uniform(1.2, 1.6)),
+                              blind=str(rng.choice(["white_paint", "fabric"])))
+    others = [s for s in _SIDES if s != window_side]
+    for _ in range(n_storage):
+        side = others[int(rng.integers(len(others)))]
+        w, d, h = BOOKCASE_M if rng.random() < 0.5 else CUPBOARD_M
+        units = int(rng.integers(1, 4))
+        mat = str(rng.choice(["wood", "white_paint", "steel"]))
+        boxes += walls.standing(rng, side, units * w, d, h, mat)
+    if extras:
+        side = others[int(rng.integers(len(others)))]
+        boxes += walls.flat(rng, side, 1.8, 0.9, 2.1, 0.02, "whiteboard")  # 1.8 x 1.2 m board, bottom 0.9 m
+        side = others[int(rng.integers(len(others)))]
+        boxes += walls.standing(rng, side, PRINTER_M[0], PRINTER_M[1], PRINTER_M[2], "white_paint", gap=0.3)
+    # Coat stands by the doors and plants in free corners (0.35 m from both walls).
+    for side, ds in walls.openings.items():
+        for (u, w, _, z0, _) in ds:
+            if z0 > 0.0:
+                continue  # a window
+            for off in (-1.0, 1.0):
+                uc = u + off * (0.5 * w + 0.5)
+                b = walls.box(side, uc - 0.3, uc + 0.3, 0.05, 0.65, 0.0, 1.0, "grey")
+                c = walls.fp.place(rng, 0.5, 0.5, 0.05, region=(b.lo[0], b.lo[1], b.hi[0], b.hi[1]), tries=4)
+                if c is not None:
+                    boxes += _coat_stand(c[0], c[1], coats=bool(rng.random() < 0.7))
+                    break
+    hx, hy = walls.hx, walls.hy
+    for sx in (-1.0, 1.0):
+        for sy in (-1.0, 1.0):
+            if rng.random() < 0.6:
+                cx, cy = sx * (hx - 0.35), sy * (hy - 0.35)
+                if walls.fp.free((cx - 0.3, cy - 0.3, cx + 0.3, cy + 0.3), 0.0):
+                    walls.fp.add((cx - 0.3, cy - 0.3, cx + 0.3, cy + 0.3))
+                    boxes += _plant(cx, cy, float(rng.uniform(1.2, 1.8)), str(rng.choice(["grey", "white_paint"])))
+    return boxes
+
+
+def _build_office(rng: np.random.Generator, prm: dict) -> tuple[list[Box], dict]:
+    size = prm["size"]
+    fp = _Footprints(size)
+    walls = _Walls(size, fp)
+    hx, z = 0.5 * size[0], size[2]
+    boxes: list[Box] = []
+    # Workstation pods on a grid in the interior, 0.85 m in from the walls (a storage run and a passage),
+    # long axis along x, a 0.5 m chair zone on either side; 1.5 m aisles between pod ends, 0.9 m between the
+    # chair zones of two rows.
+    inset, gx, gy = 0.85, 1.5, 0.9
+    rx, ry = size[0] - 2 * inset, size[1] - 2 * inset
+    # Two or three desks per side of a pod, whichever seats more in the room (the seed breaks a tie).
+    seats = {k: k * max(1, int((rx + gx) // (k * DESK_W_M + PANEL_T_M + gx))) for k in (2, 3)}
+    n = 3 if seats[3] > seats[2] or (seats[3] == seats[2] and rng.random() < 0.5) else 2
+    pod_w, pod_d = n * DESK_W_M + PANEL_T_M, 2 * DESK_D_M + PANEL_T_M + 2 * 0.5
+    cols = max(1, int((rx + gx) // (pod_w + gx)))
+    rows = max(1, int((ry + gy) // (pod_d + gy)))
+    sx0 = -0.5 * (cols * pod_w + (cols - 1) * gx)
+    sy0 = -0.5 * (rows * pod_d + (rows - 1) * gy)
+    aisle_side = {(row, col): bool(rng.integers(2)) for row in range(rows) for col in range(cols)}
+    pods: dict[tuple[int, int], tuple[float, float]] = {}
+    for row in range(rows):
+        for col in range(cols):
+            c = (sx0 + col * (pod_w + gx) + 0.5 * pod_w, sy0 + row * (pod_d + gy) + 0.5 * pod_d)
+            rect = (c[0] - 0.5 * pod_w, c[1] - 0.5 * pod_d, c[0] + 0.5 * pod_w, c[1] + 0.5 * pod_d)
+            if not fp.free(rect, 0.0):
+                continue
+            if cols * rows > 1 and rng.random() < 0.25:
+                # An open cell: a storage island of tall units instead of a pod.
+                parts, w, d = _storage_island(rng, int(rng.integers(2, 4)))
+                fp.add((c[0] - 0.5 * w, c[1] - 0.5 * d, c[0] + 0.5 * w, c[1] + 0.5 * d))
+                boxes += _local_boxes(parts, c, rot90=False)
+                continue
+            fp.add(rect)
+            panel_h = min(float(rng.choice(PANEL_HEIGHTS_M, p=(0.15, 0.4, 0.45))), z - 0.6)
+            # Panel finish: fabric tiles, or painted steel / white laminate tiles (systems offer both).
+            panel = str(rng.choice(["fabric", "white_paint", "grey"], p=(0.4, 0.5, 0.1)))
+            boxes += _local_boxes(_pod(n, panel_h, panel, rng), c, rot90=False)
+            pods[(row, col)] = c
+    # End-of-run storage: a tall cupboard (CUPBOARD_M, 0.45 m deep) across a pod's end, on one of the two
+    # pods each inner aisle separates (the aisle keeps 1.05 m, above the 0.9 m of a secondary aisle) and on
+    # outer ends where the passage to the wall stays at least 0.9 m wide.
+    core = DESK_D_M + 0.5 * PANEL_T_M
+    ends = []
+    for (row, col), c in pods.items():
+        for end in (-1.0, 1.0):
+            nb = (row, col + int(end))
+            if nb in pods:
+                # Inner aisle: the left pod of the pair takes it with probability 1/2, else the right one.
+                if (end > 0) != bool(aisle_side[(row, min(col, nb[1]))]):
+                    continue
+            ends.append((c, end))
+    for c, end in ends:
+        x_end = c[0] + end * 0.5 * pod_w
+        x_far = x_end + end * CUPBOARD_M[1]
+        if hx - abs(x_far) < 0.9 or rng.random() < 0.3:
+            continue
+        tower = (min(x_end, x_far), c[1] - core, max(x_end, x_far), c[1] + core)
+        if fp.free(tower, 0.0):
+            fp.add(tower)
+            boxes.append(Box((0.5 * (x_end + x_far), c[1], 0.5 * CUPBOARD_M[2]),
+                             (0.5 * CUPBOARD_M[1], core, 0.5 * CUPBOARD_M[2]),
+                             str(rng.choice(["steel", "white_paint", "wood"]))))
+    # Structural columns (0.4 m square, plastered and painted) where the aisles between the pods cross, the
+    # column grid of an open-plan floor (7.5-9 m spans leave columns inside rooms this size), then in the
+    # free floor up to 1-3 by room size.
+    for col in range(1, cols):
+        for row in range(1, rows):
+            c = (sx0 + col * (pod_w + gx) - 0.5 * gx, sy0 + row * (pod_d + gy) - 0.5 * gy)
+            if fp.free((c[0] - 0.2, c[1] - 0.2, c[0] + 0.2, c[1] + 0.2), 0.0):
+                fp.add((c[0] - 0.2, c[1] - 0.2, c[0] + 0.2, c[1] + 0.2))
+                boxes.append(Box((c[0], c[1], 0.5 * z), (0.2, 0.2, 0.5 * z), "white_paint"))
+    for _ in range(min(3, 1 + int(size[0] * size[1] // 40))):
+        c = fp.place(rng, 0.4, 0.4, clearance=0.6)
         if c is not None:
-            return c[0], c[1], turned
-    return None
+            boxes.append(Box((c[0], c[1], 0.5 * z), (0.2, 0.2, 0.5 * z), "concrete"))
+    # The column grid continues in the walls: pilasters on the long walls in line with the aisles between
+    # pod columns, and on the short walls in line with the aisles between pod rows.
+    for col in range(1, cols):
+        for side in ("+y", "-y"):
+            boxes += walls.pilaster(side, sx0 + col * (pod_w + gx) - 0.5 * gx)
+    for row in range(1, rows):
+        for side in ("+x", "-x"):
+            boxes += walls.pilaster(side, sy0 + row * (pod_d + gy) - 0.5 * gy)
+    # Doors, placed once the pods stand, where their approach is free: one on a short wall, one on the
+    # long wall opposite the windows (+y), in reveals 0.1-0.25 m deep.
+    for side in (str(rng.choice(["-x", "+x"])), "-y"):
+        boxes += walls.door(rng, side, float(rng.uniform(0.1, 0.25)), "wood", str(rng.choice(["wood", "white_paint"])))
+    boxes += _furnish_walls(rng, walls, "+y", n_storage=int(rng.integers(4, 8)))
+    # The floor the pods leave: storage islands, free-standing screens and plants, tried once per 5 m^2 of
+    # room (engineering estimate), each 0.7 m clear of the rest so the aisles stay flyable.
+    for _ in range(int(size[0] * size[1] // 5.0)):
+        kind = rng.choice(["storage", "screen", "plant"], p=(0.5, 0.3, 0.2))
+        rot = bool(rng.integers(2))
+        if kind == "storage":
+            parts, w, d = _storage_island(rng, int(rng.integers(1, 3)))
+            c = fp.place(rng, *((d, w) if rot else (w, d)), clearance=0.7)
+            if c is not None:
+                boxes += _local_boxes(parts, c, rot90=rot)
+        elif kind == "screen":
+            length = float(rng.uniform(1.2, 1.8))
+            w, d = (PANEL_T_M, length) if rot else (length, PANEL_T_M)
+            c = fp.place(rng, w, d, clearance=0.7)
+            if c is not None:
+                h = min(float(rng.choice(PANEL_HEIGHTS_M)), z - 0.6)
+                boxes.append(Box((c[0], c[1], 0.5 * h), (0.5 * w, 0.5 * d, 0.5 * h),
+                                 str(rng.choice(["fabric", "white_paint"]))))
+        else:
+            c = fp.place(rng, 0.6, 0.6, clearance=0.7)
+            if c is not None:
+                boxes += _plant(c[0], c[1], float(rng.uniform(1.2, 1.8)), "grey")
+    shell = _shell_with_openings(size, prm["wall_material"], prm["floor_material"], prm["ceiling_material"], walls)
+    return shell + boxes, {}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -216,68 +613,41 @@ def _build_empty_room(rng: np.random.Generator, prm: dict) -> tuple[list[Box], d
 
 
 def _build_corridor(rng: np.random.Generator, prm: dict) -> tuple[list[Box], dict]:
-    # Smooth parallel walls, nothing else: lateral views see constant depth along the corridor
-    # (the paper's "longitudinal geometric degeneracy"). Long axis = x.
-    return _shell(prm["size"], prm["wall_material"], prm["floor_material"], prm["ceiling_material"]), {}
-
-
-def _build_office(rng: np.random.Generator, prm: dict) -> tuple[list[Box], dict]:
+    # Long axis x. Along the two long walls what an office corridor carries: doors to the rooms every
+    # 3-5 m (an office module), set back in reveals 0.15-0.35 m deep (the wall plus the alcove that keeps
+    # a swinging leaf out of the escape route), radiators, notice boards and fire extinguishers; at the
+    # ends a double door and a window. Nothing stands in the free width: seen from its middle, the
+    # corridor stays translation-invariant along x but where a reveal or an end is in view (the
+    # paper's "longitudinal geometric degeneracy").
     size = prm["size"]
-    boxes = _shell(size, prm["wall_material"], prm["floor_material"], prm["ceiling_material"])
     fp = _Footprints(size)
-    hx, hy, z = 0.5 * size[0], 0.5 * size[1], size[2]
-    # Desk clusters on a grid with 0.8 m aisles (the drone needs ~0.6 m): 2 x 2 desks facing each
-    # other across a 1.2 m fabric screen, chairs outside. Footprint 2.9 x 1.44 m of desks + chair
-    # zones -> 2.9 x 2.7 m. Some cells stay empty (open floor), chosen from the seed.
-    cw, cd, aisle = 2.9, 2.7, 0.8
-    cols = max(1, int((size[0] - aisle) // (cw + aisle)))
-    rows = max(1, int((size[1] - aisle) // (cd + aisle)))
-    px, py = size[0] / cols, size[1] / rows
-    jx, jy = max(0.0, min(0.2, 0.5 * (px - cw - aisle))), max(0.0, min(0.2, 0.5 * (py - cd - aisle)))
-    for row in range(rows):
-        for col in range(cols):
-            if cols * rows > 1 and rng.random() < 0.15:
-                continue
-            c = (-hx + (col + 0.5) * px + rng.uniform(-jx, jx), -hy + (row + 0.5) * py + rng.uniform(-jy, jy))
-            rect = (c[0] - 0.5 * cw, c[1] - 0.5 * cd, c[0] + 0.5 * cw, c[1] + 0.5 * cd)
-            if not fp.free(rect, 0.0):
-                continue
-            fp.add(rect)
-            parts: list[tuple] = []
-            for sx in (-0.72, 0.72):
-                for sy in (-1, 1):
-                    parts += _desk(sx, sy * 0.37)
-                    parts += _office_chair(sx + rng.uniform(-0.15, 0.15), sy * (1.0 + rng.uniform(-0.05, 0.05)),
-                                           facing_y=-sy)
-            parts.append(((0.0, 0.0, 0.6), (1.42, 0.02, 0.6), "fabric"))  # screen, 1.2 m high
-            boxes += _local_boxes(parts, c, rot90=False)
-    # Structural pillars (0.4 m square concrete columns) in the free floor, 1-3 by room size.
-    for _ in range(min(3, 1 + int(size[0] * size[1] // 40))):
-        c = fp.place(rng, 0.4, 0.4, clearance=0.6)
-        if c is not None:
-            boxes.append(Box((c[0], c[1], 0.5 * z), (0.2, 0.2, 0.5 * z), "concrete"))
-    # Cabinets along the walls: low (1.1 m) or tall (1.9 m), steel or wood, 0.45 m deep.
-    for _ in range(int(rng.integers(3, 7))):
-        tall = bool(rng.integers(2))
-        w = 0.9 if tall else float(rng.choice([0.8, 1.2]))
-        h = 1.9 if tall else 1.1
-        h = min(h, z - 0.3)
-        placed = _against_wall(rng, fp, w, 0.45, clearance=0.3)
-        if placed is None:
-            continue
-        cx, cy, turned = placed
-        he = (0.225, 0.5 * w, 0.5 * h) if turned else (0.5 * w, 0.225, 0.5 * h)
-        boxes.append(Box((cx, cy, 0.5 * h), he, str(rng.choice(["steel", "wood", "white_paint"]))))
-    # Free-standing partitions (fabric screens 1.6 m high, 1.6 m long) making the space non-convex.
-    for _ in range(int(rng.integers(1, 4))):
-        rot = bool(rng.integers(2))
-        w, d = (0.05, 1.6) if rot else (1.6, 0.05)
-        c = fp.place(rng, w, d, clearance=0.8)
-        if c is None:
-            continue
-        h = min(1.6, z - 0.3)
-        boxes.append(Box((c[0], c[1], 0.5 * h), (0.5 * w, 0.5 * d, 0.5 * h), "fabric"))
-    return boxes, {}
+    walls = _Walls(size, fp)
+    boxes: list[Box] = []
+    for side in ("+y", "-y"):
+        for _ in range(max(0, int(size[0] // 4.0))):
+            boxes += walls.door(rng, side, float(rng.uniform(0.15, 0.35)), "wood",
+                                str(rng.choice(["wood", "white_paint", "steel"])))
+    if size[1] >= DOOR_W_M * 2 + 0.8:
+        boxes += walls.door(rng, "+x", 0.1, "wood", "steel", width=min(1.8, size[1] - 0.8))  # double fire door
+    boxes += walls.window(rng, "-x", min(1.2, size[1] - 0.4), blind="fabric", radiator=True)
+    for _ in range(max(1, int(size[0] // 8.0))):
+        side = str(rng.choice(["+y", "-y"]))
+        # Cork notice board 1.2 x 0.9 m, bottom 1.0 m, 20 mm proud (cork as wood: ~0.5 at 940 nm, estimate).
+        boxes += walls.flat(rng, side, 1.2, 1.0, 1.9, 0.02, "wood")
+        side = str(rng.choice(["+y", "-y"]))
+        # Fire extinguisher on its bracket: 6 kg cylinder 0.18 m across, 0.6 m high, handle at ~1.1 m
+        # (EN 3 / BS 5306-8: handle about 1 m above the floor), 0.05 m off the wall; red paint as steel.
+        u = walls.reserve(rng, side, 0.2, 0.3)
+        if u is not None:
+            boxes.append(walls.box(side, u - 0.09, u + 0.09, 0.05, 0.23, 0.45, 1.05, "steel"))
+        side = str(rng.choice(["+y", "-y"]))
+        w = float(rng.uniform(0.8, 1.4))
+        u = walls.reserve(rng, side, w, 0.3, depth=RADIATOR_D_M[1])
+        if u is not None:
+            boxes.append(walls.box(side, u - 0.5 * w, u + 0.5 * w, RADIATOR_D_M[0], RADIATOR_D_M[1],
+                                   RADIATOR_H_M[0], RADIATOR_H_M[1], "white_paint"))
+    shell = _shell_with_openings(size, prm["wall_material"], prm["floor_material"], prm["ceiling_material"], walls)
+    return shell + boxes, {}
 
 
 def _build_pantry(rng: np.random.Generator, prm: dict) -> tuple[list[Box], dict]:
@@ -320,14 +690,18 @@ def _build_pantry(rng: np.random.Generator, prm: dict) -> tuple[list[Box], dict]
 
 def _build_meeting_room(rng: np.random.Generator, prm: dict) -> tuple[list[Box], dict]:
     size = prm["size"]
-    boxes = _shell(size, prm["wall_material"], prm["floor_material"], prm["ceiling_material"])
+    fp = _Footprints(size)
+    walls = _Walls(size, fp)
     hx, hy, z = 0.5 * size[0], 0.5 * size[1], size[2]
+    boxes: list[Box] = []
+    boxes += walls.door(rng, "+y", float(rng.uniform(0.1, 0.25)), "wood", str(rng.choice(["wood", "white_paint"])))
     # Big table along x, leaving a 1.3 m walkway + chair zone on every side.
     thx = min(2.0, hx - 1.3)
     thy = min(0.6, hy - 1.3)
     tx = rng.uniform(-0.1, 0.1)
     ty = rng.uniform(-0.1, 0.1)
     boxes += _boxes(_table(tx, ty, thx, thy))
+    fp.add((tx - thx - 0.7, ty - thy - 0.7, tx + thx + 0.7, ty + thy + 0.7))
     # Chairs along both long sides, 0.7 m pitch (typical meeting-chair spacing), and one at each head.
     n_side = max(1, int(2 * thx / 0.7))
     xs = tx + (np.arange(n_side) - 0.5 * (n_side - 1)) * (2 * thx / n_side)
@@ -338,28 +712,43 @@ def _build_meeting_room(rng: np.random.Generator, prm: dict) -> tuple[list[Box],
                                    np.array([0.0, -sy])))
     for sx in (-1.0, 1.0):
         boxes += _boxes(_chair(tx + sx * (thx + 0.3 + rng.uniform(0.0, 0.1)), ty, np.array([-sx, 0.0])))
-    # Whiteboard on the -x wall, TV (black screen) on the +x wall, a low credenza along +y.
+    # Whiteboard (1.8 x 1.2 m, bottom 0.9 m) on the -x wall, a 65 in screen (1.45 x 0.83 m, 60 mm deep with
+    # its mount; manufacturer data) on the +x wall with a low credenza under it, windows along -y.
     wb_h = min(1.2, z - 1.1)
-    boxes.append(Box((-hx + 0.01, rng.uniform(-0.2, 0.2) * size[1], 0.9 + 0.5 * wb_h),
-                     (0.01, min(1.0, 0.35 * size[1]), 0.5 * wb_h), "whiteboard"))
-    tv_h = min(0.45, 0.5 * (z - 1.0))
-    boxes.append(Box((hx - 0.03, 0.0, 1.0 + tv_h), (0.03, min(0.8, 0.3 * size[1]), tv_h), "black"))
-    cw = min(1.6, size[0] - 2.0)
-    boxes.append(Box((rng.uniform(-0.2, 0.2) * (size[0] - cw), hy - 0.225, 0.4), (0.5 * cw, 0.225, 0.4), "wood"))
-    return boxes, {}
+    boxes += walls.flat(rng, "-x", min(1.8, size[1] - 1.0), 0.9, 0.9 + wb_h, 0.02, "whiteboard")
+    tv_h = min(0.83, z - 1.3)
+    boxes += walls.flat(rng, "+x", min(1.45, size[1] - 1.0), 1.0, 1.0 + tv_h, 0.06, "black")
+    cw = min(1.6, size[1] - 2.0)
+    boxes += walls.standing(rng, "+x", cw, 0.45, 0.75, "wood", gap=0.0) if cw > 0.5 else []
+    # A flip chart on its easel (0.7 m wide pad up to 1.9 m, engineering estimate) in a free corner zone.
+    c = fp.place(rng, 0.7, 0.6, clearance=0.4)
+    if c is not None:
+        boxes.append(Box((c[0], c[1], 1.4), (0.35, 0.02, 0.5), "white_paint"))
+        boxes.append(Box((c[0], c[1], 0.45), (0.02, 0.02, 0.45), "steel"))
+    boxes += _furnish_walls(rng, walls, "-y", n_storage=int(rng.integers(2, 5)), extras=False)
+    shell = _shell_with_openings(size, prm["wall_material"], prm["floor_material"], prm["ceiling_material"], walls)
+    return shell + boxes, {}
 
 
 _RANDOM_WALLS = ("white_paint", "grey", "concrete", "tile", "wood")
+# Interior walls are mostly painted in light colours (engineering estimate); the ST grey target's 17 % is rare.
+_RANDOM_WALLS_P = (0.5, 0.05, 0.15, 0.15, 0.15)
 _RANDOM_FLOORS = ("floor", "carpet", "concrete", "tile", "wood")
 _RANDOM_FURNITURE = ("wood", "steel", "white_paint", "grey", "fabric", "black", "glass", "mirror")
 _RANDOM_FURNITURE_P = (0.25, 0.2, 0.15, 0.15, 0.12, 0.05, 0.04, 0.04)
+# Kinds of furniture of the random rooms and their odds.
+_RANDOM_KINDS = ("pod", "island", "desk", "table", "cabinet", "bookcase", "panel", "plant", "coat_stand", "printer",
+                 "pillar", "crate")
+_RANDOM_KINDS_P = (0.1, 0.12, 0.12, 0.06, 0.1, 0.1, 0.14, 0.1, 0.04, 0.03, 0.03, 0.06)
+RANDOM_FURNITURE_AREA_M2 = 2.5  # m^2 of floor per piece tried by default (a furnished office: 2-4 m^2, estimate)
 
 
 def _build_random(rng: np.random.Generator, prm: dict) -> tuple[list[Box], dict]:
     size = prm["size"]
-    boxes = _shell(size, prm["wall_material"], prm["floor_material"], prm["ceiling_material"])
     fp = _Footprints(size)
+    walls = _Walls(size, fp)
     hx, hy, z = 0.5 * size[0], 0.5 * size[1], size[2]
+    boxes: list[Box] = []
     # Partition walls across x, each with a doorway (0.9-1.4 m wide, 2.1 m high or less), so the
     # interior becomes a suite of rooms. Each sub-room is kept >= 2 m long.
     n_part = min(prm["n_partitions"], int(size[0] // 2.0) - 1) if size[0] >= 4.0 else 0
@@ -382,11 +771,38 @@ def _build_random(rng: np.random.Generator, prm: dict) -> tuple[list[Box], dict]
         fp.add((xc - 0.05, -hy, xc + 0.05, y_lo))
         fp.add((xc - 0.05, y_hi, xc + 0.05, hy))
         fp.add((xc - 0.8, y_lo, xc + 0.8, y_hi))  # keep the doorway approach clear
-    # Furniture: tables (top + 2 panels), cabinets, pillars, crates.
+        for side in ("+y", "-y"):
+            walls.taken[side].append((float(xc) - 0.1, float(xc) + 0.1))
+    # A door or two in reveals, windows along one wall.
+    for _ in range(int(rng.integers(1, 3))):
+        boxes += walls.door(rng, str(rng.choice(_SIDES)), float(rng.uniform(0.1, 0.25)), "wood",
+                            str(rng.choice(["wood", "white_paint", "steel"])))
+    boxes += _furnish_walls(rng, walls, str(rng.choice(_SIDES)), n_storage=0, extras=False)
     for _ in range(prm["n_furniture"]):
-        kind = rng.choice(["table", "cabinet", "pillar", "crate"], p=[0.35, 0.35, 0.1, 0.2])
+        kind = rng.choice(_RANDOM_KINDS, p=_RANDOM_KINDS_P)
         mat = str(rng.choice(_RANDOM_FURNITURE, p=_RANDOM_FURNITURE_P))
-        if kind == "table":
+        rot = bool(rng.integers(2))
+        if kind == "pod":
+            # A cluster of 2 x 1 or 2 x 2 cubicles (as in the office), its long axis along x or y.
+            n = int(rng.integers(1, 3))
+            w, d = n * DESK_W_M + PANEL_T_M, 2 * DESK_D_M + PANEL_T_M + 2 * 0.5
+            c = fp.place(rng, *((d, w) if rot else (w, d)), clearance=0.6)
+            if c is not None:
+                panel_h = min(float(rng.choice(PANEL_HEIGHTS_M)), z - 0.6)
+                boxes += _local_boxes(_pod(n, panel_h, str(rng.choice(["fabric", "white_paint", "grey"])), rng),
+                                      c, rot90=rot)
+        elif kind == "island":
+            parts, w, d = _storage_island(rng, int(rng.integers(1, 4)))
+            c = fp.place(rng, *((d, w) if rot else (w, d)), clearance=0.7)
+            if c is not None:
+                boxes += _local_boxes(parts, c, rot90=rot)
+        elif kind == "desk":
+            # A workstation: desk, monitor, chair, in a 1.6 x 1.4 m footprint (desk plus chair zone).
+            c = fp.place(rng, *((1.4, 1.6) if rot else (1.6, 1.4)), clearance=0.5)
+            if c is not None:
+                parts = _desk(0.0, 0.35) + _monitor(0.0, 0.55, 1.0) + _office_chair(0.0, -0.3, facing_y=1.0)
+                boxes += _local_boxes(parts, c, rot90=rot)
+        elif kind == "table":
             w, d = rng.uniform(0.8, 2.0), rng.uniform(0.6, 1.0)
             c = fp.place(rng, w, d, clearance=0.6)
             if c is not None:
@@ -395,15 +811,29 @@ def _build_random(rng: np.random.Generator, prm: dict) -> tuple[list[Box], dict]
                 for sx in (-1, 1):
                     boxes.append(Box((c[0] + sx * (0.5 * w - 0.02), c[1], 0.5 * (h - 0.03)),
                                      (0.02, 0.5 * d - 0.02, 0.5 * (h - 0.03)), "grey"))
-        elif kind == "cabinet":
-            w = rng.uniform(0.6, 1.6)
-            dd = rng.uniform(0.35, 0.6)
-            h = min(rng.uniform(0.8, 2.0), z - 0.3)
-            placed = _against_wall(rng, fp, w, dd, clearance=0.4)
-            if placed is not None:
-                cx, cy, turned = placed
-                he = (0.5 * dd, 0.5 * w, 0.5 * h) if turned else (0.5 * w, 0.5 * dd, 0.5 * h)
-                boxes.append(Box((cx, cy, 0.5 * h), he, mat))
+        elif kind in ("cabinet", "bookcase", "printer"):
+            w, dd, h = (CUPBOARD_M if kind == "cabinet" else BOOKCASE_M if kind == "bookcase" else PRINTER_M)
+            units = int(rng.integers(1, 4)) if kind != "printer" else 1
+            side = str(rng.choice(_SIDES))
+            boxes += walls.standing(rng, side, units * w, dd, h, "white_paint" if kind == "printer" else mat,
+                                    gap=0.3)
+        elif kind == "panel":
+            # A free-standing partition screen, 1.2-1.8 m long.
+            length = float(rng.uniform(1.2, 1.8))
+            w, d = (PANEL_T_M, length) if rot else (length, PANEL_T_M)
+            c = fp.place(rng, w, d, clearance=0.8)
+            if c is not None:
+                h = min(float(rng.choice(PANEL_HEIGHTS_M)), z - 0.6)
+                boxes.append(Box((c[0], c[1], 0.5 * h), (0.5 * w, 0.5 * d, 0.5 * h),
+                                 str(rng.choice(["fabric", "white_paint", "grey", "wood"]))))
+        elif kind == "plant":
+            c = fp.place(rng, 0.6, 0.6, clearance=0.5)
+            if c is not None:
+                boxes += _plant(c[0], c[1], min(float(rng.uniform(1.2, 1.8)), z - 0.6), "grey")
+        elif kind == "coat_stand":
+            c = fp.place(rng, 0.5, 0.5, clearance=0.5)
+            if c is not None:
+                boxes += _coat_stand(c[0], c[1], coats=bool(rng.random() < 0.7))
         elif kind == "pillar":
             s = rng.uniform(0.25, 0.5)
             c = fp.place(rng, s, s, clearance=0.8)
@@ -415,7 +845,8 @@ def _build_random(rng: np.random.Generator, prm: dict) -> tuple[list[Box], dict]
             c = fp.place(rng, s[0], s[1], clearance=0.6)
             if c is not None:
                 boxes.append(Box((c[0], c[1], 0.5 * s[2]), 0.5 * s, mat))
-    return boxes, {}
+    shell = _shell_with_openings(size, prm["wall_material"], prm["floor_material"], prm["ceiling_material"], walls)
+    return shell + boxes, {}
 
 
 _SPECS: dict[str, _SceneSpec] = {
@@ -432,7 +863,7 @@ _SPECS: dict[str, _SceneSpec] = {
     "meeting_room": _SceneSpec(_build_meeting_room, dict(size=(7.0, 5.0, 2.8), wall_material="white_paint",
                                floor_material="carpet", ceiling_material="ceiling_tile"), (4.0, 3.6, 2.2)),
     "random": _SceneSpec(_build_random, dict(size=None, wall_material=None, floor_material=None,
-                         ceiling_material="ceiling_tile", n_furniture=12, n_partitions=1),
+                         ceiling_material="ceiling_tile", n_furniture=None, n_partitions=1),
                          (3.0, 3.0, 2.2), extra_keys=("n_furniture", "n_partitions")),
 }
 
@@ -448,7 +879,7 @@ def _resolve_params(name: str, rng: np.random.Generator, params: dict) -> dict:
     if name == "random":
         # Drawn first and in a fixed order, so the same seed gives the same room whatever is overridden.
         drawn_size = (rng.uniform(4.0, 12.0), rng.uniform(4.0, 10.0), rng.uniform(2.4, 3.2))
-        drawn_wall = str(rng.choice(_RANDOM_WALLS))
+        drawn_wall = str(rng.choice(_RANDOM_WALLS, p=_RANDOM_WALLS_P))
         drawn_floor = str(rng.choice(_RANDOM_FLOORS))
         if prm["size"] is None:
             prm["size"] = drawn_size
@@ -456,7 +887,9 @@ def _resolve_params(name: str, rng: np.random.Generator, params: dict) -> dict:
             prm["wall_material"] = drawn_wall
         if prm["floor_material"] is None:
             prm["floor_material"] = drawn_floor
-        prm["n_furniture"] = _check_int(name, "n_furniture", prm["n_furniture"], 0, 30)
+        if prm["n_furniture"] is None:
+            prm["n_furniture"] = min(40, int(round(prm["size"][0] * prm["size"][1] / RANDOM_FURNITURE_AREA_M2)))
+        prm["n_furniture"] = _check_int(name, "n_furniture", prm["n_furniture"], 0, 40)
         prm["n_partitions"] = _check_int(name, "n_partitions", prm["n_partitions"], 0, 4)
     prm["size"] = _check_size(name, prm["size"], spec.min_size)
     for key in ("wall_material", "floor_material", "ceiling_material"):

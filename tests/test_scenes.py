@@ -11,7 +11,8 @@ import pytest
 
 from envs.materials import MATERIALS, Material, get_material
 from envs.scene import Box
-from envs.scenes import SCENE_NAMES, build_scene
+from envs.scenes import RANDOM_FURNITURE_AREA_M2, SCENE_NAMES, WALL_THICKNESS_M, build_scene
+from policies.trajectories import make_trajectory
 
 
 def _layout(scene):
@@ -98,10 +99,20 @@ def test_empty_room_is_the_requested_box(pb_client):
     np.testing.assert_allclose(default.size, [6.0, 6.0, 3.0])
 
 
-def test_corridor_is_long_narrow_and_empty(pb_client):
+def test_corridor_is_long_narrow_and_keeps_its_free_width(pb_client):
     scene = build_scene("corridor", pb_client, seed=0)
     sx, sy, sz = scene.size
-    assert sx >= 5 * sy and _interior(scene) == []
+    assert sx >= 5 * sy
+    # Doors in reveals, frames, boards, extinguishers and radiators line the long walls; nothing stands in
+    # the free width, so the lateral views keep the corridor's longitudinal degeneracy between its features.
+    fittings = _interior(scene)
+    assert len(fittings) >= 10
+    hy = 0.5 * sy
+    for b in fittings:
+        assert b.lo[1] >= hy - 0.25 or b.hi[1] <= -hy + 0.25 or abs(b.center[0]) >= 0.5 * sx - 0.25, b
+    # Door leaves sit back in the walls (their reveals), beyond the interior.
+    leaves = [b for b in scene.boxes if b.material == "wood" and (b.lo[1] >= hy + 0.1 or b.hi[1] <= -hy - 0.1)]
+    assert len(leaves) >= 4
 
 
 def test_pantry_has_specular_and_tile_surfaces(pb_client):
@@ -190,11 +201,81 @@ def test_unknown_scene_and_bad_seed_raise(pb_client):
 
 def test_random_scene_takes_parameters(pb_client):
     scene = build_scene("random", pb_client, seed=5, size=(8.0, 6.0, 2.8), n_furniture=0, n_partitions=0)
-    assert len(scene.boxes) == 6
+    # Without furniture only the walls' fittings (doors, windows, sills, radiators, plants) stand in it.
+    assert all(b.hi[2] <= 2.2 or b.material == "wood" for b in _interior(scene))
     np.testing.assert_allclose(scene.size, [8.0, 6.0, 2.8])
+    assert scene.params["n_furniture"] == 0
     p.resetSimulation(physicsClientId=pb_client)
     walled = build_scene("random", pb_client, seed=5, size=(8.0, 6.0, 2.8), n_furniture=0, n_partitions=2)
-    assert len(walled.boxes) > 6  # partition walls with doorways
+    partitions = [b for b in walled.boxes if b.half_extents[0] == 0.05 and b.half_extents[2] >= 0.3
+                  and abs(b.center[0]) < 3.9]
+    assert partitions  # partition walls with doorways
     # The doorway leaves a free path through each partition.
     pts = walled.sample_free(np.random.default_rng(0), 0.3, n=400)
     assert pts[:, 0].min() < -2.5 and pts[:, 0].max() > 2.5
+    # By default the furniture count follows the floor area (RANDOM_FURNITURE_AREA_M2 per piece).
+    p.resetSimulation(physicsClientId=pb_client)
+    default = build_scene("random", pb_client, seed=5, size=(8.0, 6.0, 2.8))
+    assert default.params["n_furniture"] == round(48.0 / RANDOM_FURNITURE_AREA_M2)
+
+
+@pytest.mark.parametrize("name", SCENE_NAMES)
+def test_every_box_lies_in_the_room_or_its_walls(pb_client, name):
+    for seed in range(4):
+        p.resetSimulation(physicsClientId=pb_client)
+        scene = build_scene(name, pb_client, seed=seed)
+        lo, hi = scene.bounds_lo, scene.bounds_hi
+        # Walls are at most a reveal (0.35 m) plus a leaf (0.04 m) thick; the floor and ceiling one wall thickness.
+        outer_lo = lo - [0.4, 0.4, WALL_THICKNESS_M + 1e-9]
+        outer_hi = hi + [0.4, 0.4, WALL_THICKNESS_M + 1e-9]
+        for b in scene.boxes:
+            assert np.all(b.lo >= outer_lo - 1e-9) and np.all(b.hi <= outer_hi + 1e-9), (name, seed, b)
+            if np.all(b.center > lo) and np.all(b.center < hi):  # furniture and fittings: wholly inside
+                assert np.all(b.lo >= lo - 1e-9) and np.all(b.hi <= hi + 1e-9), (name, seed, b)
+
+
+@pytest.mark.parametrize("name", ["office", "meeting_room", "random", "corridor", "pantry"])
+def test_furnished_scenes_leave_the_flight_planner_room(pb_client, name):
+    """The collection's trajectories (random flights, canonical paths) fit with their free-space margins."""
+    for seed in range(3):
+        p.resetSimulation(physicsClientId=pb_client)
+        scene = build_scene(name, pb_client, seed=seed)
+        for kind in ("random", "circle", "line"):
+            traj = make_trajectory(kind, scene, np.random.default_rng(seed))
+            pos = traj.sample(np.linspace(0.0, traj.duration_s, 400)).pos
+            assert scene.is_free(pos, 0.25).all(), (name, seed, kind)
+
+
+def _horizontal_fan_hits(client, scene, pts, yaw):
+    """For each point, whether a 45 deg horizontal view at `yaw` [rad] (8 x 3 rays, -15/0/+15 deg pitch,
+    4 m) sees furniture (a hit off the shell's faces) within 3 m."""
+    az = yaw + np.radians(np.linspace(-19.7, 19.7, 8))
+    el = np.radians([-15.0, 0.0, 15.0])
+    a, e = np.meshgrid(az, el)
+    dirs = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1).reshape(-1, 3)
+    starts = np.repeat(pts, len(dirs), axis=0)
+    ends = starts + 4.0 * np.tile(dirs, (len(pts), 1))
+    res = p.rayTestBatch(starts.tolist(), ends.tolist(), physicsClientId=client)
+    lo, hi = scene.bounds_lo + 0.01, scene.bounds_hi - 0.01
+    seen = np.zeros(len(starts), dtype=bool)
+    for i, r in enumerate(res):
+        if r[0] >= 0 and r[2] * 4.0 <= 3.0:
+            hit = np.asarray(r[3])
+            seen[i] = bool(np.all(hit > lo) and np.all(hit < hi))
+    return seen.reshape(len(pts), -1).any(axis=1)
+
+
+def test_office_views_from_mid_room_see_furniture_within_range(pb_client):
+    """A furnished office: from the free space 1.5 m or more from the walls, at 1-2 m (the upper flight
+    heights, above desks and most panels), a horizontal view in any of the four directions sees furniture
+    within 3 m in most places (the unfurnished layout of desks below the views: 0.67 on average)."""
+    shares = []
+    for seed in range(3):
+        p.resetSimulation(physicsClientId=pb_client)
+        scene = build_scene("office", pb_client, seed=seed)
+        pts = scene.sample_free(np.random.default_rng(seed), 0.3, n=400, z_range=(1.0, 2.0))
+        mid = pts[np.all(np.abs(pts[:, :2]) < 0.5 * scene.size[:2] - 1.5, axis=1)][:60]
+        assert len(mid) >= 30
+        for yaw in (0.0, 0.5 * np.pi, np.pi, 1.5 * np.pi):
+            shares.append(_horizontal_fan_hits(pb_client, scene, mid, yaw).mean())
+    assert min(shares) >= 0.7 and np.mean(shares) >= 0.85, shares
