@@ -21,8 +21,8 @@ dimension's source or estimate is given where it is defined. Reveals reach beyon
 (into the walls, which are as thick as their deepest reveal); everything else lies inside them.
 
 Each builder accepts `size=(x, y, z)` (the room interior) and the materials of the shell
-(`wall_material`, `floor_material`, `ceiling_material`); `random` also takes `n_furniture` (pieces tried;
-default one per RANDOM_FURNITURE_AREA_M2 of floor, at most 40) and `n_partitions`. An unknown scene, an
+(`wall_material`, `floor_material`, `ceiling_material`); `random` also takes `n_furniture` (pieces placed
+where they fit; default one per RANDOM_FURNITURE_AREA_M2 of floor, at most 40) and `n_partitions`. An unknown scene, an
 unknown parameter or a bad value raises ValueError naming it.
 """
 
@@ -444,13 +444,14 @@ def _storage_island(rng: np.random.Generator, units: int) -> tuple[list[tuple], 
 
 
 def _furnish_walls(rng: np.random.Generator, walls: _Walls, window_side: str, n_storage: int,
-                   extras: bool = True) -> list[Box]:
+                   extras: bool = True, n_windows: int | None = None) -> list[Box]:
     """Perimeter fittings of an office-type room: windows with sills, radiators and blinds along
-    `window_side`, and on the other walls bookcases and cupboards (in runs), a whiteboard, a printer, a
-    coat stand by the door and plants in the corners. Doors are placed before (walls.door)."""
+    `window_side` (`n_windows`, default one per 2.2 m of wall), and on the other walls bookcases and
+    cupboards (in runs), a whiteboard, a printer, a coat stand by the door and plants in the corners.
+    Doors are placed before (walls.door)."""
     boxes: list[Box] = []
     wl = walls.length(window_side)
-    n_win = max(1, int((wl - 0.6) // 2.2))
+    n_win = max(1, int((wl - 0.6) // 2.2)) if n_windows is None else n_windows
     for _ in range(n_win):
         boxes += walls.window(rng, window_side, float(rng.uniform(1.2, 1.6)),
                               blind=str(rng.choice(["white_paint", "fabric"])))
@@ -712,10 +713,10 @@ def _build_meeting_room(rng: np.random.Generator, prm: dict) -> tuple[list[Box],
                                    np.array([0.0, -sy])))
     for sx in (-1.0, 1.0):
         boxes += _boxes(_chair(tx + sx * (thx + 0.3 + rng.uniform(0.0, 0.1)), ty, np.array([-sx, 0.0])))
-    # Whiteboard (1.8 x 1.2 m, bottom 0.9 m) on the -x wall, a 65 in screen (1.45 x 0.83 m, 60 mm deep with
+    # Whiteboard (2.4 x 1.2 m, the largest common catalogue size, bottom 0.9 m) on the -x wall, a 65 in screen (1.45 x 0.83 m, 60 mm deep with
     # its mount; manufacturer data) on the +x wall with a low credenza under it, windows along -y.
     wb_h = min(1.2, z - 1.1)
-    boxes += walls.flat(rng, "-x", min(1.8, size[1] - 1.0), 0.9, 0.9 + wb_h, 0.02, "whiteboard")
+    boxes += walls.flat(rng, "-x", min(2.4, size[1] - 1.0), 0.9, 0.9 + wb_h, 0.02, "whiteboard")
     tv_h = min(0.83, z - 1.3)
     boxes += walls.flat(rng, "+x", min(1.45, size[1] - 1.0), 1.0, 1.0 + tv_h, 0.06, "black")
     cw = min(1.6, size[1] - 2.0)
@@ -725,7 +726,8 @@ def _build_meeting_room(rng: np.random.Generator, prm: dict) -> tuple[list[Box],
     if c is not None:
         boxes.append(Box((c[0], c[1], 1.4), (0.35, 0.02, 0.5), "white_paint"))
         boxes.append(Box((c[0], c[1], 0.45), (0.02, 0.02, 0.45), "steel"))
-    boxes += _furnish_walls(rng, walls, "-y", n_storage=int(rng.integers(2, 5)), extras=False)
+    # One window: meeting rooms often sit inside the floor plate with a single outside window or none.
+    boxes += _furnish_walls(rng, walls, "-y", n_storage=int(rng.integers(2, 5)), extras=False, n_windows=1)
     shell = _shell_with_openings(size, prm["wall_material"], prm["floor_material"], prm["ceiling_material"], walls)
     return shell + boxes, {}
 
@@ -740,7 +742,7 @@ _RANDOM_FURNITURE_P = (0.25, 0.2, 0.15, 0.15, 0.12, 0.05, 0.04, 0.04)
 _RANDOM_KINDS = ("pod", "island", "desk", "table", "cabinet", "bookcase", "panel", "plant", "coat_stand", "printer",
                  "pillar", "crate")
 _RANDOM_KINDS_P = (0.1, 0.12, 0.12, 0.06, 0.1, 0.1, 0.14, 0.1, 0.04, 0.03, 0.03, 0.06)
-RANDOM_FURNITURE_AREA_M2 = 2.5  # m^2 of floor per piece tried by default (a furnished office: 2-4 m^2, estimate)
+RANDOM_FURNITURE_AREA_M2 = 3.0  # m^2 of floor per piece by default (a furnished office: 2-4 m^2, estimate)
 
 
 def _build_random(rng: np.random.Generator, prm: dict) -> tuple[list[Box], dict]:
@@ -778,7 +780,12 @@ def _build_random(rng: np.random.Generator, prm: dict) -> tuple[list[Box], dict]
         boxes += walls.door(rng, str(rng.choice(_SIDES)), float(rng.uniform(0.1, 0.25)), "wood",
                             str(rng.choice(["wood", "white_paint", "steel"])))
     boxes += _furnish_walls(rng, walls, str(rng.choice(_SIDES)), n_storage=0, extras=False)
-    for _ in range(prm["n_furniture"]):
+    # Pieces are drawn until n_furniture stand or 4 x n_furniture draws are spent (a full room).
+    placed = 0
+    for _ in range(4 * prm["n_furniture"]):
+        if placed >= prm["n_furniture"]:
+            break
+        n_before = len(boxes)
         kind = rng.choice(_RANDOM_KINDS, p=_RANDOM_KINDS_P)
         mat = str(rng.choice(_RANDOM_FURNITURE, p=_RANDOM_FURNITURE_P))
         rot = bool(rng.integers(2))
@@ -845,6 +852,7 @@ def _build_random(rng: np.random.Generator, prm: dict) -> tuple[list[Box], dict]
             c = fp.place(rng, s[0], s[1], clearance=0.6)
             if c is not None:
                 boxes.append(Box((c[0], c[1], 0.5 * s[2]), 0.5 * s, mat))
+        placed += len(boxes) > n_before
     shell = _shell_with_openings(size, prm["wall_material"], prm["floor_material"], prm["ceiling_material"], walls)
     return shell + boxes, {}
 
