@@ -67,11 +67,12 @@ def _on_box(scene: Scene, x: np.ndarray, uid: int) -> tuple[np.ndarray, np.ndarr
     return lo[on], hi[on]
 
 
-def _near_edge(scene: Scene, x: np.ndarray, uid: int) -> bool:
-    """Whether the hit point x on body `uid` lies within Bullet's 1 mm of an edge of its box (two faces that close)."""
+def _near_edge(scene: Scene, x: np.ndarray, uid: int, tolerance: float = BULLET_TOLERANCE_M) -> bool:
+    """Whether the hit point x on body `uid` lies within `tolerance` [m] (Bullet's 1 mm) of an edge of its box (two
+    faces that close)."""
     lo, hi = _on_box(scene, x, uid)
     faces = np.sort(np.concatenate([x - lo, hi - x], axis=1), axis=1)
-    return bool(np.any(faces[:, 1] <= BULLET_TOLERANCE_M))
+    return bool(np.any(faces[:, 1] <= tolerance))
 
 
 def _classify(scene: Scene, o, d, bullet, compiled) -> str:
@@ -140,7 +141,11 @@ def test_compiled_caster_agrees_with_rayTestBatch_in_every_scene_up_to_bullets_t
                 rays.setdefault(cause[k], []).append((1e3 * abs(d_b[k] - d_c[k]), "mm", (
                     f"{name}/{seed}: bullet {d_b[k]:.4f} m uid {u_b[k]}, compiled {d_c[k]:.4f} m uid {u_c[k]}")))
             for k in np.flatnonzero(same & (u_c >= 0) & (np.abs(n_b - n_c).max(axis=1) > 1e-6)):
-                near = _near_edge(scene, start[k] + dirs[k] * d_c[k], u_c[k])
+                # Bullet takes its normal at its stopping point, up to 1 mm off the face along the normal, i.e. up
+                # to 1 mm x tan(incidence) beside the hit point: its blend reaches that much farther from the edge.
+                cos_i = max(abs(float(n_c[k] @ dirs[k])), 1e-3)
+                tol = BULLET_TOLERANCE_M * (1.0 + np.sqrt(1.0 - cos_i**2) / cos_i)
+                near = _near_edge(scene, start[k] + dirs[k] * d_c[k], u_c[k], tol)
                 cause[k] = "normal blended within 1 mm of an edge" if near else "unexplained normal"
                 rays.setdefault(cause[k], []).append((float(np.abs(n_b[k] - n_c[k]).max()), "in a normal component",
                                                       f"{name}/{seed}: {n_b[k].round(3)} vs {n_c[k]}"))
