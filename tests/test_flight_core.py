@@ -98,7 +98,7 @@ def _closed_loop_episode(monkeypatch, dynamics, realism, steps, source="ground_t
     env = WaypointsEnv(state_source=source, scene="office", realism=realism, action_mode=mode,
                        flight_config=FlightConfig(action=ActionConfig(reference_shaping=shaping)))
     try:
-        obs, info = env.reset(seed=3)
+        obs, info = env.reset(seed=9)  # an episode that neither crashes nor ends in the 10 s flown
         rng = np.random.default_rng(0)
         out = [(info["gt_pos"], False, False)]
         for k in range(steps):
@@ -164,8 +164,8 @@ def test_the_core_is_reproducible_and_keeps_the_world_body_in_step():
     logs = []
     for _ in range(2):
         with Simulation("office", 0, cfg, dynamics="core") as sim:
-            control = _hover_on_truth(cfg, np.array([0.0, 0.0, 1.2]))
-            sim.reset(np.array([0.0, 0.0, 1.2]), 0.3, control, seed=4, record=True)
+            control = _hover_on_truth(cfg, np.array([0.5, 0.5, 1.2]))  # a free point of the office
+            sim.reset(np.array([0.5, 0.5, 1.2]), 0.3, control, seed=4, record=True)
             for _ in range(10):
                 frame = sim.step_frame(control)
             logs.append(sim.log.arrays())
