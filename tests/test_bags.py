@@ -183,6 +183,98 @@ def test_eval_estimator_and_inspect_run_on_an_imported_folder(source, rec, tmp_p
         assert rows["imported"][method]["ate_p"] == pytest.approx(rows["source"][method]["ate_p"], abs=0.01)
 
 
+def _untrained_checkpoints(folder: Path) -> Path:
+    """A small untrained cross-attention model as tio_former.pt (the sweep's plumbing, not its accuracy)."""
+    import torch
+
+    from estimator.checkpoint import save_checkpoint
+    from estimator.model import TIOFormer, TIOFormerConfig
+    from tio_gym.training import VARIANTS
+
+    folder.mkdir()
+    torch.manual_seed(0)
+    model = VARIANTS["tio_former"].model
+    cfg = TIOFormerConfig(fusion=model.fusion, inputs=model.inputs, d_model=32, cnn_channels=(8, 8, 16),
+                          imu_channels=(8, 16, 16), view_ff=32, temporal_ff=48, summary_hidden=32, head_hidden=32,
+                          temporal_layers=2)
+    save_checkpoint(folder / "tio_former.pt", TIOFormer(cfg).eval())
+    return folder
+
+
+# The open-loop part of the sweep, small: one seed, one view count, one pixel ratio, no closed-loop cells.
+OPEN_LOOP_SWEEP = dict(seeds=[0], view_counts=[2], view_modes=["persistent"], view_variants=["tio_former"],
+                       pixel_ratios=[0.5], pixel_variants=["tio_former"], max_segments=2, closed_degradations=[],
+                       attention_variant="")
+
+
+def test_stress_runs_its_open_loop_part_on_an_imported_folder(source, rec, tmp_path, capsys):
+    import yaml
+
+    from tio_gym.stress import plan, stress
+    from tio_gym.stress_config import StressConfig
+
+    bag = write_bag(tmp_path / "flight", rec, ros1=False, pose="pose")
+    out = tmp_path / "imported"
+    assert main(["import-bag", str(bag), "--pose-topic", "/vicon/odom", "--out", str(out)]) == 0
+    ckpts = _untrained_checkpoints(tmp_path / "ckpts")
+    # The imported flight against the simulated one of the same path (the sensors experiment), and the
+    # view attention on it.
+    cfg = StressConfig(data=str(out), checkpoints=str(ckpts), **(OPEN_LOOP_SWEEP | dict(
+        attention_variant="tio_former", sensor_data=[str(source)], sensor_variants=["tio_former"])))
+    assert cfg.experiments == ("views", "pixels", "attention", "sensors")
+    cells = plan(cfg)
+    assert {c.experiment for c in cells} == {"views", "pixels", "attention", "sensors", "reference"}
+    s = stress(cfg, tmp_path / "stress", progress=False)
+    assert s["run"]["cells"] == len(cells) and "closed" not in s
+    for exp, degradation in (("views", "view_loss=2:persistent"), ("pixels", "pixel_loss=0.5:discrete")):
+        rows = s[exp]["tio_former"]["rows"]
+        assert [r["degradation"] for r in rows] == ["", degradation]
+        for r in rows:
+            assert r["segments"] == 1 and r["ate_p"]["n"] == 1
+            assert np.isfinite([r["ate_p"]["mean"], r["ate_ratio"]["mean"], r["failure_pct"]["mean"]]).all()
+    assert s["reference"]["segments"] == 1 and np.isfinite(s["reference"]["ate_p"])
+    seen = np.array(s["attention"]["frames"]) > 0
+    assert seen.any() and np.allclose(np.array(s["attention"]["mean"])[seen].sum(axis=1), 1.0)
+    sensors = s["sensors"]["tio_former"]["rows"]
+    assert [r["data"] for r in sensors] == [str(out), str(source)]
+    assert sensors[0]["sensor"] == "recorded (flight)" and sensors[1]["sensor"] == "datasheet"
+    assert all(r["segments"] == 1 and np.isfinite([r["ate_p"], r["ate_ratio"]]).all() for r in sensors)
+    assert "| recorded (flight) |" in (tmp_path / "stress" / "report.md").read_text()
+    # The same through the CLI, on a sweep file over the paper preset.
+    sweep = tmp_path / "sweep.yaml"
+    sweep.write_text(yaml.safe_dump(OPEN_LOOP_SWEEP))
+    capsys.readouterr()
+    assert main(["stress", "--config", str(sweep), "--data", str(out), "--checkpoints", str(ckpts),
+                 "--out", str(tmp_path / "cli")]) == 0
+    assert "lost views, tio_former: mean relative ATE increase" in capsys.readouterr().out
+    assert (tmp_path / "cli" / "report.md").is_file()
+
+
+def test_stress_on_an_imported_folder_fails_with_one_line_where_it_cannot_run(rec, tmp_path, capsys):
+    import yaml
+
+    sweep = tmp_path / "sweep.yaml"
+    sweep.write_text(yaml.safe_dump(OPEN_LOOP_SWEEP))
+    ckpts = _untrained_checkpoints(tmp_path / "ckpts")
+    (tmp_path / "empty").mkdir()
+    for truth in (True, False):
+        bag = write_bag(tmp_path / f"flight_{truth}.bag", rec, ros1=True, pose="odometry" if truth else None)
+        out = tmp_path / f"imported_{truth}"
+        pose_topic = ["--pose-topic", "/vicon/odom"] if truth else []
+        assert main(["import-bag", str(bag), "--out", str(out), *pose_topic]) == 0
+    for data, checkpoints, message in (
+        ("imported_False", ckpts, "the flight has no ground truth (imported without --pose-topic)"),
+        # No checkpoint: the hint does not send training to a folder of test flights only.
+        ("imported_True", tmp_path / "empty", f"train-estimator --data DATASET --variant tio_former --ship` on a "
+                                              f"dataset with a train split ({tmp_path / 'imported_True'} has none)"),
+    ):
+        capsys.readouterr()
+        assert main(["stress", "--config", str(sweep), "--data", str(tmp_path / data), "--checkpoints",
+                     str(checkpoints), "--out", str(tmp_path / f"out_{data}")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and message in err, err
+
+
 def test_a_bag_without_truth_is_marked_and_evaluation_says_so(rec, tmp_path, capsys):
     bag = write_bag(tmp_path / "flight.bag", rec, ros1=True, pose=None)
     out = tmp_path / "imported"

@@ -63,10 +63,23 @@ def checkpoint_path(config: StressConfig, variant: str) -> Path:
     """The checkpoint file of a variant; FileNotFoundError naming the command that makes it."""
     path = Path(config.checkpoints) / f"{variant}.pt"
     if not path.is_file():
+        data, note = config.data, ""
+        if _lacks_train_split(config.data):  # e.g. a folder of `tio-gym import-bag`: test flights only
+            data, note = "DATASET", f" on a dataset with a train split ({config.data} has none)"
         raise FileNotFoundError(
-            f"checkpoint {path} is missing; make it with `tio-gym train-estimator --data {config.data} "
-            f"--variant {variant} --ship` (or point --checkpoints at a folder holding it)")
+            f"checkpoint {path} is missing; make it with `tio-gym train-estimator --data {data} "
+            f"--variant {variant} --ship`{note} (or point --checkpoints at a folder holding it)")
     return path
+
+
+def _lacks_train_split(folder: str) -> bool:
+    """Whether a dataset folder's manifest reads and lists no train flight (False where it cannot be read)."""
+    from tio_gym.dataset import read_manifest
+
+    try:
+        return not any(e["split"] == "train" for e in read_manifest(folder))
+    except (OSError, ValueError):
+        return False
 
 
 def plan(config: StressConfig) -> list[Cell]:

@@ -128,14 +128,17 @@ def _pm(s: dict[str, float], digits: int = 1, unit: str = "") -> str:
 
 
 def _sensor_label(folder: str) -> str:
-    """The sensor model a dataset folder was recorded with: its realism, and "no noise" when both sensors'
-    noise was off (read from its first file's `config` attribute)."""
+    """The sensor model a dataset folder was recorded with, read from its first file's `config` attribute:
+    for a simulated folder its realism, and "no noise" when both sensors' noise was off; for a folder of
+    `tio-gym import-bag` the real sensors, "recorded" with its bag (or the number of bags)."""
     from tio_gym.dataset import read_attrs
 
     files = sorted(Path(folder).glob("*.h5"))
     if not files:
         return "unknown"
     config = read_attrs(files[0])["config"]
+    if "bag" in config:
+        return f"recorded ({Path(config['bag']).name})" if len(files) == 1 else f"recorded ({len(files)} bags)"
     label = config.get("realism", "datasheet")
     if not config["tof"]["noise"] and not config["imu"]["noise"]:
         label += ", no noise"
