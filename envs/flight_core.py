@@ -51,6 +51,7 @@ import numpy as np
 from envs.air import AirConfig, AirCurrent
 from envs.imu import Imu, ImuConfig, _butterworth
 from envs.quadrotor import QuadrotorParams, QuadState
+from envs.rotations import matrix_to_rotvec9
 from estimator.constants import GRAVITY_MPS2
 
 # btMultiBody::m_maxCoordinateVelocity: Bullet clamps each base velocity coordinate to this after every update.
@@ -639,27 +640,8 @@ def _clip(x, lim):
     return -lim if x < -lim else (lim if x > lim else x)
 
 
-@numba.njit(cache=True, nogil=True)
-def _matrix_to_rotvec(m00, m01, m02, m10, m11, m12, m20, m21, m22):
-    """envs.rotations.matrix_to_rotvec: Shepperd's quaternion extraction, then the logarithm."""
-    tr = m00 + m11 + m22
-    if tr >= max(m00, m11, m22):
-        s = 2.0 * math.sqrt(max(1.0 + tr, 1e-12))
-        w, x, y, z = 0.25 * s, (m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s
-    elif m00 >= m11 and m00 >= m22:
-        s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 1e-12))
-        w, x, y, z = (m21 - m12) / s, 0.25 * s, (m01 + m10) / s, (m02 + m20) / s
-    elif m11 >= m22:
-        s = 2.0 * math.sqrt(max(1.0 - m00 + m11 - m22, 1e-12))
-        w, x, y, z = (m02 - m20) / s, (m01 + m10) / s, 0.25 * s, (m12 + m21) / s
-    else:
-        s = 2.0 * math.sqrt(max(1.0 - m00 - m11 + m22, 1e-12))
-        w, x, y, z = (m10 - m01) / s, (m02 + m20) / s, (m12 + m21) / s, 0.25 * s
-    if w < 0.0:
-        w, x, y, z = -w, -x, -y, -z
-    v = math.sqrt(x * x + y * y + z * z)
-    k = 2.0 * math.atan2(v, w) / v if v > 1e-9 else 2.0 / max(w, 1e-12)
-    return x * k, y * k, z * k
+# envs.rotations.matrix_to_rotvec9, compiled: the oracle's controller and the core share its arithmetic.
+_matrix_to_rotvec = numba.njit(cache=True, nogil=True)(matrix_to_rotvec9)
 
 
 @numba.njit(cache=True, nogil=True)

@@ -62,9 +62,15 @@ def rotate_to_world(q: tuple[float, float, float, float] | list[float],
 def matrix_to_rotvec(e: tuple) -> tuple[float, float, float]:
     """Rotation vector [rad] (angle in [0, pi]) of one rotation matrix e (3x3 nested tuples of Python floats).
 
-    estimator.rotations.quat_to_rotvec(matrix_to_quat(e)) in Python floats, for the rate loop's attitude error:
-    Shepperd's quaternion extraction, then the logarithm."""
+    estimator.rotations.quat_to_rotvec(matrix_to_quat(e)) in Python floats, for the rate loop's attitude error."""
     (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = e
+    return matrix_to_rotvec9(m00, m01, m02, m10, m11, m12, m20, m21, m22)
+
+
+def matrix_to_rotvec9(m00: float, m01: float, m02: float, m10: float, m11: float, m12: float, m20: float,
+                      m21: float, m22: float) -> tuple[float, float, float]:
+    """matrix_to_rotvec of the matrix given element by element (row-major): Shepperd's quaternion extraction,
+    then the logarithm. Plain scalar code, so envs.flight_core compiles this very function."""
     tr = m00 + m11 + m22
     if tr >= max(m00, m11, m22):
         s = 2.0 * math.sqrt(max(1.0 + tr, 1e-12))

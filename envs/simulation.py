@@ -350,12 +350,9 @@ class Simulation:
             self._take_sample((first + j * n_imu) / hz, imu[0, j], truth[0, j], bool(near[j]))
         self._rpm_cmd = cmd[0].tolist()
 
-    def _take_sample(self, t: float, sample: np.ndarray, truth: np.ndarray, near: bool = True) -> QuadState:
-        """One core IMU sample at time t [s]: into the stream and the log, and the body's contacts at its pose
-        (asked of pybullet where `near`: the hull may reach the scene)."""
-        state = QuadState(truth[0:3], truth[3:7], truth[7:10], truth[10:13])
-        self._state = state
-        gyro, acc = sample[:3], sample[3:]
+    def _record_sample(self, t: float, sample: np.ndarray, state: QuadState) -> None:
+        """One IMU sample (gx, gy, gz, ax, ay, az) at time t [s] with the truth: into the window buffer (the last
+        32), the at-rest stream during the still start-up period (t <= 0) and, when recording, the log."""
         self._imu_buf_t.append(t)
         self._imu_buf.append(sample)
         if self._frame < 0:
@@ -364,8 +361,15 @@ class Simulation:
             del self._imu_buf_t[:-32], self._imu_buf[:-32]
         if self._record:
             log = self.log
-            log.t.append(t), log.gyro.append(gyro), log.acc.append(acc), log.pos.append(state.pos)
+            log.t.append(t), log.gyro.append(sample[:3]), log.acc.append(sample[3:]), log.pos.append(state.pos)
             log.quat.append(state.quat), log.vel.append(state.vel), log.omega.append(state.omega_body)
+
+    def _take_sample(self, t: float, sample: np.ndarray, truth: np.ndarray, near: bool = True) -> QuadState:
+        """One core IMU sample at time t [s]: into the stream and the log, and the body's contacts at its pose
+        (asked of pybullet where `near`: the hull may reach the scene)."""
+        state = QuadState(truth[0:3], truth[3:7], truth[7:10], truth[10:13])
+        self._state = state
+        self._record_sample(t, sample, state)
         # Held still before frame 0, the body sits at one pose: its contacts are asked for once, at the reset.
         if near and not self.crashed and (t > 0.0 or len(self._imu_buf_t) == 1):
             cid = self.client
@@ -482,17 +486,7 @@ class Simulation:
             self.quad.air_velocity = self.air.step(self.rng)
         gyro, acc = gyro[0], acc[0]
         t = self.time
-        sample = np.concatenate([gyro, acc])
-        self._imu_buf_t.append(t)
-        self._imu_buf.append(sample)
-        if self._frame < 0:  # the still start-up period, t <= 0
-            self._rest_imu.append(sample)
-        if len(self._imu_buf_t) > 32:
-            del self._imu_buf_t[:-32], self._imu_buf[:-32]
-        if self._record:
-            log = self.log
-            log.t.append(t), log.gyro.append(gyro), log.acc.append(acc), log.pos.append(state.pos)
-            log.quat.append(state.quat), log.vel.append(state.vel), log.omega.append(state.omega_body)
+        self._record_sample(t, np.concatenate([gyro, acc]), state)
         if not self.crashed:
             touched = self.quad.contacts()
             if touched:
