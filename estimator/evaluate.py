@@ -47,7 +47,7 @@ INPUT_ABLATIONS = ("imu_at_rest", "tof_static")
 
 
 def ablate_inputs(x: torch.Tensor, imu: torch.Tensor, mode: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """The model inputs with one modality's information removed; x (..., 6, 3, 8, 8) (Eq. 3), imu (..., 8, 6).
+    """The model inputs with one modality's information removed; x (..., 6, 4, 8, 8) (Eq. 3), imu (..., 8, 6).
 
     ``imu_at_rest``: every IMU sample reads rest (gyro 0, specific force +g on body z), the ToF unchanged.
     ``tof_static``: the scene is still seen but never moves (D_{t-1} := D_t, the gated difference 0), the

@@ -1,7 +1,7 @@
 """ONNX export of the streaming TIO-Former step, and a parity check against PyTorch.
 
 The graph is one streaming step with the memory as explicit inputs and outputs:
-    inputs  x (B, 6, 3, 8, 8) [m], imu (B, 8, 6), [view_valid (B, 6) bool, mean_pool fusion only],
+    inputs  x (B, 6, 4, 8, 8) [m], imu (B, 8, 6), [view_valid (B, 6) bool, mean_pool fusion only],
             then the state tensors in_<name> (MemoryState order)
     outputs delta_p (B, 3) [m], delta_phi (B, 3) [rad], then out_<name> (the next state)
 Shapes are fixed for the given batch (default 1) unless dynamic_batch=True. The pose integration stays
@@ -88,7 +88,7 @@ def step_signature(model: TIOFormer, batch_size: int, preprocessing: bool = Fals
         inputs = ["range_mm", "status", "imu", "imu_offset", "in_prev_filled", "in_prev_A", "in_has_prev"]
         outputs = ["delta_p", "delta_phi", "out_prev_filled", "out_prev_A", "out_has_prev"]
     else:
-        x = torch.zeros(batch_size, 6, 3, 8, 8, device=p.device)
+        x = torch.zeros(batch_size, 6, 4, 8, 8, device=p.device)
         extra = (torch.ones(batch_size, 6, dtype=torch.bool, device=p.device),) if _extra_inputs(model) else ()
         args = (x, imu) + extra + memory
         inputs = ["x", "imu", *_extra_inputs(model)]
@@ -119,12 +119,12 @@ def export_onnx(model: TIOFormer, path, batch_size: int = 1, dynamic_batch: bool
 
 
 def synthetic_inputs(num_steps: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """A smooth, deterministic input stream (x (T, 6, 3, 8, 8) m, imu (T, 8, 6)) for parity checks."""
+    """A smooth, deterministic input stream (x (T, 6, 4, 8, 8) m, imu (T, 8, 6)) for parity checks."""
     t = np.arange(num_steps + 1)[:, None, None, None] * FRAME_DT_S  # s
     base = 1.5 + rng.uniform(-0.5, 0.5, size=(1, 6, 8, 8))
     rng_m = base + 0.3 * np.sin(0.7 * t + rng.uniform(0, 6.3, size=(1, 6, 1, 1)))
     diff = rng_m[1:] - rng_m[:-1]
-    x = np.stack([rng_m[:-1], rng_m[1:], diff], axis=2).astype(np.float32)
+    x = np.stack([rng_m[:-1], rng_m[1:], diff, np.ones_like(diff)], axis=2).astype(np.float32)  # every zone valid
     imu = rng.normal(0.0, 0.2, size=(num_steps, 8, 6)).astype(np.float32)
     imu[..., 5] += GRAVITY_MPS2  # the accelerometer's z reads +g at rest
     return x, imu
@@ -133,7 +133,7 @@ def synthetic_inputs(num_steps: int, rng: np.random.Generator) -> tuple[np.ndarr
 def onnx_parity(model: TIOFormer, path, num_steps: int = 300, seed: int = 0, inputs=None) -> dict:
     """Run onnxruntime and PyTorch side by side for num_steps (batch 1) and integrate both (Eq. 1).
 
-    inputs: optional (x (T, 6, 3, 8, 8), imu (T, 8, 6)); else `synthetic_inputs` (all views valid). Returns dict with
+    inputs: optional (x (T, 6, 4, 8, 8), imu (T, 8, 6)); else `synthetic_inputs` (all views valid). Returns dict with
     max_pos_discrepancy_m (max_t ||p_onnx - p_torch||), max_delta_discrepancy, and mean/p95 ORT step ms.
     """
     import time

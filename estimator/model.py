@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from .constants import GRAVITY_MPS2
+from . import range_flow
 from .memory import FeedForward, GRUMemory, MemorySpec, MemoryState, StreamingCausalTransformer
 
 FUSIONS = ("cross_attention", "concat", "mean_pool")
@@ -31,6 +32,9 @@ RANGE_INPUTS = ("single", "pair", "pair_gated")
 # rest, docs/design.md section 7) removed, estimator.imu_calibration.imu_rest_offset.
 IMU_CALIBRATIONS = ("none", "at_rest")
 VIEW_VALUES = ("shared", "per_view")
+# Geometric evidence added to the fused token: none (the paper's model) or the range-flow solve of the frame pair
+# and its information (estimator.range_flow), through a small MLP.
+GEOMETRIES = ("none", "range_flow")
 # Channels of X_t = [D~_{t-1}, D~_t, gated diff] (Eq. 3) each range representation feeds f_D (paper Table:
 # "Single frame D_t", "Metric pair [D_{t-1}, D_t]", and the full 3-channel input).
 RANGE_CHANNELS = {"single": (1,), "pair": (0, 1), "pair_gated": (0, 1, 2)}
@@ -51,6 +55,11 @@ class TIOFormerConfig:
     # onto opposite vectors that the attention-weighted sum cancels; per-view values keep each view's
     # motion in its own direction of z.
     view_values: str = "shared"
+    # The paper's f_D reads each 8x8 grid on its own; the motion its depth changes imply needs every view's
+    # geometry at once (a wall seen by the front view fixes x, the floor z, an oblique surface two axes). With
+    # "range_flow" the fused token z_t also receives an MLP of the frame pair's least-squares range-flow solve
+    # (estimator.range_flow): a per-frame geometric measurement the Transformer fuses with the IMU and its memory.
+    geometry: str = "none"
     views: tuple[int, ...] = (0, 1, 2, 3, 4, 5)  # view indices used (docs/design.md section 4 order), for ablations
     view_transformer: bool = True  # the cross-view Transformer layer of Eq. 4
     d_model: int = 128  # token width d_f
@@ -86,6 +95,9 @@ class TIOFormerConfig:
         choice("range_input", RANGE_INPUTS)
         choice("imu_calibration", IMU_CALIBRATIONS)
         choice("view_values", VIEW_VALUES)
+        choice("geometry", GEOMETRIES)
+        if self.geometry != "none" and self.inputs == "imu_only":
+            raise ValueError(f"TIOFormerConfig.geometry={self.geometry!r} needs ToF input; inputs='imu_only' has none")
         for name in ("views", "cnn_channels", "imu_channels"):
             object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
         if not self.views or len(set(self.views)) != len(self.views) or not all(0 <= v < 6 for v in self.views):
@@ -169,6 +181,24 @@ class ViewEncoder(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.out(self.net(x).mean(dim=(-2, -1)))
+
+
+class GeometryEncoder(nn.Module):
+    """MLP of the range-flow features (estimator.range_flow.range_flow_features) -> a d_model residual of z_t."""
+
+    def __init__(self, cfg: TIOFormerConfig):
+        super().__init__()
+        self.scales = (cfg.delta_p_scale_m, cfg.delta_phi_scale_rad)
+        used = torch.zeros(6, 1, 1, 1)
+        used[list(cfg.views)] = 1.0  # a view ablation hides the other views from the geometry too
+        self.register_buffer("view_used", used, persistent=False)
+        self.net = nn.Sequential(nn.Linear(range_flow.NUM_FEATURES, cfg.head_hidden), nn.GELU(),
+                                 nn.Linear(cfg.head_hidden, cfg.d_model))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (N, 6, 4, 8, 8) model input -> (N, d_model)."""
+        x = torch.cat([x[:, :, :3], x[:, :, 3:] * self.view_used], dim=2)  # gate 0: the view is not used
+        return self.net(range_flow.range_flow_features(x, *self.scales))
 
 
 class ImuEncoder(nn.Module):
@@ -265,6 +295,7 @@ class TIOFormer(nn.Module):
         if self.use_imu:
             self.imu_encoder = ImuEncoder(cfg.imu_channels, d)
         self.fusion = Fusion(cfg)
+        self.geometry_encoder = GeometryEncoder(cfg) if cfg.geometry == "range_flow" else None
         spec = cfg.memory_spec
         if spec.kind == "gru":
             self.temporal = GRUMemory(d, cfg.gru_layers, cfg.dropout)
@@ -287,7 +318,7 @@ class TIOFormer(nn.Module):
 
     # --- per-frame encoder (shared by both forms) ---------------------------------------------------
     def _encode(self, x: torch.Tensor, imu: torch.Tensor, view_valid: torch.Tensor | None):
-        """x (N, 6, 3, 8, 8), imu (N, 8, 6) -> z (N, d), alpha (N, heads, V) | None."""
+        """x (N, 6, 4, 8, 8), imu (N, 8, 6) -> z (N, d), alpha (N, heads, V) | None."""
         n = imu.shape[0]
         h = self.imu_encoder((imu - self.imu_mean) / self.imu_scale) if self.use_imu else None
         f = None
@@ -298,7 +329,10 @@ class TIOFormer(nn.Module):
             f = self.view_tr(e) if self.view_tr is not None else e
             if view_valid is not None:
                 view_valid = view_valid.index_select(1, self.view_index)
-        return self.fusion(h, f, view_valid)
+        z, alpha = self.fusion(h, f, view_valid)
+        if self.geometry_encoder is not None:
+            z = z + self.geometry_encoder(x)
+        return z, alpha
 
     def _head(self, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         out = self.head(y) * self.out_scale
@@ -306,7 +340,7 @@ class TIOFormer(nn.Module):
 
     def _check(self, x, imu, view_valid, lead: tuple[int, ...]):
         names = "(" + ", ".join("BT"[: len(lead)])
-        for name, t, tail in (("x", x, (6, 3, 8, 8)), ("imu", imu, (8, 6))):
+        for name, t, tail in (("x", x, (6, 4, 8, 8)), ("imu", imu, (8, 6))):
             if not isinstance(t, torch.Tensor):
                 raise ValueError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
             if t.dim() != len(lead) + len(tail) or tuple(t.shape[len(lead):]) != tail:
@@ -324,7 +358,7 @@ class TIOFormer(nn.Module):
 
     # --- whole-sequence form ----------------------------------------------------------------------
     def forward(self, x: torch.Tensor, imu: torch.Tensor, view_valid: torch.Tensor | None = None) -> dict:
-        """x (B, T, 6, 3, 8, 8) [m] (preprocess.preprocess_sequence), imu (B, T, 8, 6) (rad/s, m/s^2).
+        """x (B, T, 6, 4, 8, 8) [m] (preprocess.preprocess_sequence), imu (B, T, 8, 6) (rad/s, m/s^2).
 
         view_valid: optional (B, T, 6) bool, views with any valid pixel (used by mean_pool fusion only).
         Returns dict(delta_p (B, T, 3) [m, body frame of t-1], delta_phi (B, T, 3) [rad],
@@ -334,7 +368,7 @@ class TIOFormer(nn.Module):
         x, imu = self._check(x, imu, view_valid, (0, 0))
         b, t_len = imu.shape[:2]
         vv = None if view_valid is None else view_valid.reshape(b * t_len, 6)
-        z, alpha = self._encode(x.reshape(b * t_len, 6, 3, 8, 8), imu.reshape(b * t_len, 8, 6), vv)
+        z, alpha = self._encode(x.reshape(b * t_len, 6, 4, 8, 8), imu.reshape(b * t_len, 8, 6), vv)
         y = self.temporal(z.reshape(b, t_len, -1))
         dp, dphi = self._head(y)
         attn = None if alpha is None else alpha.reshape(b, t_len, *alpha.shape[1:])
@@ -352,7 +386,7 @@ class TIOFormer(nn.Module):
 
     def step(self, x_t: torch.Tensor, imu_t: torch.Tensor, state: MemoryState | None,
              view_valid: torch.Tensor | None = None) -> tuple[dict, MemoryState]:
-        """One frame: x_t (B, 6, 3, 8, 8), imu_t (B, 8, 6), state (None = empty) -> (out, new_state).
+        """One frame: x_t (B, 6, 4, 8, 8), imu_t (B, 8, 6), state (None = empty) -> (out, new_state).
 
         out: delta_p (B, 3), delta_phi (B, 3), view_attn (B, heads, V) or None; same values as `forward`.
         """

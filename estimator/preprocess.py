@@ -15,8 +15,11 @@ Pipeline per frame t and per 8x8 grid (view):
    - if there is no previous frame (the first frame of a sequence or after a reset), it takes the mean of
      the grid's A == 1 pixels, or 0 m when the grid has none.
    Imputed pixels keep A = 0, so the network can tell imputed values from observations.
-3. Bilateral gated difference and 3-channel input (Eq. 3):
-   X_t = [D~_{t-1}, D~_t, A_{t-1} * A_t * (D~_t - D~_{t-1})], shape (..., 6, 3, 8, 8), metres.
+3. Bilateral gated difference and input (Eq. 3):
+   X_t = [D~_{t-1}, D~_t, A_{t-1} * A_t * (D~_t - D~_{t-1}), A_{t-1} * A_t], shape (..., 6, 4, 8, 8), metres.
+   The first three channels are Eq. 3's; the fourth, the gate itself, tells a zone seen twice at the same range
+   (difference 0, gate > 0) from one not seen (gate 0): the learned view encoder reads the first three
+   (TIOFormerConfig.range_input), the range-flow geometry (estimator.range_flow) all four.
 
 Ranges stay in metres (d = 1e-3 d_mm) without normalisation, as the paper keeps the metric scale.
 The training helper applies its augmentation masks to (range_m, A) before calling these functions (zeroing
@@ -41,6 +44,7 @@ WEIGHT_NEW = 0.5  # reliability weight of a status-10 pixel (Eq. 2)
 MM_TO_M = 1e-3  # d = 1e-3 d_mm (paper Sec. III-A)
 NUM_VIEWS = 6
 GRID = 8
+X_CHANNELS = 4  # channels of the model input X_t (step 3 above)
 
 _GRID_SHAPE = (NUM_VIEWS, GRID, GRID)
 
@@ -162,9 +166,10 @@ def impute(
 def gated_input(
     prev_filled: torch.Tensor, filled: torch.Tensor, prev_A: torch.Tensor, A: torch.Tensor
 ) -> torch.Tensor:
-    """Eq. 3: X_t = [D~_{t-1}, D~_t, A_{t-1} A_t (D~_t - D~_{t-1})], shape (..., 6, 3, 8, 8) [m]."""
-    diff = prev_A * A * (filled - prev_filled)
-    return torch.stack([prev_filled, filled, diff], dim=-3)
+    """Eq. 3 and its gate: X_t = [D~_{t-1}, D~_t, A_{t-1} A_t (D~_t - D~_{t-1}), A_{t-1} A_t], shape
+    (..., 6, 4, 8, 8) [m, m, m, -]."""
+    gate = prev_A * A
+    return torch.stack([prev_filled, filled, gate * (filled - prev_filled), gate], dim=-3)
 
 
 def init_state(batch: int, dtype=torch.float32, device=None) -> ImputeState:
@@ -179,7 +184,7 @@ def preprocess_step(
     """One causal preprocessing step.
 
     range_m, A: (B, 6, 8, 8) [m], reliability. state: the previous step's state, or None for the first frame.
-    Returns (X (B, 6, 3, 8, 8), new_state); X is None when state is None (the first frame only fills the
+    Returns (X (B, 6, 4, 8, 8), new_state); X is None when state is None (the first frame only fills the
     previous frame). With a state whose has_prev is False for some envs, X is returned for all envs but
     those envs' rows are meaningless (their previous frame is unknown) and the caller must ignore them.
     """
@@ -195,7 +200,7 @@ def preprocess_step(
 
 
 def preprocess_sequence(range_m: torch.Tensor, A: torch.Tensor) -> torch.Tensor:
-    """X (B, T-1, 6, 3, 8, 8) [m] from range_m, A (B, T, 6, 8, 8), by looping `preprocess_step` over T.
+    """X (B, T-1, 6, 4, 8, 8) from range_m, A (B, T, 6, 8, 8), by looping `preprocess_step` over T.
 
     X[:, k] is the model input of frame k + 1 (built from frames k and k + 1).
     """
@@ -222,7 +227,7 @@ def view_validity(A: torch.Tensor) -> torch.Tensor:
 
 
 def preprocess_raw_sequence(range_mm, status) -> tuple[torch.Tensor, torch.Tensor]:
-    """(X (B, T-1, 6, 3, 8, 8), A (B, T, 6, 8, 8)) from raw (B, T, 6, 8, 8) or (T, 6, 8, 8) mm + status."""
+    """(X (B, T-1, 6, 4, 8, 8), A (B, T, 6, 8, 8)) from raw (B, T, 6, 8, 8) or (T, 6, 8, 8) mm + status."""
     range_m, A = raw_to_metric(range_mm, status)
     if range_m.dim() == 4:
         range_m, A = range_m.unsqueeze(0), A.unsqueeze(0)

@@ -41,15 +41,9 @@ from estimator.metrics import aggregate, ate_p, trajectory_metrics
 from estimator.pose import integrate
 from estimator.rotations import matrix_to_quat, quat_to_matrix, quat_to_rotvec, rotvec_to_quat
 from estimator.streaming import gyro_delta_phi
+from estimator.view_geometry import (BORESIGHT, FOV_DEG, GRID, IMAGE_RIGHT, IMAGE_UP, MOUNT_OFFSET_M, NUM_VIEWS,
+                                     VIEW_AXES_T, VIEW_NAMES, focal)
 
-NUM_VIEWS = 6
-GRID = 8
-VIEW_NAMES = ("front", "right", "back", "down", "left", "up")
-# docs/design.md section 4: boresight b and image up u per view, body frame FLU; r = b x u.
-BORESIGHT = np.array([[1, 0, 0], [0, -1, 0], [-1, 0, 0], [0, 0, -1], [0, 1, 0], [0, 0, 1]], dtype=np.float64)
-IMAGE_UP = np.array([[0, 0, 1], [0, 0, 1], [0, 0, 1], [1, 0, 0], [0, 0, 1], [1, 0, 0]], dtype=np.float64)
-IMAGE_RIGHT = np.cross(BORESIGHT, IMAGE_UP)
-VIEW_AXES_T = np.swapaxes(np.stack([BORESIGHT, IMAGE_RIGHT, IMAGE_UP], axis=1), 1, 2)  # (6, 3, 3): x @ it = (b, r, u)
 VALID_STATUS = (0, 10)  # docs/design.md section 4: 0 valid, 10 valid and newly acquired
 CLAMP_POINTS = 1e6  # point-equivalents of the prior along a degenerate direction: holds it at the prior
 LEVER_M = 1.0  # m, lever arm that puts rotation information in point-equivalents (a scene ~1 m away)
@@ -60,8 +54,8 @@ class IcpConfig:
     """Point-to-plane ICP settings. Sensor values follow docs/design.md section 4; the rest are engineering
     estimates for 8x8 zones of ~5.6 deg at 0.3-4 m and a drone moving <= ~2 m/s (<= 0.13 m per frame)."""
 
-    fov_deg: float = 45.0  # deg, square FoV of each array (docs/design.md section 4)
-    mount_offset_m: float = 0.02  # m, sensor origin along its boresight from the body origin (section 4)
+    fov_deg: float = FOV_DEG  # deg, square FoV of each array (docs/design.md section 4)
+    mount_offset_m: float = MOUNT_OFFSET_M  # m, sensor origin along its boresight from the body origin (section 4)
     min_mm: float = 15.0  # mm, shortest valid depth (section 4, the paper's mask bound)
     max_mm: float = 4000.0  # mm, longest valid depth (section 4)
     iterations: int = 6  # Gauss-Newton iterations per frame pair (engineering estimate; converged by ~4)
@@ -114,7 +108,7 @@ class IcpConfig:
     @property
     def focal(self) -> float:
         """fx = fy = 4 / tan(FoV / 2) [zones] (docs/design.md section 4)."""
-        return (GRID / 2) / math.tan(math.radians(self.fov_deg) / 2.0)
+        return focal(self.fov_deg)
 
 
 def zone_rays(config: IcpConfig = IcpConfig()) -> np.ndarray:

@@ -10,12 +10,13 @@ from estimator.export import export_onnx, onnx_parity, state_names
 torch.set_num_threads(1)
 
 
-@pytest.mark.parametrize("memory,fusion,values", [("kv4_fifo2", "cross_attention", "shared"),
-                                                   ("kv4_fifo2", "cross_attention", "per_view"),
-                                                   ("gru", "mean_pool", "shared")])
-def test_onnx_step_matches_pytorch_over_a_long_sequence(tmp_path, memory, fusion, values):
+@pytest.mark.parametrize("memory,fusion,values,geometry", [("kv4_fifo2", "cross_attention", "shared", "none"),
+                                                            ("kv4_fifo2", "cross_attention", "per_view", "range_flow"),
+                                                            ("gru", "mean_pool", "shared", "none")])
+def test_onnx_step_matches_pytorch_over_a_long_sequence(tmp_path, memory, fusion, values, geometry):
     torch.manual_seed(0)
-    cfg = TIOFormerConfig(memory=memory, fusion=fusion, view_values=values, chunk_size=2, d_model=32, cnn_channels=(8, 8, 16), imu_channels=(8, 16, 16),
+    cfg = TIOFormerConfig(memory=memory, fusion=fusion, view_values=values, geometry=geometry, chunk_size=2,
+                          d_model=32, cnn_channels=(8, 8, 16), imu_channels=(8, 16, 16),
                           view_ff=32, temporal_ff=48, summary_hidden=32, head_hidden=32, temporal_layers=2)
     model = TIOFormer(cfg).eval()
     path = export_onnx(model, tmp_path / "step.onnx")

@@ -189,7 +189,7 @@ def test_input_ablations_remove_one_modality_and_leave_the_other():
     from estimator.constants import GRAVITY_MPS2
 
     g = torch.Generator().manual_seed(0)
-    x = torch.rand(2, 5, 6, 3, 8, 8, generator=g)  # (B, T, views, [D_{t-1}, D_t, gated difference], 8, 8)
+    x = torch.rand(2, 5, 6, 4, 8, 8, generator=g)  # (B, T, views, [D_{t-1}, D_t, gated difference, gate], 8, 8)
     imu = torch.randn(2, 5, 8, 6, generator=g)
     x0, imu0 = x.clone(), imu.clone()
     still, same_imu = ablate_inputs(x, imu, "tof_static")

@@ -27,7 +27,7 @@ def small(**kw) -> TIOFormer:
 
 def inputs(b: int, t: int, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
-    x = 0.5 + 2.0 * torch.rand(b, t, 6, 3, 8, 8, generator=g)
+    x = 0.5 + 2.0 * torch.rand(b, t, 6, 4, 8, 8, generator=g)
     x[:, :, :, 2] = 0.02 * torch.randn(b, t, 6, 8, 8, generator=g)
     imu = torch.randn(b, t, 8, 6, generator=g)
     return x, imu

@@ -83,7 +83,7 @@ def test_gated_difference_zero_where_either_endpoint_invalid_and_halved_for_stat
     s0[0, 3, 1, 1], s1[0, 3, 1, 1] = 10, 10  # reduced at both endpoints
     _, state = pp.preprocess_step(r0, pp.reliability(r0, s0), None)
     x, _ = pp.preprocess_step(r1, pp.reliability(r1, s1), state)
-    assert x.shape == (1, 6, 3, 8, 8)
+    assert x.shape == (1, 6, 4, 8, 8)
     diff = x[0, :, 2]
     assert diff[0, 4, 4].item() == 0.0 and diff[0, 2, 2].item() == 0.0
     assert diff[0, 6, 6].item() == pytest.approx(0.05, abs=1e-6)
@@ -98,14 +98,14 @@ def test_sequence_form_equals_step_loop():
     s = torch.where(torch.rand(2, 5, 6, 8, 8, generator=g) < 0.3, 255, 0)
     a = pp.reliability(r, s)
     x = pp.preprocess_sequence(r, a)
-    assert x.shape == (2, 4, 6, 3, 8, 8)
+    assert x.shape == (2, 4, 6, 4, 8, 8)
     state = None
     for t in range(5):
         xt, state = pp.preprocess_step(r[:, t], a[:, t], state)
         if t:
             assert torch.equal(xt, x[:, t - 1])
     xr, ar = pp.preprocess_raw_sequence((r[0] * 1000).round().to(torch.int32), s[0])
-    assert xr.shape == (1, 4, 6, 3, 8, 8) and ar.shape == (1, 5, 6, 8, 8)
+    assert xr.shape == (1, 4, 6, 4, 8, 8) and ar.shape == (1, 5, 6, 8, 8)
 
 
 def test_bad_shapes_raise():

@@ -46,6 +46,12 @@ def _variant_names() -> list[str]:
     return list(VARIANTS)
 
 
+def _geometries() -> tuple[str, ...]:
+    from estimator.model import GEOMETRIES
+
+    return GEOMETRIES
+
+
 def _imu_calibrations() -> tuple[str, ...]:
     from estimator.model import IMU_CALIBRATIONS
 
@@ -305,6 +311,9 @@ def _train_est_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--imu-calibration", choices=_Names(_imu_calibrations), default=None, metavar="CALIBRATION",
                    help="IMU windows as measured (none) or less the offsets read at rest at the flight's start "
                         "(at_rest); default: the variant's own")
+    p.add_argument("--geometry", choices=_Names(_geometries), default=None, metavar="GEOMETRY",
+                   help="geometric evidence beside the learned view encoder, of %(choices)s "
+                        "(estimator.range_flow); default: the variant's own")
     p.add_argument("--ship", action="store_true",
                    help="copy the best checkpoint to estimator/checkpoints/<variant>.pt of the source checkout "
                         "tio-gym runs from (an installed tio-gym needs --ship-to)")
@@ -320,7 +329,8 @@ def train_estimator_cmd(args: argparse.Namespace) -> dict[str, Any]:
     s = train_variant(args.variant, args.data, out, args.epochs, seed=args.seed, resume=args.resume,
                       ship=args.ship, ship_to=args.ship_to, max_steps_per_epoch=args.max_steps_per_epoch, threads=args.threads,
                       aux_start=args.aux_start, aux_full=args.aux_full, init=args.init, lr=args.lr,
-                      imu_calibration=args.imu_calibration, warm_start=args.warm_start, window=args.window)
+                      imu_calibration=args.imu_calibration, warm_start=args.warm_start, window=args.window,
+                      geometry=args.geometry)
     best = s.get("best_val", {})
     print(f"{args.variant}: best epoch {s.get('best_epoch')} val loss {best.get('loss', float('nan')):.4f} "
           f"val ATE {best.get('ate_p', float('nan')):.3f} m; {s.get('train_frames_per_s', 0):.0f} frames/s; "

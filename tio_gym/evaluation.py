@@ -195,7 +195,7 @@ def export_and_check(variant: str, out_dir: str | os.PathLike, data: str | os.Pa
     for seq in test:
         with torch.no_grad():
             x, _ = preprocess_raw_sequence(torch.as_tensor(seq.range_mm.astype(np.int32)), torch.as_tensor(seq.status))
-        res = onnx_parity(model, onnx_path, inputs=(x.reshape(-1, 6, 3, 8, 8).numpy(), seq.imu[1:]))
+        res = onnx_parity(model, onnx_path, inputs=(x.reshape(-1, 6, 4, 8, 8).numpy(), seq.imu[1:]))
         worst = max(worst, res["max_pos_discrepancy_m"])
         steps += res["steps"]
         lengths.append(seq.path_length_m)

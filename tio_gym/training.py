@@ -106,7 +106,7 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
                   max_steps_per_epoch: int | None = None, threads: int = 2, aux_start: float = 0.35,
                   aux_full: float = 0.65, init: str | os.PathLike | None = None, lr: float | None = None,
                   imu_calibration: str | None = None, warm_start: str | os.PathLike | None = None,
-                  window: int = 64) -> dict[str, Any]:
+                  window: int = 64, geometry: str | None = None) -> dict[str, Any]:
     """Train one named variant on a dataset's train split (validating on val); optionally ship the best
     checkpoint as <variant>.pt with the training summary <variant>.train.json beside it.
 
@@ -122,7 +122,8 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
     checkpoint may differ in it.
     warm_start: a checkpoint of any variant whose tensors that match this one's in name and shape start the
     run (estimator.train.warm_start), recorded in the summary with the first 12 hex digits of its SHA-256.
-    window: increments per training (and validation) window [frames] (TrainConfig.window)."""
+    window: increments per training (and validation) window [frames] (TrainConfig.window).
+    geometry: TIOFormerConfig.geometry for this run (default: the variant's own)."""
     from estimator.train import TrainConfig, train
 
     if variant not in VARIANTS:
@@ -148,6 +149,8 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
     if init_info is not None and init_info.is_file():
         init_from = {k: v for k, v in json.loads(init_info.read_text()).items() if k != "history"}
     model_config = v.model if imu_calibration is None else dataclasses.replace(v.model, imu_calibration=imu_calibration)
+    if geometry is not None:
+        model_config = dataclasses.replace(model_config, geometry=geometry)
     t0 = time.perf_counter()
     warm_sha = None if warm_start is None else hashlib.sha256(Path(warm_start).read_bytes()).hexdigest()[:12]
     summary = train(model_config, train_seqs, val_seqs, out, cfg, progress=progress, resume=resume, init_checkpoint=init,
