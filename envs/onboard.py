@@ -219,6 +219,10 @@ class OnboardLoop:
         self._vel_f = [0.0, 0.0, 0.0]
         self._dpos = [0.0, 0.0, 0.0]
         self._rest_imu: list[np.ndarray] = []
+        # The running accelerometer sum of _rest_imu[:_rest_summed] (append-only): `compiled` adds only the samples
+        # since its last call, in order, so the sum is the one a pass over every sample forms, at O(1) per frame.
+        self._rest_acc_sum = [0.0, 0.0, 0.0]
+        self._rest_summed = 0
         self._acc_off: list[float] | None = None
         self._f_sum, self._f_n = [0.0, 0.0], 0
         self._rpm_sum = 4.0 * float(self._hover_rpm[0])
@@ -283,10 +287,11 @@ class OnboardLoop:
             self._acc_off = self._rest_offset()  # what the first call after the calibration reads
         row = np.zeros(fc.ONBOARD_DIM)
         row[fc.OB_CALIB_LEFT], row[fc.OB_CALIB_N] = self.filter._calib_left[0], self.filter._calib_n[0]
-        acc_sum = [0.0, 0.0, 0.0]
-        for sample in self._rest_imu:  # in order: the sum numpy's mean over the samples forms
+        acc_sum = self._rest_acc_sum
+        for sample in self._rest_imu[self._rest_summed:]:  # in order: the sum numpy's mean over the samples forms
             a = sample[3:].tolist()
             acc_sum = [acc_sum[0] + a[0], acc_sum[1] + a[1], acc_sum[2] + a[2]]
+        self._rest_acc_sum, self._rest_summed = acc_sum, len(self._rest_imu)
         row[fc.OB_REST_SUM:fc.OB_REST_SUM + 3] = acc_sum
         row[fc.OB_REST_N] = len(self._rest_imu)
         row[fc.OB_HAS_ACC_OFF] = float(self._acc_off is not None)
