@@ -103,15 +103,20 @@ class OnnxStep:
         self.batch_size = _batch(batch_size)
         self.names = state_names(model)
         self.session = onnx_session(model, self.batch_size, preprocessing=True)
-        # The exporter drops inputs the graph does not read (imu_offset of a model without IMU calibration).
-        self._inputs = frozenset(i.name for i in self.session.get_inputs())
+        # The graph's inputs by their position in the step's arguments (range_mm, status, imu, imu_offset, the three
+        # preprocessing tensors, then the memory in state_names order): the exporter drops the inputs the graph does
+        # not read (imu_offset of a model without IMU calibration).
+        names = ("range_mm", "status", "imu", "imu_offset", "in_prev_filled", "in_prev_A", "in_has_prev") \
+            + tuple(f"in_{n}" for n in self.names)
+        graph_inputs = {i.name for i in self.session.get_inputs()}
+        self._feed = tuple((k, name) for k, name in enumerate(names) if name in graph_inputs)
+        self._outputs = [o.name for o in self.session.get_outputs()]
 
     def __call__(self, range_mm: torch.Tensor, status: torch.Tensor, imu: torch.Tensor, imu_offset: torch.Tensor,
                  impute: preprocess.ImputeState, memory: MemoryState) -> StepOutput:
-        inputs = {"range_mm": range_mm, "status": status, "imu": imu, "imu_offset": imu_offset,
-                  "in_prev_filled": impute.prev_filled, "in_prev_A": impute.prev_A, "in_has_prev": impute.has_prev} \
-            | {f"in_{n}": memory[n] for n in self.names}
-        out = self.session.run(None, {k: v.numpy() for k, v in inputs.items() if k in self._inputs})
+        args = (range_mm, status, imu, imu_offset, impute.prev_filled, impute.prev_A, impute.has_prev,
+                *(memory[n] for n in self.names))
+        out = self.session.run(self._outputs, {name: args[k].numpy() for k, name in self._feed})
         return _graph_output([torch.from_numpy(o) for o in out], self.names)
 
 

@@ -75,6 +75,11 @@ class Estimate:
     view_attn: np.ndarray | None = None
 
 
+# The cyclic permutations of (x, y, z) as index arrays: a cross product in four fancy indexes (a list index is
+# converted to an array on every call).
+_YZX, _ZXY = np.array([1, 2, 0]), np.array([2, 0, 1])
+
+
 def gyro_delta_phi(imu: np.ndarray, frame_dt: float = FRAME_DT_S) -> np.ndarray:
     """The attitude increment delta_phi (..., 3) [rad] of each frame from its IMU window (..., S, 6) alone (gyro
     columns, calibrated by the caller), float64: the product over the S-1 sub-intervals of length h of
@@ -85,7 +90,7 @@ def gyro_delta_phi(imu: np.ndarray, frame_dt: float = FRAME_DT_S) -> np.ndarray:
         raise ValueError(f"imu must have shape (..., S, 6) with S >= 2 samples, got {w.shape}")
     h = frame_dt / (w.shape[-2] - 1)
     w0, w1 = w[..., :-1, :3], w[..., 1:, :3]
-    cross = w0[..., [1, 2, 0]] * w1[..., [2, 0, 1]] - w0[..., [2, 0, 1]] * w1[..., [1, 2, 0]]
+    cross = w0[..., _YZX] * w1[..., _ZXY] - w0[..., _ZXY] * w1[..., _YZX]
     q = rotvec_to_quat(0.5 * (w0 + w1) * h + cross * (h * h / 12.0))  # (..., S-1, 4), in time order
     left = quat_left(q[..., :-1, :])
     prod = left[..., 0, :, :]
@@ -107,6 +112,21 @@ def _as_tensor(name: str, a, shape: tuple[int, ...]) -> torch.Tensor:
     if t.dtype == torch.bool or t.is_complex():
         raise ValueError(f"{name} must be real numeric, got {t.dtype}")
     return t
+
+
+def _float64(t: torch.Tensor) -> np.ndarray:
+    """A float64 numpy copy of t; a CPU float tensor goes through numpy (a float32 -> float64 cast is exact, so the
+    numbers are torch's), at a fraction of the cost of torch's cast and device move on a frame's few values."""
+    if t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64):
+        return t.numpy().astype(np.float64)
+    return t.to(torch.float64).cpu().numpy()
+
+
+def _all_finite(t: torch.Tensor) -> bool:
+    """Whether every value of t is finite (numpy's check on a CPU float tensor: a few us where torch's takes ~15)."""
+    if t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64):
+        return bool(np.isfinite(t.numpy()).all())
+    return bool(torch.isfinite(t).all())
 
 
 # Where the attitude increment comes from: the model's delta_phi (the paper's Eq. 1) or the gyro window alone,
@@ -139,7 +159,16 @@ class StreamingOdometry:
         self._last_imu = torch.tensor(IMU_AT_REST, dtype=self._dtype, device=self._device).repeat(b, 1)
         self._imu_offset = torch.zeros(b, IMU_AT_REST.size, dtype=self._dtype, device=self._device)
         self._calibrated = torch.zeros(b, dtype=torch.bool, device=self._device)
+        # Host-side mirrors read on every step: the offsets in float64 (the gyro rotation's) and whether every env
+        # is calibrated (no window to calibrate on); both follow _imu_offset and _calibrated (_sync_offsets).
+        self._offset64 = np.zeros((b, IMU_AT_REST.size))
+        self._all_calibrated = False
         self.model_step: ModelStep = model_step(self.model, b, runtime)
+
+    def _sync_offsets(self) -> None:
+        """Refresh the host-side mirrors of _imu_offset and _calibrated after they change."""
+        self._offset64 = _float64(self._imu_offset)
+        self._all_calibrated = bool(self._calibrated.all())
 
     def _ids(self, env_ids) -> np.ndarray:
         if env_ids is None:
@@ -189,10 +218,11 @@ class StreamingOdometry:
             self._imu_offset[idx] = (torch.as_tensor(imu_offset, dtype=self._dtype, device=self._device) if known
                                      else torch.zeros(n, IMU_AT_REST.size, dtype=self._dtype, device=self._device))
             self._calibrated[idx] = known
+            self._sync_offsets()
 
     def _clean_imu(self, imu: torch.Tensor) -> torch.Tensor:
         """Zero-order hold of each channel over non-finite samples (see module docstring)."""
-        if bool(torch.isfinite(imu).all()):  # the usual case: nothing to hold
+        if _all_finite(imu):  # the usual case: nothing to hold
             self._last_imu = imu[:, -1].clone()
             return imu
         last = self._last_imu
@@ -225,8 +255,8 @@ class StreamingOdometry:
         imu_t = _as_tensor("imu", imu, (b, 8, 6)).to(self._device, self._dtype)
         last_imu = self._last_imu
         imu_t = self._clean_imu(imu_t)
-        new = ~self._calibrated
-        if bool(new.any()):  # the first window after a reset, at rest: the env's IMU offsets
+        if not self._all_calibrated:  # the first window after a reset, at rest: the env's IMU offsets
+            new = ~self._calibrated
             window, calibrating = imu_t.cpu().numpy(), new.cpu().numpy()
             try:
                 self._check_at_rest(window, calibrating if keep is None else calibrating & keep)
@@ -236,13 +266,14 @@ class StreamingOdometry:
             read = torch.as_tensor(imu_rest_offset(window), dtype=self._dtype, device=self._device)
             self._imu_offset = torch.where(new[:, None], read, self._imu_offset)
             self._calibrated = torch.ones_like(self._calibrated)
+            self._sync_offsets()
 
         pre = self._pre
         dp_t, dphi_t, alpha, self._mem, self._pre = self.model_step(
             r.to(self._device, self._dtype), s.to(self._device, self._dtype), imu_t, self._imu_offset, pre, self._mem)
-        dp, dphi = dp_t.to(torch.float64).cpu().numpy(), dphi_t.to(torch.float64).cpu().numpy()
+        dp, dphi = _float64(dp_t), _float64(dphi_t)
         if self.rotation == "gyro":  # the first frame after a reset keeps its zero increment
-            gyro = (imu_t.to(torch.float64) - self._imu_offset.to(torch.float64)[:, None]).cpu().numpy()
+            gyro = _float64(imu_t) - self._offset64[:, None]
             dphi = np.where(pre.has_prev.cpu().numpy()[:, None], gyro_delta_phi(gyro), 0.0)
         self._pos, self._quat = integrate_step(self._pos, self._quat, dp, dphi)
         if keep is not None:
@@ -280,6 +311,7 @@ class StreamingOdometry:
         self._last_imu = torch.where(k[:, None], self._last_imu, last_imu)
         self._imu_offset = torch.where(k[:, None], self._imu_offset, imu_offset)
         self._calibrated = torch.where(k, self._calibrated, calibrated)
+        self._sync_offsets()
 
     def state_nbytes(self) -> int:
         """Bytes held by the streaming state (constant over a flight)."""
