@@ -71,6 +71,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pybullet as p
 
+from envs.rotations import quat_to_matrix_floats
 from envs.scene import Scene
 from estimator.constants import FRAME_DT_S
 from estimator.rotations import quat_to_matrix, rotvec_to_quat
@@ -231,6 +232,9 @@ class ToFArray:
         self._centre_dirs = _zone_rays(self.config.fov_deg, 1)[..., 0, :]  # (6, 8, 8, 3)
         self._cos_b = np.einsum("vijkc,vc->vijk", self._dirs, VIEW_BORESIGHT)  # cos(angle to boresight)
         self._cos_b_centre = np.einsum("vijc,vc->vij", self._centre_dirs, VIEW_BORESIGHT)
+        # The compiled measurement's constants (subrays = 1), built on its first call.
+        self._measure_params: np.ndarray | None = None
+        self._cos_b_pair: np.ndarray | None = None
         self._length = (self.config.max_mm * 1e-3 + self.config.ray_margin_m) / self._cos_b  # m
         self._origin_b = self.config.mount_offset_m * VIEW_BORESIGHT  # (6, 3)
         self._cos_cone = math.cos(math.radians(self.config.specular_cone_deg))
@@ -300,7 +304,7 @@ class ToFArray:
         if pos.shape not in ((3,), (6, 3)) or quat.shape not in ((4,), (6, 4)):
             raise ValueError(f"ToFArray.capture: pos {pos.shape} must be (3,) or (6, 3) and quat "
                              f"{quat.shape} (4,) or (6, 4)")
-        rot = quat_to_matrix(quat)
+        rot = quat_to_matrix_floats(quat.tolist()) if quat.ndim == 1 else quat_to_matrix(quat)
         if rot.ndim == 2:  # one pose for all views: plain matrix products (einsum costs more here)
             origin = pos + self._origin_b @ rot.T  # (6, 3)
             dirs = self._dirs @ rot.T  # (6, 8, 8, K, 3) world
@@ -311,14 +315,23 @@ class ToFArray:
         dirs_f = dirs.reshape(-1, 3)
         length = self._length.reshape(-1)
         dist, uid, normal = self._cast(client_id, start, dirs_f, length, ignore_body, scene)
+        cos_inc = np.abs((normal * dirs_f).sum(axis=1))
+        # Zone-centre rays with the hard threshold (every realism preset's but `flight`'s soft detection) are
+        # measured in compiled code.
+        measure = self._measure_compiled if self._k2 == 1 and cfg.detection_softness == 0 else self._measure
+        return measure(dist, uid, cos_inc, scene, rng, t_s)
 
+    def _measure(self, dist: np.ndarray, uid: np.ndarray, cos_inc: np.ndarray, scene: Scene,
+                 rng: np.random.Generator | None, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """`capture`'s measurement (module docstring) from the cast's radial distances dist [m] (N,), hit uids (N,)
+        (-1: none) and |cos(incidence)| (N,) of its rays: (range_mm uint16 (6, 8, 8), status uint8 (6, 8, 8))."""
+        cfg = self.config
         hit = uid >= 0
         n_known = len(scene.reflectivity_by_body)
         known = hit & (uid < n_known)
         uid_c = np.where(known, uid, 0)
         refl = np.where(known, scene.reflectivity_by_body[uid_c], 0.0)
         specular = known & scene.specular_by_body[uid_c]
-        cos_inc = np.abs((normal * dirs_f).sum(axis=1))
         signal = refl * cos_inc / np.maximum(dist, 1e-3) ** 2
         signal = np.where(specular & (cos_inc < self._cos_cone), 0.0, signal)
         signal = np.where(hit, signal, 0.0).reshape(6, GRID, GRID, self._k2)
@@ -361,6 +374,33 @@ class ToFArray:
         self._prev_valid = valid
         range_mm = np.where(valid | low, meas, 0.0).astype(np.uint16)
         return range_mm, status
+
+    def _measure_compiled(self, dist: np.ndarray, uid: np.ndarray, cos_inc: np.ndarray, scene: Scene,
+                          rng: np.random.Generator | None, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """`_measure` of the zone-centre rays (subrays = 1) with the hard threshold (detection_softness = 0) in
+        compiled code, envs.tof_kernel: the same numbers, the same draws from rng."""
+        from envs.tof_kernel import measure_params, measure_zones  # numba is loaded by the flight core already
+
+        cfg = self.config
+        shape = (6, GRID, GRID)
+        if self._measure_params is None:
+            self._measure_params = measure_params(cfg, self._cos_cone, WHITE_REFLECTIVITY)
+            self._cos_b_pair = np.stack([self._cos_b.reshape(-1), self._cos_b_centre.reshape(-1)])
+        if cfg.noise:
+            draws = rng.standard_normal(shape).reshape(-1)
+            terms = np.stack([np.broadcast_to(self.range_scale, (6, 1, 1)).reshape(6),
+                              (self.warmup_mm * math.exp(-t_s / cfg.warmup_tau_s)).reshape(6)])
+        else:
+            draws, terms = cos_inc, np.zeros((2, 6))  # not read
+        n = dist.shape[0]
+        ratio, valid = np.empty(n), np.empty(n, dtype=bool)
+        range_mm, status = np.empty(n, dtype=np.uint16), np.empty(n, dtype=np.uint8)
+        measure_zones(dist, uid, cos_inc, scene.reflectivity_by_body, scene.specular_by_body, self._cos_b_pair,
+                      self._measure_params, np.broadcast_to(self.bias_mm, shape).reshape(-1), terms, draws,
+                      self._prev_valid.reshape(-1), ratio, range_mm, status, valid)
+        self.last_signal_ratio = ratio.reshape(shape)
+        self._prev_valid = valid.reshape(shape)
+        return range_mm.reshape(shape), status.reshape(shape)
 
     def _cast(self, client_id: int, start: np.ndarray, dirs: np.ndarray, length: np.ndarray,
               ignore_body: int | None, scene: Scene | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

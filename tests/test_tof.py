@@ -333,3 +333,45 @@ def test_every_scene_gives_mostly_valid_returns_from_free_poses(pb_client):
             assert np.all(rng_mm[status == 255] == 0)
             assert np.all((rng_mm[status != 255] >= 15) & (rng_mm[status != 255] <= 4000))
         assert np.mean(status != 255) > 0.2, name
+
+
+@pytest.mark.parametrize("errors", [
+    {},
+    {"noise": False},
+    {"reflectance_noise": True, "sensor_offset_std_mm": 3.0, "zone_offset_std_mm": 2.0, "range_scale_std": 0.01,
+     "warmup_drift_mm": 8.0, "warmup_elapsed_max_s": 30.0, "misalignment_std_deg": 1.0, "ambient": 0.3},
+])
+def test_compiled_measurement_gives_the_numpy_paths_bits(pb_client, errors):
+    """envs.tof_kernel against ToFArray._measure on the same casts and draws, frame after frame (the status memory
+    included), in the office and the meeting room (glass: specular returns), with the datasheet errors, none, and
+    every per-flight and shot-noise term."""
+    cfg = ToFConfig(**errors)
+    for name in ("office", "meeting_room"):
+        p.resetSimulation(physicsClientId=pb_client)
+        scene = build_scene(name, pb_client, seed=2)
+        rng = np.random.default_rng(5)
+        compiled, reference = ToFArray(cfg), ToFArray(cfg)
+        compiled.reset(np.random.default_rng(1))
+        reference.reset(np.random.default_rng(1))
+        calls = []
+        reference._measure_compiled = lambda *a: calls.append(a) or reference._measure(*a)
+        for k, pos in enumerate(scene.sample_free(rng, 0.3, n=12)):
+            quat = rotvec_to_quat(rng.normal(0.0, 0.3, 3))
+            got = compiled.capture(pb_client, scene, pos, quat, np.random.default_rng(k), t_s=0.1 * k)
+            want = reference.capture(pb_client, scene, pos, quat, np.random.default_rng(k), t_s=0.1 * k)
+            for g, w in zip(got, want):
+                assert g.dtype == w.dtype and g.shape == w.shape
+                np.testing.assert_array_equal(g, w)
+            np.testing.assert_array_equal(compiled.last_signal_ratio, reference.last_signal_ratio)
+            np.testing.assert_array_equal(compiled._prev_valid, reference._prev_valid)
+        assert len(calls) == 12  # the reference went through the numpy path every frame
+        assert np.isin(want[1], (STATUS_VALID, STATUS_NEW)).any()
+
+
+def test_one_pose_rotation_in_floats_gives_the_numpy_matrix_bits():
+    from envs.rotations import quat_to_matrix_floats
+
+    q = np.random.default_rng(3).normal(size=(500, 4))
+    q[:250] /= np.linalg.norm(q[:250], axis=1, keepdims=True)  # unit, and as drawn (the matrix normalises)
+    for quat in q:
+        np.testing.assert_array_equal(quat_to_matrix_floats(quat.tolist()), quat_to_matrix(quat))
