@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from envs.rotations import quat_to_yaw, yaw_to_quat
+from envs.rotations import quat_to_yaw, quat_to_yaw_floats, yaw_to_quat
 from estimator.constants import GRAVITY_MPS2
 from estimator.rotations import quat_multiply
 
@@ -116,11 +116,28 @@ class AttitudeFilter:
     def correct_yaw(self, yaw: np.ndarray, env_ids: np.ndarray | None = None) -> None:
         """Pull the heading of env_ids (all when None) towards yaw [rad] (n,) by yaw_gain of the error,
         rotating about world z (roll and pitch unchanged)."""
+        if self.num_envs == 1 and env_ids is None:
+            self._correct_yaw_one(float(np.asarray(yaw, dtype=np.float64).reshape(-1)[0]))
+            return
         ids = np.arange(self.num_envs) if env_ids is None else np.asarray(env_ids, dtype=np.int64).reshape(-1)
         err = np.asarray(yaw, dtype=np.float64).reshape(-1) - quat_to_yaw(self.quat[ids])
         err = (err + math.pi) % (2.0 * math.pi) - math.pi
         q = quat_multiply(yaw_to_quat(self.config.yaw_gain * err), self.quat[ids])
         self.quat[ids] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+    def _correct_yaw_one(self, yaw: float) -> None:
+        """correct_yaw of a one-env filter: its arithmetic in Python floats (IEEE, the same bits) and numpy's
+        arctan2, sin, cos and norm on the values the batched form gives them (numpy's per-call overhead on one env
+        costs more than the math)."""
+        bx, by, bz, bw = self.quat[0].tolist()
+        err = yaw - quat_to_yaw_floats((bx, by, bz, bw))
+        err = (err + math.pi) % (2.0 * math.pi) - math.pi  # Python's float modulo is numpy's remainder
+        half = 0.5 * (self.config.yaw_gain * err)
+        # quat_multiply(a, b) of a = yaw_to_quat(gain * err) = (0, 0, sin, cos) and b the filter's attitude
+        ax, ay, az, aw = 0.0, 0.0, float(np.sin(half)), float(np.cos(half))
+        q = np.array([[aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                       aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz]])
+        self.quat[0] = (q / np.linalg.norm(q, axis=-1, keepdims=True))[0]
 
 
 def _where_float(cond: bool, a: float, b: float) -> float:

@@ -52,7 +52,7 @@ import numpy as np
 from envs import flight_core as fc
 from envs.attitude import AttitudeConfig, AttitudeFilter
 from envs.quadrotor import RPM_TO_RAD_S, QuadrotorParams
-from envs.rotations import quat_to_yaw, rotate_to_body, rotate_to_world, yaw_to_quat
+from envs.rotations import quat_to_yaw_floats, rotate_to_body, rotate_to_world, yaw_to_quat
 from envs.controller import CascadedController, ControllerConfig, Setpoint
 from envs.flight_core import CompiledController
 from estimator.constants import GRAVITY_MPS2
@@ -232,7 +232,7 @@ class OnboardLoop:
         """The state source's estimate at frame time t [s]: pos [m], vel [m/s] (world), quat (xyzw)."""
         self._yaw_sp0 = self._yaw_setpoint(t)
         self._pos, self._vel, self._t = np.array(pos, dtype=np.float64), np.array(vel, dtype=np.float64), float(t)
-        self._yaw = float(quat_to_yaw(np.asarray(quat, dtype=np.float64)))
+        self._yaw = quat_to_yaw_floats(np.asarray(quat, dtype=np.float64).tolist())
         self.filter.correct_yaw(np.array([self._yaw]))
         if self.velocity_filter.imu_propagation:
             self._correct_velocity()

@@ -25,6 +25,13 @@ def quat_to_yaw(q: np.ndarray) -> np.ndarray:
     return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
+def quat_to_yaw_floats(q: tuple[float, float, float, float] | list[float]) -> float:
+    """quat_to_yaw of one (x, y, z, w) quaternion given as Python floats: its arithmetic in floats (IEEE, the same
+    bits) and numpy's arctan2, without the array calls around them."""
+    x, y, z, w = q
+    return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+
+
 def quat_to_tilt(q: np.ndarray) -> np.ndarray:
     """Tilt angle [rad] between body z and world z of (x, y, z, w) quaternions (acos of R_WB[2, 2])."""
     x, y, z, w = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
