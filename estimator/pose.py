@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from estimator.rotations import exp_map, quat_left, quat_right, quat_to_matrix, rotvec_to_quat
+from estimator.rotations import exp_map, quat_left, quat_right, quat_to_matrix, rotvec_to_quat, vector_norm
 
 
 def integrate_torch(
@@ -69,10 +69,10 @@ def integrate_step(
     Returns:
         pos (..., 3) and the unit quaternion (..., 4), w >= 0, of the pose after the frame.
     """
-    unit = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
+    unit = quat / vector_norm(quat, keepdims=True)
     left = quat_left(unit)
     rot = (left @ quat_right(unit * _QUAT_CONJ))[..., :3, :3]  # R_{t-1}: v -> q v q*
     pos = pos + (rot @ dp[..., None])[..., 0]
     q = (left @ rotvec_to_quat(dphi)[..., None])[..., 0]
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    q = q / vector_norm(q, keepdims=True)
     return pos, np.where(q[..., 3:] < 0, -q, q)

@@ -94,10 +94,17 @@ def quat_conjugate(q: np.ndarray) -> np.ndarray:
     return np.concatenate([-q[..., :3], q[..., 3:]], axis=-1)
 
 
+def vector_norm(x: np.ndarray, keepdims: bool = False) -> np.ndarray:
+    """Euclidean norm of real vectors x (..., n) over the last axis: np.linalg.norm(x, axis=-1)'s operations for a
+    real array (sqrt of the reduced squares, the same bits) without its argument handling, which costs more than
+    the arithmetic on the few vectors of a streaming step."""
+    return np.sqrt(np.add.reduce(x * x, axis=-1, keepdims=keepdims))
+
+
 def rotvec_to_quat(v: np.ndarray) -> np.ndarray:
     """Quaternion (x, y, z, w) of the rotation vector v (..., 3) [rad] (SO(3) exponential map)."""
     v = np.asarray(v, dtype=np.float64)
-    angle = np.linalg.norm(v, axis=-1, keepdims=True)
+    angle = vector_norm(v, keepdims=True)
     half = 0.5 * angle
     # sin(a/2)/a -> 1/2 as a -> 0 (Taylor), avoiding 0/0.
     k = np.where(angle > 1e-8, np.sin(half) / np.maximum(angle, 1e-12), 0.5 - angle**2 / 48.0)
@@ -109,7 +116,7 @@ def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
     q = np.where(q[..., 3:] < 0, -q, q)
     v, w = q[..., :3], q[..., 3]
-    n = np.linalg.norm(v, axis=-1)
+    n = vector_norm(v)
     with np.errstate(divide="ignore", invalid="ignore"):  # the branch not taken may divide by zero
         k = np.where(n > 1e-12, 2.0 * np.arctan2(n, w) / n, 2.0 / w)
     return v * k[..., None]
