@@ -64,3 +64,16 @@ def test_quat_to_tilt_is_the_angle_between_body_and_world_z():
                                     [-2.0, 0.0, math.radians(-35.0)], [0.0, math.pi, 0.0]]).as_quat()
     np.testing.assert_allclose(quat_to_tilt(q), [0.0, math.radians(20.0), math.radians(35.0), math.pi], atol=1e-7)
     assert float(quat_to_tilt(2.0 * q[1])) == pytest.approx(math.radians(20.0))  # unnormalised input
+
+
+def test_one_env_yaw_correction_gives_the_batched_forms_bits():
+    """AttitudeFilter.correct_yaw of one env (Python floats) against its batched form on the same filter states."""
+    rng = np.random.default_rng(4)
+    for _ in range(300):
+        q = rng.normal(size=4)
+        one, batched = AttitudeFilter(num_envs=1), AttitudeFilter(num_envs=1)
+        one.quat[:] = batched.quat[:] = q / np.linalg.norm(q)
+        yaw = rng.uniform(-4.0, 4.0, 1)
+        one.correct_yaw(yaw)
+        batched.correct_yaw(yaw, env_ids=np.array([0]))  # env_ids given: the batched form
+        np.testing.assert_array_equal(one.quat, batched.quat)
