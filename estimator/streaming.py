@@ -122,6 +122,17 @@ def _float64(t: torch.Tensor) -> np.ndarray:
     return t.to(torch.float64).cpu().numpy()
 
 
+_NUMPY_FLOATS = {torch.float32: np.float32, torch.float64: np.float64}
+
+
+def _to_model(t: torch.Tensor, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """t (a CPU tensor) in the model's dtype on its device; to a CPU float model the cast goes through numpy (the
+    same rounding, round to nearest even), at a fraction of the cost of torch's on a frame's few values."""
+    if device.type == "cpu" and dtype in _NUMPY_FLOATS:
+        return torch.from_numpy(t.numpy().astype(_NUMPY_FLOATS[dtype], copy=False))
+    return t.to(device, dtype)
+
+
 def _all_finite(t: torch.Tensor) -> bool:
     """Whether every value of t is finite (numpy's check on a CPU float tensor: a few us where torch's takes ~15)."""
     if t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64):
@@ -252,7 +263,7 @@ class StreamingOdometry:
                                           self._imu_offset, self._calibrated)
         r = _as_tensor("range_mm", range_mm, (b, 6, 8, 8))
         s = _as_tensor("status", status, (b, 6, 8, 8))
-        imu_t = _as_tensor("imu", imu, (b, 8, 6)).to(self._device, self._dtype)
+        imu_t = _to_model(_as_tensor("imu", imu, (b, 8, 6)), self._dtype, self._device)
         last_imu = self._last_imu
         imu_t = self._clean_imu(imu_t)
         if not self._all_calibrated:  # the first window after a reset, at rest: the env's IMU offsets
@@ -270,7 +281,8 @@ class StreamingOdometry:
 
         pre = self._pre
         dp_t, dphi_t, alpha, self._mem, self._pre = self.model_step(
-            r.to(self._device, self._dtype), s.to(self._device, self._dtype), imu_t, self._imu_offset, pre, self._mem)
+            _to_model(r, self._dtype, self._device), _to_model(s, self._dtype, self._device), imu_t, self._imu_offset,
+            pre, self._mem)
         dp, dphi = _float64(dp_t), _float64(dphi_t)
         if self.rotation == "gyro":  # the first frame after a reset keeps its zero increment
             gyro = _float64(imu_t) - self._offset64[:, None]
