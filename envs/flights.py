@@ -30,7 +30,7 @@ from envs.attitude import AttitudeConfig
 from envs.degradation import Degradation, DegradationApplier, parse_degradation
 from envs.controller import ControllerConfig
 from envs.onboard import ACTION_DIM, ActionConfig, OnboardLoop, VelocityFilterConfig, check_action
-from envs.rotations import quat_to_yaw
+from envs.rotations import quat_to_yaw_floats
 from envs.scenes import SCENE_NAMES
 from envs.realism import DEFAULT_REALISM
 from envs.realism import sim_config as realism_config
@@ -292,10 +292,10 @@ class FlightBatch:
         return StepBatch(obs, reward, terminated, truncated, infos)
 
     def _observe(self, i: int, frame: Frame, pos: np.ndarray, vel: np.ndarray, quat: np.ndarray) -> np.ndarray:
-        yaw = float(quat_to_yaw(quat))
+        yaw = quat_to_yaw_floats(quat.tolist())
         c, s = math.cos(yaw), math.sin(yaw)
-        d = self.tasks[i].target(pos) - pos
-        rel = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]])  # R_z(yaw)^T d: the heading frame
+        dx, dy, dz = (self.tasks[i].target(pos) - pos).tolist()
+        rel = np.array([c * dx + s * dy, -s * dx + c * dy, dz])  # R_z(yaw)^T d: the heading frame
         q = quat * (1.0 if quat[3] >= 0.0 else -1.0)
         parts = [pos, vel, q, rel]
         if self.tof_obs:

@@ -39,6 +39,7 @@ from estimator.constants import GRAVITY_MPS2
 
 GRAVITY = np.array([0.0, 0.0, -GRAVITY_MPS2])  # m/s^2, world frame (docs/design.md section 3)
 IMU_WINDOW = 8  # samples per frame in the estimator's IMU input (docs/design.md section 5)
+_WINDOW_INDEX = np.arange(IMU_WINDOW, dtype=np.float64)
 
 # controller(t [s], gyro (3,) rad/s, acc (3,) m/s^2, truth) -> rpm command (4,).
 # The truth is passed so that a motion-capture-lab controller can use it; onboard controllers ignore it.
@@ -500,7 +501,14 @@ class Simulation:
         linspace(tau_{t-1}, tau_t, 8) (docs/design.md section 5)."""
         t1 = self.time
         t0 = t1 - 1.0 / self.config.tof_hz
-        ts = np.linspace(t0, t1, IMU_WINDOW)
+        # np.linspace(t0, t1, IMU_WINDOW)'s operations (index * step + t0, the last time t1 itself) without its
+        # argument handling, which costs more than the arithmetic on 8 times.
+        step = (t1 - t0) / (IMU_WINDOW - 1)
+        ts = _WINDOW_INDEX * step + t0 if step != 0.0 else np.linspace(t0, t1, IMU_WINDOW)
+        ts[-1] = t1
         bt = np.asarray(self._imu_buf_t)
-        buf = np.asarray(self._imu_buf)
-        return np.stack([np.interp(ts, bt, buf[:, c]) for c in range(6)], axis=1).astype(np.float32)
+        cols = np.asarray(self._imu_buf).T
+        window = np.empty((IMU_WINDOW, 6), dtype=np.float32)
+        for c in range(6):
+            window[:, c] = np.interp(ts, bt, cols[c])
+        return window
