@@ -176,16 +176,20 @@ class EstimatorSource(StateSource):
         self.odometry.reset(self.estimate.pos[ids], self.estimate.quat[ids], env_ids=ids, imu_offset=offset)
 
     def update(self, frames: FrameBatch, fresh: np.ndarray, active: np.ndarray | None = None) -> StateEstimate:
-        m = np.ones(self.num_envs, dtype=bool) if active is None else np.asarray(active, dtype=bool)
-        prev = self.estimate.pos.copy()
+        m = None if active is None else np.asarray(active, dtype=bool)
+        e = self.estimate
         est = self.odometry.step(frames.range_mm, frames.status, frames.imu, active=m)
         fresh = np.asarray(fresh, dtype=bool)
-        vel = (est.pos - prev) / FRAME_DT_S
-        vel = self._alpha * vel + (1.0 - self._alpha) * self.estimate.vel
-        step = m & ~fresh
-        self.estimate.vel[step] = vel[step]
-        self.estimate.pos[m] = est.pos[m]
-        self.estimate.quat[m] = est.quat[m]
+        vel = (est.pos - e.pos) / FRAME_DT_S
+        vel = self._alpha * vel + (1.0 - self._alpha) * e.vel
+        step = ~fresh if m is None else m & ~fresh
+        if m is None:  # every env: whole-array copies (the masked assignments' values, without the masks)
+            e.vel = np.where(step[:, None], vel, e.vel)
+            e.pos, e.quat = est.pos, est.quat
+        else:
+            e.vel[step] = vel[step]
+            e.pos[m] = est.pos[m]
+            e.quat[m] = est.quat[m]
         return self._copy()
 
 
