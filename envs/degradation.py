@@ -305,6 +305,12 @@ class DegradationApplier:
         if range_mm.shape != (NUM_VIEWS, GRID, GRID) or status.shape != range_mm.shape:
             raise ValueError(f"DegradationApplier.apply: range_mm {range_mm.shape} and status {status.shape} "
                              f"must both be (6, 8, 8)")
+        d = self.degradation
+        if (d.view_loss is None or d.view_loss.k == 0) and d.pixel_loss is None and d.range_noise_m <= 0.0:
+            # Nothing of the frame is lost or perturbed, and nothing is drawn: the copies as they are.
+            self.lost_views = np.zeros(NUM_VIEWS, dtype=bool)
+            self.lost_pixels = np.zeros(status.shape, dtype=bool)
+            return range_mm, status
         self.lost_views = self._view_mask().copy()
         lost = np.broadcast_to(self.lost_views[:, None, None], status.shape).copy()
         valid = ((status == STATUS_VALID) | (status == STATUS_NEW)) & ~lost
