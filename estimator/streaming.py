@@ -234,7 +234,8 @@ class StreamingOdometry:
     def _clean_imu(self, imu: torch.Tensor) -> torch.Tensor:
         """Zero-order hold of each channel over non-finite samples (see module docstring)."""
         if _all_finite(imu):  # the usual case: nothing to hold
-            self._last_imu = imu[:, -1].clone()
+            cpu = imu.device.type == "cpu" and imu.dtype in _NUMPY_FLOATS
+            self._last_imu = torch.from_numpy(imu.numpy()[:, -1].copy()) if cpu else imu[:, -1].clone()
             return imu
         last = self._last_imu
         rows = []
