@@ -96,6 +96,11 @@ def step_signature(model: TIOFormer, batch_size: int, preprocessing: bool = Fals
     return args, inputs + [f"in_{n}" for n in names], outputs + [f"out_{n}" for n in names]
 
 
+def _inverse_symbolic(g, x):
+    """aten::linalg_inv as ONNX Runtime's contrib operator (batched matrix inverse; ONNX itself has none)."""
+    return g.op("com.microsoft::Inverse", x)
+
+
 def export_onnx(model: TIOFormer, path, batch_size: int = 1, dynamic_batch: bool = False, opset: int = OPSET,
                 preprocessing: bool = False) -> Path:
     """Write the streaming step of `model` (eval, CPU, float32) as an ONNX graph at path, with the
@@ -109,6 +114,7 @@ def export_onnx(model: TIOFormer, path, batch_size: int = 1, dynamic_batch: bool
     dyn = {n: {0: "batch"} for n in inputs + outputs} if dynamic_batch else None
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.register_custom_op_symbolic("aten::linalg_inv", _inverse_symbolic, opset)
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
         torch.onnx.export(

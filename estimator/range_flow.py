@@ -79,29 +79,13 @@ def _gradient(d: torch.Tensor, ok: torch.Tensor, dim: int) -> tuple[torch.Tensor
     return g, ok_f | ok_b
 
 
-def _cholesky_solve(h: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-    """x = h^-1 g for symmetric positive-definite h (N, n, n) and g (N, n), unrolled (ONNX-friendly)."""
-    n = h.shape[-1]
-    lower = [[None] * n for _ in range(n)]
-    for i in range(n):
-        for j in range(i + 1):
-            s = h[:, i, j]
-            for k in range(j):
-                s = s - lower[i][k] * lower[j][k]
-            lower[i][j] = torch.sqrt(s.clamp_min(1e-12)) if i == j else s / lower[j][j]
-    y = [None] * n
-    for i in range(n):
-        s = g[:, i]
-        for k in range(i):
-            s = s - lower[i][k] * y[k]
-        y[i] = s / lower[i][i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        s = y[i]
-        for k in range(i + 1, n):
-            s = s - lower[k][i] * x[k]
-        x[i] = s / lower[i][i]
-    return torch.stack(x, dim=-1)
+def _solve(h: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """x = h^-1 g for symmetric positive-definite h (N, 6, 6) and g (N, 6): one LAPACK call in PyTorch; in an
+    exported graph the inverse (ONNX has no solve: estimator.export maps it to ONNX Runtime's contrib operator
+    com.microsoft.Inverse) times g."""
+    if torch.onnx.is_in_onnx_export():
+        return (torch.linalg.inv(h) @ g.unsqueeze(-1)).squeeze(-1)
+    return torch.linalg.solve(h, g)
 
 
 def range_flow(x: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -138,8 +122,7 @@ def range_flow(x: torch.Tensor) -> dict[str, torch.Tensor]:
         wj = (wf * robust).unsqueeze(-1) * jf
         h = wj.transpose(1, 2) @ jf + prior_m
         rhs = (wj * rf.unsqueeze(-1)).sum(1)
-        # One LAPACK call in PyTorch; elementwise operations in an exported graph (no ONNX operator solves).
-        sol = _cholesky_solve(h, rhs) if torch.onnx.is_in_onnx_export() else torch.linalg.solve(h, rhs)
+        sol = _solve(h, rhs)
         res = (rf - (jf * sol.unsqueeze(1)).sum(-1)).abs()
         robust = torch.where(res <= HUBER_K * sf, torch.ones_like(res), HUBER_K * sf / res.clamp_min(1e-9))
     info = ((wf.unsqueeze(-1) * jf * jf).sum(1))
