@@ -32,7 +32,7 @@ from torch import nn
 from .constants import FRAME_DT_S, GRAVITY_MPS2
 from .memory import MemoryState
 from .model import TIOFormer
-from .preprocess import ImputeState
+from .preprocess import X_CHANNELS, ImputeState
 from .pose import integrate_step
 from .step import frame_step
 
@@ -88,7 +88,7 @@ def step_signature(model: TIOFormer, batch_size: int, preprocessing: bool = Fals
         inputs = ["range_mm", "status", "imu", "imu_offset", "in_prev_filled", "in_prev_A", "in_has_prev"]
         outputs = ["delta_p", "delta_phi", "out_prev_filled", "out_prev_A", "out_has_prev"]
     else:
-        x = torch.zeros(batch_size, 6, 4, 8, 8, device=p.device)
+        x = torch.zeros(batch_size, 6, X_CHANNELS, 8, 8, device=p.device)
         extra = (torch.ones(batch_size, 6, dtype=torch.bool, device=p.device),) if _extra_inputs(model) else ()
         args = (x, imu) + extra + memory
         inputs = ["x", "imu", *_extra_inputs(model)]

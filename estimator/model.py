@@ -23,6 +23,7 @@ from torch import nn
 
 from .constants import GRAVITY_MPS2
 from . import range_flow
+from .preprocess import X_CHANNELS
 from .memory import FeedForward, GRUMemory, MemorySpec, MemoryState, StreamingCausalTransformer
 
 FUSIONS = ("cross_attention", "concat", "mean_pool")
@@ -192,12 +193,14 @@ class GeometryEncoder(nn.Module):
         used = torch.zeros(6, 1, 1, 1)
         used[list(cfg.views)] = 1.0  # a view ablation hides the other views from the geometry too
         self.register_buffer("view_used", used, persistent=False)
+        self.all_views = len(cfg.views) == 6
         self.net = nn.Sequential(nn.Linear(range_flow.NUM_FEATURES, cfg.head_hidden), nn.GELU(),
                                  nn.Linear(cfg.head_hidden, cfg.d_model))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (N, 6, 4, 8, 8) model input -> (N, d_model)."""
-        x = torch.cat([x[:, :, :3], x[:, :, 3:] * self.view_used], dim=2)  # gate 0: the view is not used
+        if not self.all_views:
+            x = torch.cat([x[:, :, :3], x[:, :, 3:] * self.view_used], dim=2)  # gate 0: the view is not used
         return self.net(range_flow.range_flow_features(x, *self.scales))
 
 
@@ -340,7 +343,7 @@ class TIOFormer(nn.Module):
 
     def _check(self, x, imu, view_valid, lead: tuple[int, ...]):
         names = "(" + ", ".join("BT"[: len(lead)])
-        for name, t, tail in (("x", x, (6, 4, 8, 8)), ("imu", imu, (8, 6))):
+        for name, t, tail in (("x", x, (6, X_CHANNELS, 8, 8)), ("imu", imu, (8, 6))):
             if not isinstance(t, torch.Tensor):
                 raise ValueError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
             if t.dim() != len(lead) + len(tail) or tuple(t.shape[len(lead):]) != tail:
@@ -368,7 +371,7 @@ class TIOFormer(nn.Module):
         x, imu = self._check(x, imu, view_valid, (0, 0))
         b, t_len = imu.shape[:2]
         vv = None if view_valid is None else view_valid.reshape(b * t_len, 6)
-        z, alpha = self._encode(x.reshape(b * t_len, 6, 4, 8, 8), imu.reshape(b * t_len, 8, 6), vv)
+        z, alpha = self._encode(x.reshape(b * t_len, *x.shape[2:]), imu.reshape(b * t_len, 8, 6), vv)
         y = self.temporal(z.reshape(b, t_len, -1))
         dp, dphi = self._head(y)
         attn = None if alpha is None else alpha.reshape(b, t_len, *alpha.shape[1:])

@@ -13,8 +13,8 @@ depth seen at the fixed zone changes by the range-flow constraint (Horn and Harr
 with D_a, D_e the depth gradients in normalised coordinates. Every zone valid in both frames (the gate A_{t-1} A_t
 of Eq. 3 > 0) whose neighbours lie on the same surface gives one linear equation in (dp, dphi):
 dD = -k . dp + (k x P) . dphi. The weighted least-squares solution with a Gaussian prior (two Huber re-weightings)
-and the information it rests on are the features; the solve is an unrolled Cholesky so that the ONNX graph of the
-streaming step holds it (elementwise operations only).
+and the information it rests on are the features; in an exported graph the 6x6 solve is ONNX Runtime's
+com.microsoft.Inverse (estimator.export).
 
 Views follow docs/design.md section 4 (boresight and image up per view, FoV 45 deg, sensors 2 cm along their
 boresight from the body origin), as estimator.tof_icp re-derives them.
@@ -27,7 +27,7 @@ import functools
 import torch
 import torch.nn.functional as F
 
-from .view_geometry import BORESIGHT, GRID, IMAGE_RIGHT, IMAGE_UP, MOUNT_OFFSET_M, NUM_VIEWS, focal
+from .view_geometry import BORESIGHT, IMAGE_RIGHT, IMAGE_UP, MOUNT_OFFSET_M, NUM_VIEWS, focal, zone_coordinates
 
 FOCAL = focal()  # zones per unit normalised coordinate, 4 / tan(22.5 deg) (docs/design.md section 4)
 CONTINUITY_M = 0.08  # m, neighbours within this + CONTINUITY_REL * depth share a surface (estimator.tof_icp)
@@ -49,10 +49,9 @@ NUM_FEATURES = 6 + 6 + NUM_VIEWS  # solution (dp, dphi) scaled, log1p info diago
 @functools.lru_cache(maxsize=8)
 def _geometry(dtype: torch.dtype, device) -> tuple[torch.Tensor, ...]:
     """Zone coordinates a (1, 1, 8), e (1, 8, 1), the views' axes b, r, u and sensor origins (6, 1, 1, 3) [m]."""
-    c = (GRID - 1) / 2.0
-    idx = torch.arange(GRID, dtype=torch.float64)
-    a = ((idx - c) / FOCAL).reshape(1, 1, GRID)  # per column j
-    e = ((c - idx) / FOCAL).reshape(1, GRID, 1)  # per row i
+    a_j, e_i = zone_coordinates()
+    a = torch.tensor(a_j, dtype=torch.float64).reshape(1, 1, -1)  # per column j
+    e = torch.tensor(e_i, dtype=torch.float64).reshape(1, -1, 1)  # per row i
     b, r, u = (torch.tensor(m, dtype=torch.float64).reshape(NUM_VIEWS, 1, 1, 3) for m in (BORESIGHT, IMAGE_RIGHT, IMAGE_UP))
     origin = torch.tensor(MOUNT_OFFSET_M * BORESIGHT, dtype=torch.float64).reshape(NUM_VIEWS, 1, 1, 3)
     return tuple(t.to(dtype=dtype, device=device) for t in (a, e, b, r, u, origin))
@@ -69,7 +68,7 @@ def _gradient(d: torch.Tensor, ok: torch.Tensor, dim: int) -> tuple[torch.Tensor
     both neighbours are on the zone's surface, one-sided where one is; and whether any was."""
     pad = (1, 1, 0, 0) if dim == -1 else (0, 0, 1, 1)
     dp_, okp = F.pad(d, pad), F.pad(ok, pad)
-    n = GRID
+    n = d.shape[dim]
     fwd = dp_.narrow(dim, 2, n)
     bwd = dp_.narrow(dim, 0, n)
     thr = CONTINUITY_M + CONTINUITY_REL * d
@@ -117,15 +116,15 @@ def range_flow(x: torch.Tensor) -> dict[str, torch.Tensor]:
     n = x.shape[0]
     jf, wf, rf, sf = jac.reshape(n, -1, 6), w.reshape(n, -1), dd.reshape(n, -1), sigma.reshape(n, -1)
     prior_m = _prior(x.dtype, x.device)
-    robust = torch.ones_like(wf)
-    sol = torch.zeros(n, 6, dtype=x.dtype, device=x.device)
-    for _ in range(1 + HUBER_PASSES):
-        wj = (wf * robust).unsqueeze(-1) * jf
-        h = wj.transpose(1, 2) @ jf + prior_m
-        rhs = (wj * rf.unsqueeze(-1)).sum(1)
-        sol = _solve(h, rhs)
+
+    def weighted_solve(weight: torch.Tensor) -> torch.Tensor:
+        wj = weight.unsqueeze(-1) * jf
+        return _solve(wj.transpose(1, 2) @ jf + prior_m, (wj * rf.unsqueeze(-1)).sum(1))
+
+    sol = weighted_solve(wf)
+    for _ in range(HUBER_PASSES):  # Huber weights of the previous solution's residuals
         res = (rf - (jf * sol.unsqueeze(1)).sum(-1)).abs()
-        robust = torch.where(res <= HUBER_K * sf, torch.ones_like(res), HUBER_K * sf / res.clamp_min(1e-9))
+        sol = weighted_solve(wf * torch.where(res <= HUBER_K * sf, torch.ones_like(res), HUBER_K * sf / res.clamp_min(1e-9)))
     info = ((wf.unsqueeze(-1) * jf * jf).sum(1))
     return {"delta_p": sol[:, :3], "delta_phi": sol[:, 3:], "info": info,
             "used": use.flatten(2).mean(-1)}

@@ -42,7 +42,7 @@ from estimator.pose import integrate
 from estimator.rotations import matrix_to_quat, quat_to_matrix, quat_to_rotvec, rotvec_to_quat
 from estimator.streaming import gyro_delta_phi
 from estimator.view_geometry import (BORESIGHT, FOV_DEG, GRID, IMAGE_RIGHT, IMAGE_UP, MOUNT_OFFSET_M, NUM_VIEWS,
-                                     VIEW_AXES_T, VIEW_NAMES, focal)
+                                     VIEW_AXES_T, VIEW_NAMES, focal, zone_coordinates)
 
 VALID_STATUS = (0, 10)  # docs/design.md section 4: 0 valid, 10 valid and newly acquired
 CLAMP_POINTS = 1e6  # point-equivalents of the prior along a degenerate direction: holds it at the prior
@@ -114,10 +114,7 @@ class IcpConfig:
 def zone_rays(config: IcpConfig = IcpConfig()) -> np.ndarray:
     """Zone-centre rays (6, 8, 8, 3) in the body frame, scaled to unit boresight component: depth d along b gives
     the point o_v + d * ray."""
-    c = (GRID - 1) / 2.0
-    idx = np.arange(GRID, dtype=np.float64)
-    a = (idx - c) / config.focal  # along r, per column j
-    e = (c - idx) / config.focal  # along u, per row i
+    a, e = zone_coordinates(config.fov_deg)
     return (BORESIGHT[:, None, None, :] + a[None, None, :, None] * IMAGE_RIGHT[:, None, None, :]
             + e[None, :, None, None] * IMAGE_UP[:, None, None, :])
 

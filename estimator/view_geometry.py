@@ -22,3 +22,12 @@ MOUNT_OFFSET_M = 0.02  # m, sensor origin along its boresight from the body orig
 def focal(fov_deg: float = FOV_DEG) -> float:
     """fx = fy = 4 / tan(FoV / 2) [zones per unit normalised image coordinate]."""
     return (GRID / 2) / math.tan(math.radians(fov_deg) / 2.0)
+
+
+def zone_coordinates(fov_deg: float = FOV_DEG) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised image coordinates of the zone centres: a (8,) along image right per column j, e (8,) along image
+    up per row i (cx = cy = 3.5); zone (i, j)'s centre ray is b + a_j r + e_i u."""
+    c = (GRID - 1) / 2.0
+    idx = np.arange(GRID, dtype=np.float64)
+    f = focal(fov_deg)
+    return (idx - c) / f, (c - idx) / f
