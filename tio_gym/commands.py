@@ -308,6 +308,10 @@ def _train_est_args(p: argparse.ArgumentParser) -> None:
                    help="peak AdamW learning rate (default: the variant's recipe, tio_gym.training.Variant.lr)")
     p.add_argument("--window", type=_positive_int, default=64,
                    help="increments per training and validation window [frames] (default 64)")
+    p.add_argument("--horizons-p", type=_positive_int, nargs="+", default=None, metavar="H",
+                   help="horizons of the multi-horizon position loss L_mh^p [frames] (default: the paper's 4 8 16 32)")
+    p.add_argument("--w-mh-p", type=float, default=None, metavar="W",
+                   help="weight of L_mh^p in the objective (default: the paper's 0.02)")
     p.add_argument("--imu-calibration", choices=_Names(_imu_calibrations), default=None, metavar="CALIBRATION",
                    help="IMU windows as measured (none) or less the offsets read at rest at the flight's start "
                         "(at_rest); default: the variant's own")
@@ -330,7 +334,7 @@ def train_estimator_cmd(args: argparse.Namespace) -> dict[str, Any]:
                       ship=args.ship, ship_to=args.ship_to, max_steps_per_epoch=args.max_steps_per_epoch, threads=args.threads,
                       aux_start=args.aux_start, aux_full=args.aux_full, init=args.init, lr=args.lr,
                       imu_calibration=args.imu_calibration, warm_start=args.warm_start, window=args.window,
-                      geometry=args.geometry)
+                      geometry=args.geometry, horizons_p=args.horizons_p, w_mh_p=args.w_mh_p)
     best = s.get("best_val", {})
     print(f"{args.variant}: best epoch {s.get('best_epoch')} val loss {best.get('loss', float('nan')):.4f} "
           f"val ATE {best.get('ate_p', float('nan')):.3f} m; {s.get('train_frames_per_s', 0):.0f} frames/s; "

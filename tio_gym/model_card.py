@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from estimator.checkpoint import CHECKPOINT_DIR
+from estimator.losses import LossConfig
 from tio_gym.evaluation import markdown_table
 from tio_gym.training import VARIANTS
 
@@ -56,7 +57,19 @@ def train_command(name: str, run: dict[str, Any]) -> str:
             + (f" --window {tc['window']}" if tc["window"] != 64 else "")
             + (f" --init {run['init']}" if run.get("init") else "")
             + (f" --warm-start {w['path']}" if w else "")
-            + (f" --imu-calibration {cal}" if cal != VARIANTS[name].model.imu_calibration else "") + " --ship")
+            + (f" --imu-calibration {cal}" if cal != VARIANTS[name].model.imu_calibration else "")
+            + (f" --geometry {geo}" if (geo := run.get("model_config", {}).get("geometry", "none"))
+               != VARIANTS[name].model.geometry else "")
+            + _loss_options(tc.get("loss", {})) + " --ship")
+
+
+def _loss_options(loss: dict[str, Any]) -> str:
+    """The `--horizons-p` / `--w-mh-p` options of a run whose objective differs from the paper's there."""
+    paper = LossConfig()
+    hs = tuple(loss.get("horizons_p", paper.horizons_p))
+    w = float(loss.get("w_mh_p", paper.w_mh_p))
+    return ((" --horizons-p " + " ".join(str(h) for h in hs) if hs != paper.horizons_p else "")
+            + (f" --w-mh-p {w:g}" if w != paper.w_mh_p else ""))
 
 
 def _table(head: list[str], rows: list[list[str]]) -> str:

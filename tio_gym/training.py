@@ -100,13 +100,26 @@ def still_period_s(folder: str | os.PathLike) -> float:
         raise DatasetError(f"{files[0]}: cannot read the IMU stream ({e})") from None
 
 
+def _loss_config(horizons_p: list[int] | None, w_mh_p: float | None) -> "LossConfig":
+    """The paper's objective with the given L_mh^p horizons [frames] and weight where not None."""
+    from estimator.losses import LossConfig
+
+    changes: dict[str, Any] = {}
+    if horizons_p is not None:
+        changes["horizons_p"] = tuple(int(h) for h in horizons_p)
+    if w_mh_p is not None:
+        changes["w_mh_p"] = float(w_mh_p)
+    return LossConfig(**changes)
+
+
 def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike], out_dir: str | os.PathLike, epochs: int,
                   seed: int = 0, resume: bool = False, ship: bool = False,
                   ship_to: str | os.PathLike | None = None, progress: bool = True,
                   max_steps_per_epoch: int | None = None, threads: int = 2, aux_start: float = 0.35,
                   aux_full: float = 0.65, init: str | os.PathLike | None = None, lr: float | None = None,
                   imu_calibration: str | None = None, warm_start: str | os.PathLike | None = None,
-                  window: int = 64, geometry: str | None = None) -> dict[str, Any]:
+                  window: int = 64, geometry: str | None = None, horizons_p: list[int] | None = None,
+                  w_mh_p: float | None = None) -> dict[str, Any]:
     """Train one named variant on a dataset's train split (validating on val); optionally ship the best
     checkpoint as <variant>.pt with the training summary <variant>.train.json beside it.
 
@@ -123,7 +136,8 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
     warm_start: a checkpoint of any variant whose tensors that match this one's in name and shape start the
     run (estimator.train.warm_start), recorded in the summary with the first 12 hex digits of its SHA-256.
     window: increments per training (and validation) window [frames] (TrainConfig.window).
-    geometry: TIOFormerConfig.geometry for this run (default: the variant's own)."""
+    geometry: TIOFormerConfig.geometry for this run (default: the variant's own).
+    horizons_p, w_mh_p: horizons [frames] and weight of L_mh^p (estimator.losses.LossConfig; None: the paper's)."""
     from estimator.train import TrainConfig, train
 
     if variant not in VARIANTS:
@@ -140,7 +154,7 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
     cfg = TrainConfig(epochs=epochs, seed=seed, augment=v.augment, num_threads=threads, select_by="ate_p",
                       max_steps_per_epoch=max_steps_per_epoch, aux_start_frac=aux_start, aux_full_frac=aux_full,
                       lr=v.lr if lr is None else lr,
-                      window=window)
+                      window=window, loss=_loss_config(horizons_p, w_mh_p))
     out = Path(out_dir) / variant
     # The summary of the run that made the init checkpoint, read now (shipping overwrites it), so the model
     # card can list every run behind a fine-tuned checkpoint.
