@@ -7,7 +7,7 @@
     est.pos, est.quat, est.delta_p, est.delta_phi   # float64 numpy, (B,3), (B,4) xyzw, body increments
 
 Each step runs the causal preprocessing (estimator.preprocess), one batched model step for all envs and the
-pose integration of Eq. 1 in float64: R_t = R_{t-1} Exp(dphi_t), p_t = p_{t-1} + R_{t-1} dp_t.
+pose integration of Eq. 1 in float64 (compiled for the whole batch: estimator.pose_kernel): R_t = R_{t-1} Exp(dphi_t), p_t = p_{t-1} + R_{t-1} dp_t.
 The first step after a reset of an env only fills its previous frame and returns the reset pose (zero deltas).
 For a model with ``imu_calibration="at_rest"`` (and for ``rotation="gyro"``) that first frame's IMU window, taken
 at rest, also gives the env's IMU offsets (estimator.imu_calibration), removed from every later window until the
@@ -56,7 +56,7 @@ from . import preprocess
 from .memory import MemoryState
 from .imu_calibration import IMU_AT_REST, IMU_CHANNEL_NAMES, REST_SIGMAS, imu_rest_offset, rest_sigmas
 from .model import TIOFormer
-from .pose import integrate_step
+from .pose_kernel import advance_poses
 from .rotations import quat_left, quat_to_rotvec, rotvec_to_quat
 from .runtimes import RUNTIMES, model_step
 from .step import ModelStep
@@ -123,6 +123,13 @@ def _float64(t: torch.Tensor) -> np.ndarray:
 
 
 _NUMPY_FLOATS = {torch.float32: np.float32, torch.float64: np.float64}
+
+
+def _host(t: torch.Tensor) -> np.ndarray:
+    """t's values in numpy: a CPU float tensor's own memory (no copy), else a float64 copy."""
+    if t.device.type == "cpu" and t.dtype in _NUMPY_FLOATS:
+        return t.numpy()
+    return _float64(t)
 
 
 def _to_model(t: torch.Tensor, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
@@ -284,11 +291,12 @@ class StreamingOdometry:
         dp_t, dphi_t, alpha, self._mem, self._pre = self.model_step(
             _to_model(r, self._dtype, self._device), _to_model(s, self._dtype, self._device), imu_t, self._imu_offset,
             pre, self._mem)
-        dp, dphi = _float64(dp_t), _float64(dphi_t)
-        if self.rotation == "gyro":  # the first frame after a reset keeps its zero increment
-            gyro = _float64(imu_t) - self._offset64[:, None]
-            dphi = np.where(pre.has_prev.cpu().numpy()[:, None], gyro_delta_phi(gyro), 0.0)
-        self._pos, self._quat = integrate_step(self._pos, self._quat, dp, dphi)
+        dp, dphi = _float64(dp_t), np.empty((b, 3))
+        pos, quat = np.empty((b, 3)), np.empty((b, 4))
+        # The gyro's increment (zero on the first frame after a reset) or the model's, then Eq. 1, compiled.
+        advance_poses(self._pos, self._quat, dp, _float64(dphi_t), _host(imu_t), self._offset64,
+                      pre.has_prev.cpu().numpy(), self.rotation == "gyro", FRAME_DT_S, pos, quat, dphi)
+        self._pos, self._quat = pos, quat
         if keep is not None:
             dp, dphi = np.where(keep[:, None], dp, 0.0), np.where(keep[:, None], dphi, 0.0)
             self._hold(keep, held)
