@@ -190,12 +190,14 @@ def test_a_file_whose_imu_stream_starts_after_frame_0_is_refused(small_dataset, 
         _read_frames(bad)
 
 
-def test_a_run_with_its_own_position_horizons_records_them_and_the_card_repeats_them(small_dataset, tmp_path):
+def test_a_run_with_its_own_memory_and_position_horizons_records_them_and_the_card_repeats_them(small_dataset,
+                                                                                               tmp_path):
     from tio_gym.model_card import train_command
 
-    s = train_variant("naive", small_dataset, tmp_path / "runs", epochs=1, max_steps_per_epoch=1, progress=False,
-                      threads=1, horizons_p=[8, 64], w_mh_p=0.2)
+    s = train_variant("tio_former", small_dataset, tmp_path / "runs", epochs=1, max_steps_per_epoch=1,
+                      progress=False, threads=1, horizons_p=[8, 64], w_mh_p=0.2, memory="kv4_fifo2")
     assert s["train_config"]["loss"]["horizons_p"] == (8, 64) and s["train_config"]["loss"]["w_mh_p"] == 0.2
-    assert train_command("naive", s).endswith(" --horizons-p 8 64 --w-mh-p 0.2 --ship")
+    assert s["model_config"]["memory"] == "kv4_fifo2"
+    assert train_command("tio_former", s).endswith(" --memory kv4_fifo2 --horizons-p 8 64 --w-mh-p 0.2 --ship")
     with pytest.raises(ValueError, match="w_mh_p"):
         train_variant("naive", small_dataset, tmp_path / "bad", epochs=1, progress=False, w_mh_p=-1.0)

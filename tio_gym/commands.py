@@ -61,6 +61,16 @@ def _imu_calibrations() -> tuple[str, ...]:
 VARIANT_NAMES = _Names(_variant_names)
 
 
+def _memory_name(text: str) -> str:
+    from estimator.memory import MemorySpec
+
+    try:
+        MemorySpec.parse(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return text
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -318,6 +328,9 @@ def _train_est_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--geometry", choices=_Names(_geometries), default=None, metavar="GEOMETRY",
                    help="geometric evidence beside the learned view encoder, of %(choices)s "
                         "(estimator.range_flow); default: the variant's own")
+    p.add_argument("--memory", type=_memory_name, default=None, metavar="MEMORY",
+                   help="temporal memory (estimator.memory: kv{C}_fifo{S}, kv{W}, gru, none; the paper's kv8_fifo4 "
+                        "spans 24 frames); default: the variant's own")
     p.add_argument("--ship", action="store_true",
                    help="copy the best checkpoint to estimator/checkpoints/<variant>.pt of the source checkout "
                         "tio-gym runs from (an installed tio-gym needs --ship-to)")
@@ -334,7 +347,8 @@ def train_estimator_cmd(args: argparse.Namespace) -> dict[str, Any]:
                       ship=args.ship, ship_to=args.ship_to, max_steps_per_epoch=args.max_steps_per_epoch, threads=args.threads,
                       aux_start=args.aux_start, aux_full=args.aux_full, init=args.init, lr=args.lr,
                       imu_calibration=args.imu_calibration, warm_start=args.warm_start, window=args.window,
-                      geometry=args.geometry, horizons_p=args.horizons_p, w_mh_p=args.w_mh_p)
+                      geometry=args.geometry, horizons_p=args.horizons_p, w_mh_p=args.w_mh_p,
+                      memory=args.memory)
     best = s.get("best_val", {})
     print(f"{args.variant}: best epoch {s.get('best_epoch')} val loss {best.get('loss', float('nan')):.4f} "
           f"val ATE {best.get('ate_p', float('nan')):.3f} m; {s.get('train_frames_per_s', 0):.0f} frames/s; "

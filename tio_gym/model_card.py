@@ -60,6 +60,8 @@ def train_command(name: str, run: dict[str, Any]) -> str:
             + (f" --imu-calibration {cal}" if cal != VARIANTS[name].model.imu_calibration else "")
             + (f" --geometry {geo}" if (geo := run.get("model_config", {}).get("geometry", "none"))
                != VARIANTS[name].model.geometry else "")
+            + (f" --memory {mem}" if (mem := run.get("model_config", {}).get("memory", VARIANTS[name].model.memory))
+               != VARIANTS[name].model.memory else "")
             + _loss_options(tc.get("loss", {})) + " --ship")
 
 

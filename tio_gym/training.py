@@ -119,7 +119,7 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
                   aux_full: float = 0.65, init: str | os.PathLike | None = None, lr: float | None = None,
                   imu_calibration: str | None = None, warm_start: str | os.PathLike | None = None,
                   window: int = 64, geometry: str | None = None, horizons_p: list[int] | None = None,
-                  w_mh_p: float | None = None) -> dict[str, Any]:
+                  w_mh_p: float | None = None, memory: str | None = None) -> dict[str, Any]:
     """Train one named variant on a dataset's train split (validating on val); optionally ship the best
     checkpoint as <variant>.pt with the training summary <variant>.train.json beside it.
 
@@ -137,7 +137,8 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
     run (estimator.train.warm_start), recorded in the summary with the first 12 hex digits of its SHA-256.
     window: increments per training (and validation) window [frames] (TrainConfig.window).
     geometry: TIOFormerConfig.geometry for this run (default: the variant's own).
-    horizons_p, w_mh_p: horizons [frames] and weight of L_mh^p (estimator.losses.LossConfig; None: the paper's)."""
+    horizons_p, w_mh_p: horizons [frames] and weight of L_mh^p (estimator.losses.LossConfig; None: the paper's).
+    memory: TIOFormerConfig.memory for this run (default: the variant's own)."""
     from estimator.train import TrainConfig, train
 
     if variant not in VARIANTS:
@@ -165,6 +166,8 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
     model_config = v.model if imu_calibration is None else dataclasses.replace(v.model, imu_calibration=imu_calibration)
     if geometry is not None:
         model_config = dataclasses.replace(model_config, geometry=geometry)
+    if memory is not None:
+        model_config = dataclasses.replace(model_config, memory=memory)
     t0 = time.perf_counter()
     warm_sha = None if warm_start is None else hashlib.sha256(Path(warm_start).read_bytes()).hexdigest()[:12]
     summary = train(model_config, train_seqs, val_seqs, out, cfg, progress=progress, resume=resume, init_checkpoint=init,
