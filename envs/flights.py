@@ -29,14 +29,14 @@ from gymnasium import spaces
 from envs.attitude import AttitudeConfig
 from envs.degradation import Degradation, DegradationApplier, parse_degradation
 from envs.controller import ControllerConfig
-from envs.onboard import ACTION_DIM, ActionConfig, OnboardLoop, VelocityFilterConfig, check_action
-from envs.rotations import quat_to_yaw_floats
+from envs.onboard import ACTION_DIM, ActionConfig, OnboardLoop, VelocityFilterConfig, check_actions
 from envs.scenes import SCENE_NAMES
 from envs.realism import DEFAULT_REALISM
 from envs.realism import sim_config as realism_config
 from envs.simulation import Frame, SimConfig, Simulation
 from envs.state_source import (DEFAULT_ESTIMATOR_ROTATION, DEFAULT_ESTIMATOR_RUNTIME, ESTIMATOR_ROTATIONS,
-                                ESTIMATOR_RUNTIMES, FrameBatch, make_state_source, STATE_SOURCES)
+                                ESTIMATOR_RUNTIMES, FrameBatch, make_state_source, StateEstimate,
+                                STATE_SOURCES)
 from envs.tasks import FLIGHT_BAND_M, check_band, make_task
 from envs.tof import STATUS_NEW, STATUS_VALID
 
@@ -201,6 +201,8 @@ class FlightBatch:
         bounds = [self._scene_bounds(sim.scene) for sim in self.sims]
         self._lo = np.stack([b[0] for b in bounds])
         self._hi = np.stack([b[1] for b in bounds])
+        self._bounds_lo = np.stack([sim.scene.bounds_lo for sim in self.sims])  # (B, 3) m, each slot's room
+        self._bounds_hi = np.stack([sim.scene.bounds_hi for sim in self.sims])
         return spaces.Box(self._lo.min(axis=0), self._hi.max(axis=0), dtype=np.float32)
 
     def _scene_bounds(self, s: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -235,21 +237,17 @@ class FlightBatch:
         n = self.num_envs
         reset = np.asarray(reset, dtype=bool).reshape(n)
         act = np.ones(n, dtype=bool) if active is None else np.asarray(active, dtype=bool).reshape(n)
-        checked = [None] * n
-        for i in np.flatnonzero(act & ~reset):  # all actions checked before any slot moves
-            checked[i] = check_action(actions[i])
-        for i in range(n):
-            if not act[i]:
-                continue
+        moving = act & ~reset
+        checked = check_actions(actions, np.flatnonzero(moving), n)  # all actions checked before any slot moves
+        for i in np.flatnonzero(act).tolist():
             if reset[i]:
                 frame = self._start(i, rngs[i])
             else:
                 self.loops[i].set_action(checked[i])
                 frame = self.sims[i].step_frame(self.loops[i])
-                self.steps[i] += 1
-            r, s = self.appliers[i].apply(frame.range_mm, frame.status)
-            frame.range_mm, frame.status = r, s
+            frame.range_mm, frame.status = self.appliers[i].apply(frame.range_mm, frame.status)
             self.frames[i] = frame
+        self.steps[moving] += 1
         frames = self.frames
         batch = FrameBatch(range_mm=np.stack([f.range_mm for f in frames]), status=np.stack([f.status for f in frames]),
                            imu=np.stack([f.imu for f in frames]), truth_pos=np.stack([f.truth.pos for f in frames]),
@@ -261,48 +259,77 @@ class FlightBatch:
             self.source.reset(batch.truth_pos[ids], batch.truth_quat[ids], batch.truth_vel[ids], env_ids=ids,
                               rest_imu=np.stack([self.sims[i].rest_imu for i in ids]))
         est = self.source.update(batch, fresh, None if active is None else act)
+        return self._outcome(batch, est, act, fresh)
 
-        obs = np.zeros((n, self.observation_space.shape[0]), dtype=np.float32)
+    def _outcome(self, batch: FrameBatch, est: StateEstimate, act: np.ndarray, fresh: np.ndarray) -> StepBatch:
+        """The active slots' observations, rewards, terminations and infos from their frames (batch) and estimates
+        (est): the slots' arithmetic in whole-batch numpy operations, elementwise as each slot's alone; the tasks'
+        and onboard loops' own state per slot. A fresh slot (frame 0) gets its observation and the common infos."""
+        n = self.num_envs
+        ids = np.flatnonzero(act)
+        stepped = ids[~fresh[ids]]
+        pos, vel, quat = est.pos, est.vel, est.quat
+        truth_pos = batch.truth_pos
+        for i in ids.tolist():
+            self.loops[i].set_state(pos[i], vel[i], quat[i], self.frames[i].t)
+        true_rows, est_rows = truth_pos.copy(), pos.copy()
+        for i in ids.tolist():
+            self.true_path[i].append(true_rows[i])
+            self.est_path[i].append(est_rows[i])
+        d = pos - truth_pos
+        # np.linalg.norm of one 3-vector is sqrt(x.dot(x)): the same per row
+        err = [math.sqrt(d[i].dot(d[i])) if act[i] else 0.0 for i in range(n)]
+        crashed = [bool(sim.crashed) for sim in self.sims]
+        results = {i: self.tasks[i].step(truth_pos[i], pos[i]) for i in stepped.tolist()}
+
         reward = np.zeros(n)
         terminated = np.zeros(n, dtype=bool)
         truncated = np.zeros(n, dtype=bool)
+        out = ((truth_pos < self._bounds_lo) | (truth_pos > self._bounds_hi)).any(axis=1)
+        diverged = np.array(err) > self.config.diverge_m
+        if len(stepped):
+            r = np.array([results[i][0] for i in stepped.tolist()], dtype=np.float64)
+            done = np.array([bool(results[i][1]) for i in stepped.tolist()])
+            failed = np.array(crashed)[stepped] | out[stepped] | diverged[stepped]
+            reward[stepped] = r - np.where(failed, self.config.failure_penalty, 0.0)
+            terminated[stepped] = failed | done
+            truncated[stepped] = ~terminated[stepped] & (self.steps[stepped] >= self.max_episode_steps)
+
+        gt_pos, gt_quat, gt_vel = truth_pos, batch.truth_quat, batch.truth_vel
+        out_list, diverged_list = out.tolist(), diverged.tolist()
         infos: list[dict[str, Any]] = [{} for _ in range(n)]
-        for i in np.flatnonzero(act):
-            f = frames[i]
-            self.loops[i].set_state(est.pos[i], est.vel[i], est.quat[i], f.t)
-            self.true_path[i].append(f.truth.pos.copy())
-            self.est_path[i].append(est.pos[i].copy())
-            err = float(np.linalg.norm(est.pos[i] - f.truth.pos))
-            info: dict[str, Any] = {"gt_pos": f.truth.pos.copy(), "gt_quat": f.truth.quat.copy(),
-                                    "gt_vel": f.truth.vel.copy(), "est_pos": est.pos[i].copy(),
-                                    "est_quat": est.quat[i].copy(), "est_vel": est.vel[i].copy(),
-                                    "est_error_m": err, "crashed": bool(self.sims[i].crashed)}
-            if not fresh[i]:
-                r, done, task_info = self.tasks[i].step(f.truth.pos, est.pos[i])
-                s = self.sims[i].scene
-                out = bool(np.any(f.truth.pos < s.bounds_lo) or np.any(f.truth.pos > s.bounds_hi))
-                diverged = err > self.config.diverge_m
-                failed = info["crashed"] or out or diverged
-                info.update(task_info, out_of_bounds=out, diverged=diverged)
-                reward[i] = r - (self.config.failure_penalty if failed else 0.0)
-                terminated[i] = failed or done
-                truncated[i] = not terminated[i] and self.steps[i] >= self.max_episode_steps
-            obs[i] = self._observe(i, f, est.pos[i], est.vel[i], est.quat[i])
+        for i in ids.tolist():
+            info: dict[str, Any] = {"gt_pos": gt_pos[i], "gt_quat": gt_quat[i], "gt_vel": gt_vel[i],
+                                    "est_pos": pos[i], "est_quat": quat[i], "est_vel": vel[i],
+                                    "est_error_m": err[i], "crashed": crashed[i]}
+            if i in results:
+                info.update(results[i][2], out_of_bounds=out_list[i], diverged=diverged_list[i])
             infos[i] = info
+        obs = np.zeros((n, self.observation_space.shape[0]), dtype=np.float32)
+        obs[ids] = self._observe(ids, batch, pos, vel, quat)
         return StepBatch(obs, reward, terminated, truncated, infos)
 
-    def _observe(self, i: int, frame: Frame, pos: np.ndarray, vel: np.ndarray, quat: np.ndarray) -> np.ndarray:
-        yaw = quat_to_yaw_floats(quat.tolist())
-        c, s = math.cos(yaw), math.sin(yaw)
-        dx, dy, dz = (self.tasks[i].target(pos) - pos).tolist()
-        rel = np.array([c * dx + s * dy, -s * dx + c * dy, dz])  # R_z(yaw)^T d: the heading frame
-        q = quat * (1.0 if quat[3] >= 0.0 else -1.0)
-        parts = [pos, vel, q, rel]
+    def _observe(self, ids: np.ndarray, batch: FrameBatch, pos: np.ndarray, vel: np.ndarray, quat: np.ndarray
+                 ) -> np.ndarray:
+        """The observations (len(ids), obs_dim) of slots ids from the estimates pos, vel, quat (B, ...) and the
+        degraded frames of batch, each clipped to its slot's bounds."""
+        p, v, q = pos[ids], vel[ids], quat[ids]
+        target = np.array([self.tasks[i].target(pos[i]) for i in ids.tolist()], dtype=np.float64).reshape(-1, 3)
+        x, y, z, w = q.T
+        # envs.rotations.quat_to_yaw_floats's arithmetic, elementwise; math's cos and sin per slot, as one slot's
+        yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)).tolist()
+        c = np.array([math.cos(a) for a in yaw])
+        s = np.array([math.sin(a) for a in yaw])
+        dx, dy, dz = (target - p).T
+        rel = np.stack([c * dx + s * dy, -s * dx + c * dy, dz], axis=1)  # R_z(yaw)^T d: the heading frame
+        parts = [p, v, q * np.where(q[:, 3:] >= 0.0, 1.0, -1.0), rel]
         if self.tof_obs:
-            valid = (frame.status == STATUS_VALID) | (frame.status == STATUS_NEW)
-            parts.append(np.where(valid, frame.range_mm / float(self.sim_config.tof.max_mm), 0.0).reshape(-1))
-        obs = np.concatenate(parts).astype(np.float32)
-        return np.clip(obs, self._lo[i], self._hi[i])
+            status = batch.status[ids]
+            valid = (status == STATUS_VALID) | (status == STATUS_NEW)
+            tof = np.where(valid, batch.range_mm[ids] / float(self.sim_config.tof.max_mm), 0.0)
+            parts.append(tof.reshape(len(ids), -1))
+        obs = np.concatenate(parts, axis=1).astype(np.float32)
+        return np.clip(obs, self._lo[ids], self._hi[ids])
 
     def close(self) -> None:
         for sim in getattr(self, "sims", []):

@@ -177,9 +177,28 @@ def check_action(action: Any) -> np.ndarray:
     return np.clip(a, -1.0, 1.0)
 
 
-def _heading_to_world(yaw: float, v: np.ndarray) -> np.ndarray:
+def check_actions(actions: Any, rows: np.ndarray, num_envs: int) -> np.ndarray:
+    """check_action of actions[i] for each slot i in rows, as a float64 (num_envs, 4) array whose other rows are
+    zero; a bad row raises check_action's ValueError, the first bad row in order. A numeric (num_envs, 4) array is
+    checked in whole-array operations (the same values: the per-row checks and clip are elementwise)."""
+    out = np.zeros((num_envs, ACTION_DIM))
+    if len(rows) == 0:
+        return out
+    if isinstance(actions, np.ndarray) and actions.dtype.kind in "biuf" and actions.shape == (num_envs, ACTION_DIM):
+        a = actions[rows].astype(np.float64)
+        if np.all(np.isfinite(a)) and not np.any(np.abs(a) > 1.0 + 1e-6):
+            out[rows] = np.clip(a, -1.0, 1.0)
+            return out
+    for i in rows:
+        out[i] = check_action(actions[i])
+    return out
+
+
+def _heading_to_world(yaw: float, vx: float, vy: float, vz: float) -> np.ndarray:
+    """(vx, vy, vz) of the heading frame at yaw [rad] in the world frame (Python floats: numpy's per-call overhead
+    on one 3-vector exceeds the arithmetic)."""
     c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+    return np.array([c * vx - s * vy, s * vx + c * vy, vz])
 
 
 class OnboardLoop:
@@ -358,17 +377,19 @@ class OnboardLoop:
     def set_action(self, action: np.ndarray) -> None:
         """The setpoint for the next frame from a checked action (4,) in [-1, 1]."""
         cfg = self.action_config
+        ax, ay, az, ayaw = np.asarray(action, dtype=np.float64).tolist()
         if self.action_mode == "velocity":
-            scale = np.array([cfg.max_speed_xy_mps, cfg.max_speed_xy_mps, cfg.max_speed_z_mps])
             self._pos_sp = None
-            self._vel_sp = _heading_to_world(self._yaw, action[:3] * scale)
+            self._vel_sp = _heading_to_world(self._yaw, ax * cfg.max_speed_xy_mps, ay * cfg.max_speed_xy_mps,
+                                             az * cfg.max_speed_z_mps)
             lead = (self._yaw_sp0 - self._yaw + math.pi) % (2.0 * math.pi) - math.pi
             self._yaw_sp0 = self._yaw + min(max(lead, -cfg.max_yaw_lead_rad), cfg.max_yaw_lead_rad)
-            self._yaw_rate = float(action[3]) * cfg.max_yaw_rate_rad_s
+            self._yaw_rate = ayaw * cfg.max_yaw_rate_rad_s
         else:
-            self._pos_sp = self._pos + _heading_to_world(self._yaw, action[:3] * cfg.pos_step_m)
+            step = cfg.pos_step_m
+            self._pos_sp = self._pos + _heading_to_world(self._yaw, ax * step, ay * step, az * step)
             self._vel_sp = np.zeros(3)
-            self._yaw_sp0 = self._yaw + float(action[3]) * cfg.yaw_step_rad
+            self._yaw_sp0 = self._yaw + ayaw * cfg.yaw_step_rad
             self._yaw_rate = 0.0
 
     def _shape_reference(self) -> None:

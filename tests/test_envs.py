@@ -376,3 +376,22 @@ def test_bad_actions_raise_value_errors(action, match):
     with pytest.raises(ValueError, match=match):
         env.step(np.array(action, dtype=np.float32))
     env.close()
+
+
+def test_check_actions_is_check_action_per_row():
+    from envs.onboard import check_action, check_actions
+
+    a = np.array([[0.5, -1.0, 1.0 + 5e-7, 0.0], [9.0, 9.0, 9.0, 9.0], [-0.25, 0.0, 1.0, -1.0 - 5e-7]], np.float32)
+    rows = np.array([0, 2])
+    out = check_actions(a, rows, 3)
+    assert out.dtype == np.float64 and np.array_equal(out[1], np.zeros(4))  # rows not asked for stay zero
+    for i in rows:
+        assert np.array_equal(out[i], check_action(a[i]))
+    assert np.array_equal(check_actions([[0.1, 0.2, 0.3, 0.4]], np.array([0]), 1)[0], [0.1, 0.2, 0.3, 0.4])
+    with pytest.raises(ValueError, match=r"action \[9.0, 9.0, 9.0, 9.0\] is out of range"):
+        check_actions(a, np.array([0, 1, 2]), 3)
+    a[2, 1], a[1, 0] = np.nan, np.inf
+    with pytest.raises(ValueError, match=r"action \[inf, 9.0, 9.0, 9.0\] has non-finite"):  # the first bad row's
+        check_actions(a, np.array([0, 1, 2]), 3)
+    with pytest.raises(ValueError, match=r"shape \(4,\), got \(3,\)"):
+        check_actions(np.zeros((1, 3)), np.array([0]), 1)
