@@ -54,6 +54,53 @@ def flight_batch(task: str, num_envs: int, kwargs: dict[str, Any], workers: int 
     return FlightBatch(int(num_envs), task, **kw)
 
 
+def batch_infos(infos: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """Gymnasium's vector infos (VectorEnv._add_info over the envs in order) of flat infos, one array per key: each
+    key in order of first appearance, then its mask `_key`; the array's dtype is that of the key's first value (a
+    Python int, float or bool's, a numpy scalar's type, an ndarray's dtype with its shape after the env axis;
+    None-filled object arrays for other values), unset envs zero. None where Gymnasium's element-by-element
+    assignment could differ: a dict value, a `final_obs` key, or a key whose values differ in type, or as
+    ndarrays in dtype or shape, an object ndarray or an ndarray subclass."""
+    n = len(infos)
+    columns: dict[str, tuple[list[int], list[Any]]] = {}
+    for i, info in enumerate(infos):
+        for key, value in info.items():
+            column = columns.get(key)
+            if column is None:
+                columns[key] = column = ([], [])
+            column[0].append(i)
+            column[1].append(value)
+    vector: dict[str, Any] = {}
+    for key, (envs, values) in columns.items():
+        first = values[0]
+        kind = type(first)
+        if key == "final_obs" or kind is dict or len(set(map(type, values))) > 1:
+            return None
+        if kind in (int, float, bool) or issubclass(kind, np.number):
+            dtype, shape = np.dtype(kind), ()
+        elif kind is np.ndarray and first.dtype != object:
+            if any(v.dtype != first.dtype or v.shape != first.shape for v in values):
+                return None
+            dtype, shape = first.dtype, first.shape
+        elif issubclass(kind, np.ndarray):
+            return None
+        else:
+            dtype, shape = None, ()
+        if dtype is None:
+            array = np.full(n, fill_value=None, dtype=object)
+            for i, v in zip(envs, values):
+                array[i] = v
+        elif len(envs) == n:  # every env has the key: its values in env order
+            array = np.array(values, dtype=dtype)
+        else:
+            array = np.zeros((n, *shape), dtype=dtype)
+            array[envs] = np.array(values, dtype=dtype)
+        mask = np.zeros(n, dtype=np.bool_)
+        mask[envs] = True
+        vector[key], vector[f"_{key}"] = array, mask
+    return vector
+
+
 def check_render_mode(render_mode: str | None) -> None:
     """ValueError unless render_mode is None or 'rgb_array'."""
     if render_mode not in (None, "rgb_array"):
@@ -122,9 +169,11 @@ class TioVectorEnv(VectorEnv):
         return out.obs, out.reward, out.terminated, out.truncated, self._infos(out.infos)
 
     def _infos(self, infos: list[dict[str, Any]]) -> dict[str, Any]:
-        vector: dict[str, Any] = {}
-        for i, info in enumerate(infos):
-            vector = self._add_info(vector, info, i)
+        vector = batch_infos(infos)
+        if vector is None:  # a nested dict, a final_obs or a key whose values' types differ: Gymnasium's own
+            vector = {}
+            for i, info in enumerate(infos):
+                vector = self._add_info(vector, info, i)
         return vector
 
     def render(self) -> tuple[np.ndarray, ...] | None:

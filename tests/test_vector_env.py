@@ -162,3 +162,45 @@ def test_vector_env_bad_input_raises():
     with pytest.raises(ValueError, match=r"actions must have shape \(2, 4\)"):
         vec.step(np.zeros((3, 4), dtype=np.float32))
     vec.close()
+
+
+def _gymnasium_infos(infos, n):
+    vec = TioVectorEnv.__new__(TioVectorEnv)
+    vec.num_envs = n
+    out = {}
+    for i, info in enumerate(infos):
+        out = vec._add_info(out, info, i)
+    return out
+
+
+def test_batch_infos_is_gymnasiums_add_info_of_flat_infos():
+    from envs.vector import batch_infos
+
+    a = np.arange(3.0)
+    infos = [{"x": 1.5, "ok": True, "k": 3, "p": a, "f32": np.float32(2.5), "tag": "s", "n": None},
+             {},
+             {"p": a + 1, "x": -0.0, "ok": False, "late": 7, "tag": "t"},
+             {"x": 2.0, "f32": np.float32(-1.0), "flag": np.bool_(True)}]
+    fast = batch_infos(infos)
+    ref = _gymnasium_infos(infos, len(infos))
+    assert list(fast) == list(ref)
+    for key in ref:
+        assert fast[key].dtype == ref[key].dtype and fast[key].shape == ref[key].shape, key
+        assert fast[key].tolist() == ref[key].tolist(), key
+    # where an element-by-element assignment could cast differently, Gymnasium's own loop is used
+    assert batch_infos([{"x": 1}, {"x": 2.5}]) is None
+    assert batch_infos([{"p": np.zeros(3)}, {"p": np.zeros(2)}]) is None
+    assert batch_infos([{"d": {"y": 1}}]) is None
+
+
+def test_vector_env_infos_match_gymnasiums_across_a_reset():
+    vec = TioVectorEnv("waypoints", 3, state_source="ground_truth", max_episode_steps=2)
+    vec.reset(seed=1)
+    for a in _actions(4, 3):
+        out = vec.flights.advance(a, vec._autoreset.copy(), vec._rngs)
+        vec._autoreset = out.terminated | out.truncated
+        fast, ref = vec._infos(out.infos), _gymnasium_infos(out.infos, 3)
+        assert list(fast) == list(ref)
+        for key in ref:
+            assert fast[key].dtype == ref[key].dtype and np.array_equal(fast[key], ref[key]), key
+    vec.close()
