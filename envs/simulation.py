@@ -347,8 +347,7 @@ class Simulation:
         n = int(count[0])
         near = np.ones(n, dtype=bool) if self._near_lo is None else inside_any(truth[0, :n, :3], self._near_lo,
                                                                                 self._near_hi)
-        for j in range(n):
-            self._take_sample((first + j * n_imu) / hz, imu[0, j], truth[0, j], bool(near[j]))
+        self._take_samples([(first + j * n_imu) / hz for j in range(n)], imu[0, :n], truth[0, :n], near)
         self._rpm_cmd = cmd[0].tolist()
 
     def _record_sample(self, t: float, sample: np.ndarray, state: QuadState) -> None:
@@ -373,14 +372,43 @@ class Simulation:
         self._record_sample(t, sample, state)
         # Held still before frame 0, the body sits at one pose: its contacts are asked for once, at the reset.
         if near and not self.crashed and (t > 0.0 or len(self._imu_buf_t) == 1):
-            cid = self.client
-            p.resetBasePositionAndOrientation(self.quad.body_id, state.pos.tolist(), state.quat.tolist(),
-                                              physicsClientId=cid)
-            p.performCollisionDetection(physicsClientId=cid)
-            touched = self.quad.contacts()
-            if touched:
-                self.crashed, self.crash_body = True, touched[0]
+            self._contact(state.pos.tolist(), state.quat.tolist())
         return state
+
+    def _take_samples(self, times: list[float], samples: np.ndarray, truths: np.ndarray, near: np.ndarray) -> None:
+        """_take_sample of each of a run's core IMU samples (n, 6) at times [s] with their truths (n, 13), in
+        order: the stream extended at once, the contacts asked of pybullet at the near samples until a crash."""
+        if not times:
+            return
+        rows = list(samples)
+        started = bool(self._imu_buf_t)
+        if self._record:
+            for t, sample, truth in zip(times, rows, truths):
+                self._record_sample(t, sample, QuadState(truth[0:3], truth[3:7], truth[7:10], truth[10:13]))
+        else:  # _record_sample's buffers without the log
+            self._imu_buf_t.extend(times)
+            self._imu_buf.extend(rows)
+            if self._frame < 0:
+                self._rest_imu.extend(rows)
+            if len(self._imu_buf_t) > 32:
+                del self._imu_buf_t[:-32], self._imu_buf[:-32]
+        # Held still before frame 0, the body sits at one pose: its contacts are asked for once, at the reset.
+        for j in np.flatnonzero(near).tolist():
+            if self.crashed:
+                break
+            if times[j] > 0.0 or (j == 0 and not started):
+                self._contact(truths[j, 0:3].tolist(), truths[j, 3:7].tolist())
+        last = truths[-1]
+        self._state = QuadState(last[0:3], last[3:7], last[7:10], last[10:13])
+
+    def _contact(self, pos: list[float], quat: list[float]) -> None:
+        """Place pybullet's body at pos, quat and latch a crash on its contacts."""
+        cid = self.client
+        p.resetBasePositionAndOrientation(self.quad.body_id, pos, quat, physicsClientId=cid)
+        p.performCollisionDetection(physicsClientId=cid)
+        touched = self.quad.contacts()
+        if touched:
+            self.crashed, self.crash_body = True, touched[0]
 
     def _advance_core(self, n_steps: int, controller: Controller) -> Frame:
         """_advance on the core: n_steps physics steps, then the frame (views, ToF capture)."""

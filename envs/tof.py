@@ -311,7 +311,7 @@ class ToFArray:
         else:
             origin = pos + np.einsum("vij,vj->vi", rot, self._origin_b)
             dirs = np.einsum("vij,vabkj->vabki", rot, self._dirs)
-        start = np.broadcast_to(origin[:, None, None, None, :], dirs.shape).reshape(-1, 3)
+        start = np.repeat(origin, dirs[0].size // 3, axis=0)  # each view's origin for each of its rays
         dirs_f = dirs.reshape(-1, 3)
         length = self._length.reshape(-1)
         dist, uid, normal = self._cast(client_id, start, dirs_f, length, ignore_body, scene)
@@ -386,18 +386,20 @@ class ToFArray:
         if self._measure_params is None:
             self._measure_params = measure_params(cfg, self._cos_cone, WHITE_REFLECTIVITY)
             self._cos_b_pair = np.stack([self._cos_b.reshape(-1), self._cos_b_centre.reshape(-1)])
+        terms = np.zeros((2, 6))  # per view: the range scale and the warm-up drift now [mm] (read with noise only)
         if cfg.noise:
             draws = rng.standard_normal(shape).reshape(-1)
-            terms = np.stack([np.broadcast_to(self.range_scale, (6, 1, 1)).reshape(6),
-                              (self.warmup_mm * math.exp(-t_s / cfg.warmup_tau_s)).reshape(6)])
+            terms[0] = np.ravel(self.range_scale)  # (6, 1, 1), or broadcast from one value
+            terms[1] = np.ravel(self.warmup_mm * math.exp(-t_s / cfg.warmup_tau_s))
         else:
-            draws, terms = cos_inc, np.zeros((2, 6))  # not read
+            draws = cos_inc  # not read
         n = dist.shape[0]
         ratio, valid = np.empty(n), np.empty(n, dtype=bool)
         range_mm, status = np.empty(n, dtype=np.uint16), np.empty(n, dtype=np.uint8)
+        bias = self.bias_mm if np.shape(self.bias_mm) == shape else np.broadcast_to(self.bias_mm, shape)
         measure_zones(dist, uid, cos_inc, scene.reflectivity_by_body, scene.specular_by_body, self._cos_b_pair,
-                      self._measure_params, np.broadcast_to(self.bias_mm, shape).reshape(-1), terms, draws,
-                      self._prev_valid.reshape(-1), ratio, range_mm, status, valid)
+                      self._measure_params, bias.reshape(-1), terms, draws, self._prev_valid.reshape(-1), ratio,
+                      range_mm, status, valid)
         self.last_signal_ratio = ratio.reshape(shape)
         self._prev_valid = valid.reshape(shape)
         return range_mm.reshape(shape), status.reshape(shape)
