@@ -30,6 +30,7 @@ import pybullet as p
 from envs.air import AirConfig, AirCurrent
 from envs.flight_core import FlightCore, inside_any, samples_in
 from envs.imu import Imu, ImuConfig
+from envs.imu_window import interp_columns
 from envs.quadrotor import Quadrotor, QuadrotorParams, QuadState
 from envs.rotations import rotate_to_body, yaw_to_quat
 from envs.scene import Scene
@@ -534,9 +535,8 @@ class Simulation:
         step = (t1 - t0) / (IMU_WINDOW - 1)
         ts = _WINDOW_INDEX * step + t0 if step != 0.0 else np.linspace(t0, t1, IMU_WINDOW)
         ts[-1] = t1
-        bt = np.asarray(self._imu_buf_t)
-        cols = np.asarray(self._imu_buf).T
         window = np.empty((IMU_WINDOW, 6), dtype=np.float32)
-        for c in range(6):
-            window[:, c] = np.interp(ts, bt, cols[c])
+        # np.interp of each column, in one compiled loop (envs.imu_window)
+        interp_columns(ts, np.asarray(self._imu_buf_t, dtype=np.float64), np.asarray(self._imu_buf, dtype=np.float64),
+                       window)
         return window

@@ -133,3 +133,23 @@ def test_rest_period_is_configurable_and_validated():
     for bad in (0.0, 0.05, 11.0, float("nan")):
         with pytest.raises(ValueError, match="rest_s"):
             SimConfig(rest_s=bad)
+
+
+def test_interp_columns_is_np_interp_per_column():
+    from envs.imu_window import interp_columns
+
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 5, 32):
+        bt = np.cumsum(rng.uniform(0.001, 0.01, n)) - 0.05
+        samples = rng.standard_normal((n, 6)) * rng.uniform(0.1, 20.0, 6)
+        samples[0, 2] = samples[min(1, n - 1), 2]  # a flat stretch
+        if n > 3:
+            samples[2, 4] = np.inf  # a non-finite sample: np.interp's NaN retry
+        ts = np.concatenate([np.linspace(bt[0] - 0.01, bt[-1] + 0.01, 40), bt, [np.nan]])
+        for dtype in (np.float64, np.float32):
+            out = np.empty((len(ts), 6), dtype=dtype)
+            interp_columns(ts, bt, samples, out)
+            expect = np.stack([np.interp(ts, bt, samples[:, c]) for c in range(6)], axis=1).astype(dtype)
+            np.testing.assert_array_equal(out, expect)
+    with pytest.raises(ValueError, match="no samples"):
+        interp_columns(np.zeros(2), np.zeros(0), np.zeros((0, 6)), np.zeros((2, 6)))
