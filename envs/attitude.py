@@ -30,7 +30,7 @@ import numpy as np
 
 from envs.rotations import quat_to_yaw, quat_to_yaw_floats, yaw_to_quat
 from estimator.constants import GRAVITY_MPS2
-from estimator.rotations import quat_multiply
+from estimator.rotations import quat_multiply, vector_norm
 
 
 @dataclass(frozen=True)
@@ -123,7 +123,7 @@ class AttitudeFilter:
         err = np.asarray(yaw, dtype=np.float64).reshape(-1) - quat_to_yaw(self.quat[ids])
         err = (err + math.pi) % (2.0 * math.pi) - math.pi
         q = quat_multiply(yaw_to_quat(self.config.yaw_gain * err), self.quat[ids])
-        self.quat[ids] = q / np.linalg.norm(q, axis=-1, keepdims=True)
+        self.quat[ids] = q / vector_norm(q, keepdims=True)
 
     def _correct_yaw_one(self, yaw: float) -> None:
         """correct_yaw of a one-env filter: its arithmetic in Python floats (IEEE, the same bits) and numpy's
@@ -137,7 +137,7 @@ class AttitudeFilter:
         ax, ay, az, aw = 0.0, 0.0, float(np.sin(half)), float(np.cos(half))
         q = np.array([[aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
                        aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz]])
-        self.quat[0] = (q / np.linalg.norm(q, axis=-1, keepdims=True))[0]
+        self.quat[0] = (q / vector_norm(q, keepdims=True))[0]
 
 
 def _where_float(cond: bool, a: float, b: float) -> float:
