@@ -13,6 +13,8 @@ from estimator.imu_calibration import imu_rest_offset
 from tio_gym.cli import main
 from tio_gym.collect import plan_jobs, collect
 from tio_gym.evaluation import ABLATION_LABELS, markdown_table
+from tio_gym import recipes
+from tio_gym.recipes import Recipe, Stage, train_recipe
 from tio_gym.training import VARIANTS, load_split, train_variant
 
 pytestmark = pytest.mark.slow  # a collected dataset and trained checkpoints behind every test
@@ -201,3 +203,46 @@ def test_a_run_with_its_own_memory_and_position_horizons_records_them_and_the_ca
     assert train_command("tio_former", s).endswith(" --memory kv4_fifo2 --horizons-p 8 64 --w-mh-p 0.2 --ship")
     with pytest.raises(ValueError, match="w_mh_p"):
         train_variant("naive", small_dataset, tmp_path / "bad", epochs=1, progress=False, w_mh_p=-1.0)
+
+
+@pytest.fixture
+def tiny_recipe(monkeypatch):
+    r = Recipe("tiny", (Stage(1), Stage(1, window=32, lr=1e-4, aux_start=0.0, aux_full=0.0, horizons_p=(4, 8),
+                                         w_mh_p=0.1)), geometry="range_flow")
+    monkeypatch.setitem(recipes.RECIPES, "tiny", r)
+    return r
+
+
+def test_a_recipe_runs_its_stages_in_order_each_from_the_last_best(small_dataset, tmp_path, tiny_recipe):
+    s = train_recipe("tiny", "tof_only", small_dataset, tmp_path, max_steps_per_epoch=1, progress=False, threads=1)
+    first = tmp_path / "stage1" / "tof_only" / "best.pt"
+    assert s["recipe"] == {"name": "tiny", "stages": 2}
+    assert s["init"] == str(first) and s["init_from"]["epochs_run"] == 1  # the lineage the model card lists
+    assert s["train_config"]["window"] == 32 and s["train_config"]["loss"]["horizons_p"] == (4, 8)
+    assert s["model_config"]["geometry"] == "range_flow"
+    mtime = first.stat().st_mtime_ns
+    again = train_recipe("tiny", "tof_only", small_dataset, tmp_path, max_steps_per_epoch=1, progress=False,
+                         threads=1)
+    assert first.stat().st_mtime_ns == mtime  # complete stages are not trained again
+    assert again["best_path"] == s["best_path"] and again["epochs_run"] == 1
+
+
+def test_an_imu_only_variant_keeps_its_own_geometry(small_dataset, tmp_path, tiny_recipe):
+    s = train_recipe("tiny", "imu_only", small_dataset, tmp_path, max_steps_per_epoch=1, progress=False, threads=1)
+    assert s["model_config"]["geometry"] == "none"
+
+
+def test_a_recipe_with_an_option_it_sets_is_refused(small_dataset, tmp_path, capsys):
+    assert main(["train-estimator", "--data", str(small_dataset), "--recipe", "flight", "--window", "96",
+                 "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "drop --window" in err and "Traceback" not in err
+    assert not any(tmp_path.iterdir())
+
+
+def test_an_unknown_recipe_is_refused(small_dataset, tmp_path):
+    with pytest.raises(ValueError, match="unknown recipe"):
+        train_recipe("nope", "tio_former", small_dataset, tmp_path)
+    with pytest.raises(ValueError, match="has no stage"):
+        Recipe("empty", ())
+    assert json.dumps([r.name for r in recipes.RECIPES.values()]) == '["paper", "flight"]'

@@ -61,6 +61,12 @@ def _imu_calibrations() -> tuple[str, ...]:
 VARIANT_NAMES = _Names(_variant_names)
 
 
+def _recipe_names() -> tuple[str, ...]:
+    from tio_gym.recipes import RECIPES
+
+    return tuple(RECIPES)
+
+
 def _memory_name(text: str) -> str:
     from estimator.memory import MemorySpec
 
@@ -328,6 +334,10 @@ def _train_est_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--geometry", choices=_Names(_geometries), default=None, metavar="GEOMETRY",
                    help="geometric evidence beside the learned view encoder, of %(choices)s "
                         "(estimator.range_flow); default: the variant's own")
+    p.add_argument("--recipe", choices=_Names(_recipe_names), default=None, metavar="RECIPE",
+                   help="train by a named recipe of %(choices)s (tio_gym.recipes: every stage's epochs, windows, "
+                        "learning rate and loss, from scratch; stages in OUT/stage<k>/); excludes the options "
+                        "that set those")
     p.add_argument("--memory", type=_memory_name, default=None, metavar="MEMORY",
                    help="temporal memory (estimator.memory: kv{C}_fifo{S}, kv{W}, gru, none; the paper's kv8_fifo4 "
                         "spans 24 frames); default: the variant's own")
@@ -338,17 +348,38 @@ def _train_est_args(p: argparse.ArgumentParser) -> None:
                    help="ship the best checkpoint as DIR/<variant>.pt instead (implies --ship)")
 
 
+# train-estimator's options that a recipe sets.
+_RECIPE_SETS = ("epochs", "aux_start", "aux_full", "init", "warm_start", "lr", "window", "imu_calibration",
+                "geometry", "horizons_p", "w_mh_p", "memory")
+
+
+def _recipe_conflicts(args: argparse.Namespace) -> list[str]:
+    """The options of _RECIPE_SETS given away from their defaults, as flags."""
+    defaults = argparse.ArgumentParser()
+    _train_est_args(defaults)
+    return [f"--{k.replace('_', '-')}" for k in _RECIPE_SETS if getattr(args, k) != defaults.get_default(k)]
+
+
 @command("train-estimator", "train TIO-Former or a baseline variant on a dataset", _train_est_args)
 def train_estimator_cmd(args: argparse.Namespace) -> dict[str, Any]:
     from tio_gym.training import train_variant
 
     out = args.out if args.out != "runs/train-estimator" else "runs/train"
-    s = train_variant(args.variant, args.data, out, args.epochs, seed=args.seed, resume=args.resume,
-                      ship=args.ship, ship_to=args.ship_to, max_steps_per_epoch=args.max_steps_per_epoch, threads=args.threads,
-                      aux_start=args.aux_start, aux_full=args.aux_full, init=args.init, lr=args.lr,
-                      imu_calibration=args.imu_calibration, warm_start=args.warm_start, window=args.window,
-                      geometry=args.geometry, horizons_p=args.horizons_p, w_mh_p=args.w_mh_p,
-                      memory=args.memory)
+    if args.recipe is not None:
+        from tio_gym.recipes import train_recipe
+
+        if given := _recipe_conflicts(args):
+            raise ValueError(f"--recipe {args.recipe} sets the stages' training; drop {', '.join(given)}")
+        s = train_recipe(args.recipe, args.variant, args.data, out, seed=args.seed, resume=args.resume,
+                         ship=args.ship, ship_to=args.ship_to, max_steps_per_epoch=args.max_steps_per_epoch,
+                         threads=args.threads)
+    else:
+        s = train_variant(args.variant, args.data, out, args.epochs, seed=args.seed, resume=args.resume,
+                          ship=args.ship, ship_to=args.ship_to, max_steps_per_epoch=args.max_steps_per_epoch, threads=args.threads,
+                          aux_start=args.aux_start, aux_full=args.aux_full, init=args.init, lr=args.lr,
+                          imu_calibration=args.imu_calibration, warm_start=args.warm_start, window=args.window,
+                          geometry=args.geometry, horizons_p=args.horizons_p, w_mh_p=args.w_mh_p,
+                          memory=args.memory)
     best = s.get("best_val", {})
     print(f"{args.variant}: best epoch {s.get('best_epoch')} val loss {best.get('loss', float('nan')):.4f} "
           f"val ATE {best.get('ate_p', float('nan')):.3f} m; {s.get('train_frames_per_s', 0):.0f} frames/s; "
