@@ -18,6 +18,7 @@ import numpy as np
 
 from estimator.data import FlightSequence
 from estimator.imu_calibration import imu_rest_offset
+from estimator.losses import LossConfig
 from estimator.model import TIOFormerConfig
 from tio_gym.dataset import DatasetError, read_attrs, split_files
 from tio_gym.ship import ESTIMATOR_SHIP_DIR, ship_dir
@@ -100,10 +101,8 @@ def still_period_s(folder: str | os.PathLike) -> float:
         raise DatasetError(f"{files[0]}: cannot read the IMU stream ({e})") from None
 
 
-def _loss_config(horizons_p: list[int] | None, w_mh_p: float | None) -> "LossConfig":
+def _loss_config(horizons_p: list[int] | None, w_mh_p: float | None) -> LossConfig:
     """The paper's objective with the given L_mh^p horizons [frames] and weight where not None."""
-    from estimator.losses import LossConfig
-
     changes: dict[str, Any] = {}
     if horizons_p is not None:
         changes["horizons_p"] = tuple(int(h) for h in horizons_p)
