@@ -270,10 +270,9 @@ class FlightBatch:
         stepped = ids[~fresh[ids]]
         pos, vel, quat = est.pos, est.vel, est.quat
         truth_pos = batch.truth_pos
-        for i in ids.tolist():
-            self.loops[i].set_state(pos[i], vel[i], quat[i], self.frames[i].t)
         true_rows, est_rows = truth_pos.copy(), pos.copy()
         for i in ids.tolist():
+            self.loops[i].set_state(pos[i], vel[i], quat[i], self.frames[i].t)
             self.true_path[i].append(true_rows[i])
             self.est_path[i].append(est_rows[i])
         d = pos - truth_pos

@@ -354,16 +354,25 @@ class Simulation:
     def _record_sample(self, t: float, sample: np.ndarray, state: QuadState) -> None:
         """One IMU sample (gx, gy, gz, ax, ay, az) at time t [s] with the truth: into the window buffer (the last
         32), the at-rest stream during the still start-up period (t <= 0) and, when recording, the log."""
-        self._imu_buf_t.append(t)
-        self._imu_buf.append(sample)
+        self._buffer_samples([t], [sample])
+        if self._record:
+            self._log_sample(t, sample, state)
+
+    def _buffer_samples(self, times: list[float], rows: list[np.ndarray]) -> None:
+        """IMU samples at times [s] into the window buffer (the last 32) and, during the still start-up period
+        (t <= 0), the at-rest stream."""
+        self._imu_buf_t.extend(times)
+        self._imu_buf.extend(rows)
         if self._frame < 0:
-            self._rest_imu.append(sample)
+            self._rest_imu.extend(rows)
         if len(self._imu_buf_t) > 32:
             del self._imu_buf_t[:-32], self._imu_buf[:-32]
-        if self._record:
-            log = self.log
-            log.t.append(t), log.gyro.append(sample[:3]), log.acc.append(sample[3:]), log.pos.append(state.pos)
-            log.quat.append(state.quat), log.vel.append(state.vel), log.omega.append(state.omega_body)
+
+    def _log_sample(self, t: float, sample: np.ndarray, state: QuadState) -> None:
+        """One IMU sample and its truth into the recording log."""
+        log = self.log
+        log.t.append(t), log.gyro.append(sample[:3]), log.acc.append(sample[3:]), log.pos.append(state.pos)
+        log.quat.append(state.quat), log.vel.append(state.vel), log.omega.append(state.omega_body)
 
     def _take_sample(self, t: float, sample: np.ndarray, truth: np.ndarray, near: bool = True) -> QuadState:
         """One core IMU sample at time t [s]: into the stream and the log, and the body's contacts at its pose
@@ -383,16 +392,10 @@ class Simulation:
             return
         rows = list(samples)
         started = bool(self._imu_buf_t)
+        self._buffer_samples(times, rows)
         if self._record:
             for t, sample, truth in zip(times, rows, truths):
-                self._record_sample(t, sample, QuadState(truth[0:3], truth[3:7], truth[7:10], truth[10:13]))
-        else:  # _record_sample's buffers without the log
-            self._imu_buf_t.extend(times)
-            self._imu_buf.extend(rows)
-            if self._frame < 0:
-                self._rest_imu.extend(rows)
-            if len(self._imu_buf_t) > 32:
-                del self._imu_buf_t[:-32], self._imu_buf[:-32]
+                self._log_sample(t, sample, QuadState(truth[0:3], truth[3:7], truth[7:10], truth[10:13]))
         # Held still before frame 0, the body sits at one pose: its contacts are asked for once, at the reset.
         for j in np.flatnonzero(near).tolist():
             if self.crashed:

@@ -4,7 +4,7 @@ one call, the gyro's attitude increment (estimator.streaming.gyro_delta_phi) and
 overhead costs more than the arithmetic.
 
 The arithmetic is theirs in float64 with the quaternion products written out instead of as 4x4 matrix products,
-so the results agree with the numpy forms to float64 rounding (a few 1e-16; tests/test_streaming.py).
+so the results agree with the numpy forms to float64 rounding (a few 1e-16; tests/test_pose_kernel.py).
 """
 
 from __future__ import annotations

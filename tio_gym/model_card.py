@@ -58,11 +58,15 @@ def train_command(name: str, run: dict[str, Any]) -> str:
             + (f" --init {run['init']}" if run.get("init") else "")
             + (f" --warm-start {w['path']}" if w else "")
             + (f" --imu-calibration {cal}" if cal != VARIANTS[name].model.imu_calibration else "")
-            + (f" --geometry {geo}" if (geo := run.get("model_config", {}).get("geometry", "none"))
-               != VARIANTS[name].model.geometry else "")
-            + (f" --memory {mem}" if (mem := run.get("model_config", {}).get("memory", VARIANTS[name].model.memory))
-               != VARIANTS[name].model.memory else "")
+            + _model_options(name, run.get("model_config", {}))
             + _loss_options(tc.get("loss", {})) + " --ship")
+
+
+def _model_options(name: str, model_config: dict[str, Any]) -> str:
+    """The `--geometry` / `--memory` options of a run whose model differs from variant `name`'s there."""
+    own = VARIANTS[name].model
+    return "".join(f" --{field} {model_config[field]}" for field in ("geometry", "memory")
+                   if model_config.get(field, getattr(own, field)) != getattr(own, field))
 
 
 def _loss_options(loss: dict[str, Any]) -> str:

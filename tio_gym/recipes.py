@@ -103,7 +103,7 @@ def train_recipe(recipe: str, variant: str, data: str | os.PathLike | list[str |
             ship=ship and last, ship_to=ship_to if last else None, progress=progress,
             max_steps_per_epoch=max_steps_per_epoch, threads=threads, aux_start=stage.aux_start,
             aux_full=stage.aux_full, init=init, lr=stage.lr, window=stage.window, geometry=geometry,
-            horizons_p=None if stage.horizons_p is None else list(stage.horizons_p), w_mh_p=stage.w_mh_p)
+            horizons_p=stage.horizons_p, w_mh_p=stage.w_mh_p)
         best = Path(summary["best_path"])
         # The next stage's train_variant reads the lineage of its init checkpoint from <best>.train.json.
         tmp = best.with_suffix(".train.json.tmp")

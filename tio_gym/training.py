@@ -11,7 +11,7 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import h5py
 import numpy as np
@@ -101,7 +101,7 @@ def still_period_s(folder: str | os.PathLike) -> float:
         raise DatasetError(f"{files[0]}: cannot read the IMU stream ({e})") from None
 
 
-def _loss_config(horizons_p: list[int] | None, w_mh_p: float | None) -> LossConfig:
+def _loss_config(horizons_p: Sequence[int] | None, w_mh_p: float | None) -> LossConfig:
     """The paper's objective with the given L_mh^p horizons [frames] and weight where not None."""
     changes: dict[str, Any] = {}
     if horizons_p is not None:
@@ -117,7 +117,7 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
                   max_steps_per_epoch: int | None = None, threads: int = 2, aux_start: float = 0.35,
                   aux_full: float = 0.65, init: str | os.PathLike | None = None, lr: float | None = None,
                   imu_calibration: str | None = None, warm_start: str | os.PathLike | None = None,
-                  window: int = 64, geometry: str | None = None, horizons_p: list[int] | None = None,
+                  window: int = 64, geometry: str | None = None, horizons_p: Sequence[int] | None = None,
                   w_mh_p: float | None = None, memory: str | None = None) -> dict[str, Any]:
     """Train one named variant on a dataset's train split (validating on val); optionally ship the best
     checkpoint as <variant>.pt with the training summary <variant>.train.json beside it.
