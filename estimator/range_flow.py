@@ -30,17 +30,21 @@ import torch.nn.functional as F
 from .view_geometry import BORESIGHT, IMAGE_RIGHT, IMAGE_UP, MOUNT_OFFSET_M, NUM_VIEWS, focal, zone_coordinates
 
 FOCAL = focal()  # zones per unit normalised coordinate, 4 / tan(22.5 deg) (docs/design.md section 4)
-CONTINUITY_M = 0.08  # m, neighbours within this + CONTINUITY_REL * depth share a surface (estimator.tof_icp)
+CONTINUITY_M = 0.12  # m, neighbours within this + CONTINUITY_REL * depth share a surface (chosen on the flight
+# collection's validation flights: a zone's 8x8 footprint spans 0.1-0.4 m at 1-4 m, and a tilted or curved
+# surface steps more than 8 cm between neighbours)
 CONTINUITY_REL = 0.05  # fraction of depth (estimator.tof_icp.IcpConfig.continuity_rel)
 MAX_STEP_M = 0.25  # m, largest depth change of one zone between frames read as motion (3.75 m/s over a 15 Hz frame)
-SIGMA_M = 0.005  # m, constant part of a zone's 1-sigma depth noise (engineering estimate above the flight preset's
-# repeatability, max(3 mm, 0.5 % of depth), envs/realism.py, to cover its per-flight offsets and flicker)
+SIGMA_M = 0.02  # m, constant part of a constraint's 1-sigma residual: the flight preset's repeatability,
+# max(3 mm, 0.5 % of depth) (envs/realism.py), plus the linearised constraint's error over a zone's footprint
+# (depth gradients from neighbours 0.1-0.4 m apart), which dominates; chosen on the flight collection's
+# validation flights
 SIGMA_REL = 0.005  # fraction of depth, the range-proportional part (the flight preset's 0.5 %)
-HUBER_K = 2.0  # Huber threshold in sigmas of the residual
+HUBER_K = 1.0  # Huber threshold in sigmas of the residual (chosen on the flight collection's validation flights)
 PRIOR_TRANSLATION_M = 0.05  # m, 1-sigma prior on dp about zero: ~0.75 m/s over one 15 Hz frame
 PRIOR_ROTATION_RAD = 0.1  # rad, 1-sigma prior on dphi about zero: ~1.5 rad/s over one frame
 INFO_REF_M = 0.01  # m, residual scale that turns information into point-equivalents (features are log1p of them)
-HUBER_PASSES = 2  # re-weighted solves after the first (engineering choice)
+HUBER_PASSES = 4  # re-weighted solves after the first (chosen with HUBER_K on the same validation flights)
 _PRIOR_INFO = [[(PRIOR_TRANSLATION_M if i < 3 else PRIOR_ROTATION_RAD) ** -2 if i == j else 0.0 for j in range(6)]
                for i in range(6)]  # 1 / m^2 and 1 / rad^2 on the diagonal
 NUM_FEATURES = 6 + 6 + NUM_VIEWS  # solution (dp, dphi) scaled, log1p info diagonal, share of used zones per view
