@@ -6,14 +6,16 @@ trains in OUT/stage<k>/<variant>/; a stage whose run there records all of its ep
 `resume=True` continues the unfinished stage from its last.pt, so an interrupted recipe goes on where it stopped.
 
 - ``paper``: one run with the paper's objective (estimator.losses.LossConfig) on windows of 64 increments.
-- ``flight``: that run for 16 epochs, with the gated range-flow geometry (TIOFormerConfig.geometry
+- ``flight``: that run for 8 epochs, with the gated range-flow geometry (TIOFormerConfig.geometry
   "range_flow_gated": the solve's token and its translation blended into the head's) for the variants that
-  read the ToF, then 4 epochs on windows of 192 increments (12.8 s, about the 4-7 m test segments at the
+  read the ToF, then 2 epochs on windows of 192 increments (12.8 s, about the 4-7 m test segments at the
   flights' 0.33 m/s) with L_mh^p over horizons up to 128 frames at weight 0.2. The error that ends a test segment
   is carried by residuals slower than 1 s (on the 64-window model, increments with their residual's 1 s moving
   average removed integrate to 0.016 m of its 0.443 m ATE on every third test flight of the paper preset's
   flight collection); the paper's horizons (4-32 frames) at weight 0.02 leave them to L_step, which scores
-  frames one by one.
+  frames one by one. The epochs are sized for the recipe's training data (Recipe.collection: four paper preset
+  collections, 22,960 s of training flights, at error scales 1, 1, 0.7 and 1.4 of the flight preset's, so that
+  the model meets sensor errors on both sides of the ones it is evaluated at).
 """
 
 from __future__ import annotations
@@ -55,11 +57,13 @@ class Stage:
 @dataclass(frozen=True)
 class Recipe:
     """A named sequence of stages; ``geometry`` is TIOFormerConfig.geometry for the variants that read the ToF
-    (None: each variant's own)."""
+    (None: each variant's own); ``collection`` the `tio-gym collect` commands whose folders, given together
+    as --data, are the data the stages' epochs are sized for (empty: any dataset)."""
 
     name: str
     stages: tuple[Stage, ...]
     geometry: str | None = None
+    collection: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.stages:
@@ -68,8 +72,13 @@ class Recipe:
 
 RECIPES: dict[str, Recipe] = {r.name: r for r in (
     Recipe("paper", (Stage(30),)),
-    Recipe("flight", (Stage(16), Stage(4, window=192, lr=1e-4, aux_start=0.0, aux_full=0.0,
-                                       horizons_p=(8, 16, 32, 64, 128), w_mh_p=0.2)), geometry="range_flow_gated"),
+    Recipe("flight", (Stage(8), Stage(2, window=192, lr=1e-4, aux_start=0.0, aux_full=0.0,
+                                      horizons_p=(8, 16, 32, 64, 128), w_mh_p=0.2)), geometry="range_flow_gated",
+           collection=tuple(f"tio-gym collect --preset paper --workers 2 {a}" for a in (
+               "--realism flight --out data/flight",
+               "--realism flight --seed 500 --out data/flight_s500",
+               "--realism flight:0.7 --seed 2000 --out data/flight_x0.7",
+               "--realism flight:1.4 --seed 2500 --out data/flight_x1.4"))),
 )}
 
 
