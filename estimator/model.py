@@ -39,9 +39,9 @@ VIEW_VALUES = ("shared", "per_view")
 GEOMETRIES = ("none", "range_flow", "range_flow_gated")
 # The range-flow gate starts as the information-weighted blend g = I / (I + GATE_PRIOR_POINTS) per axis, I the
 # solve's information in point-equivalents (range_flow.INFO_REF_M): the head's own estimate counts as that many
-# zones. 10 is the post-hoc blend's best on held-out flights (a stage-2 TIO-Former: test ATE -15 %); the MLP
-# learns the correction to it.
-GATE_PRIOR_POINTS = 10.0
+# zones. 1.5 is the post-hoc blend's best (1 and 2 alike) on the flight collection's validation flights for a
+# TIO-Former with the range-flow token: val ATE 0.393 m unblended -> 0.231 m; the MLP learns the correction to it.
+GATE_PRIOR_POINTS = 1.5
 # Channels of X_t = [D~_{t-1}, D~_t, gated diff] (Eq. 3) each range representation feeds f_D (paper Table:
 # "Single frame D_t", "Metric pair [D_{t-1}, D_t]", and the full 3-channel input).
 RANGE_CHANNELS = {"single": (1,), "pair": (0, 1), "pair_gated": (0, 1, 2)}
@@ -68,7 +68,7 @@ class TIOFormerConfig:
     # (estimator.range_flow): a per-frame geometric measurement the Transformer fuses with the IMU and its memory.
     # The token reaches the translation only through the layer-normalised Transformer and the head, which pass a
     # millimetre-precise value poorly; "range_flow_gated" also gives the solve's translation a direct path to
-    # the output, dp = dp_head + g (dp_rf - dp_head), per body axis g = I / (I + 10 exp(-m)), I the solve's
+    # the output, dp = dp_head + g (dp_rf - dp_head), per body axis g = I / (I + 1.5 exp(-m)), I the solve's
     # information and m = MLP([y_t, features]) (GATE_PRIOR_POINTS).
     geometry: str = "none"
     views: tuple[int, ...] = (0, 1, 2, 3, 4, 5)  # view indices used (docs/design.md section 4 order), for ablations
