@@ -178,6 +178,8 @@ def test_the_model_card_names_the_collect_command_of_each_preset_folder():
     assert collect_command("data/agile") == "tio-gym collect --preset agile --workers 2 --out data/agile"
     assert collect_command("data/curved") == "tio-gym collect --preset curved --workers 2 --out data/curved"
     assert collect_command("/tmp/mine").startswith("# /tmp/mine:")
+    assert collect_command("data/flight_x1.4") == ("tio-gym collect --preset paper --workers 2 --realism flight:1.4 "
+                                                   "--seed 2500 --out data/flight_x1.4")
 
 
 def test_a_file_whose_imu_stream_starts_after_frame_0_is_refused(small_dataset, tmp_path):

@@ -37,8 +37,15 @@ def imu_calibration(summary: dict[str, Any]) -> str:
 
 
 def collect_command(folder: str) -> str:
-    """The `tio-gym collect` line that re-makes a dataset folder named by the presets' convention (data/<preset>,
-    further collections data/<preset>_s<first seed>), or a comment line for any other folder."""
+    """The `tio-gym collect` line that re-makes a dataset folder: a recipe's (tio_gym.recipes.Recipe.collection)
+    that writes it, else by the presets' naming convention (data/<preset>, further collections
+    data/<preset>_s<first seed>), else a comment line."""
+    from tio_gym.recipes import RECIPES
+
+    for recipe in RECIPES.values():
+        for line in recipe.collection:
+            if line.endswith(f" --out {folder}"):
+                return line
     m = re.fullmatch(r"data/(paper|agile|curved)(?:_s(\d+))?", folder)
     if not m:
         return f"# {folder}: a further dataset folder, collected separately"
