@@ -13,6 +13,7 @@ from estimator.imu_calibration import imu_rest_offset
 from tio_gym.cli import main
 from tio_gym.collect import plan_jobs, collect
 from tio_gym.evaluation import ABLATION_LABELS, markdown_table
+from tio_gym.model_card import recipe_command
 from tio_gym import recipes
 from tio_gym.recipes import Recipe, Stage, train_recipe
 from tio_gym.training import VARIANTS, load_split, train_variant
@@ -218,7 +219,10 @@ def tiny_recipe(monkeypatch):
 def test_a_recipe_runs_its_stages_in_order_each_from_the_last_best(small_dataset, tmp_path, tiny_recipe):
     s = train_recipe("tiny", "tof_only", small_dataset, tmp_path, max_steps_per_epoch=1, progress=False, threads=1)
     first = tmp_path / "stage1" / "tof_only" / "best.pt"
-    assert s["recipe"] == {"name": "tiny", "stages": 2}
+    assert s["recipe"] == {"name": "tiny", "stage": 2, "stages": 2}
+    assert recipe_command("tof_only", s) == f"tio-gym train-estimator --recipe tiny --variant tof_only --data {s['data']} --ship"
+    first_summary = json.loads(first.with_suffix(".train.json").read_text())
+    assert first_summary["recipe"]["stage"] == 1 and recipe_command("tof_only", first_summary) is None
     assert s["init"] == str(first) and s["init_from"]["epochs_run"] == 1  # the lineage the model card lists
     assert s["train_config"]["window"] == 32 and s["train_config"]["loss"]["horizons_p"] == (4, 8)
     assert s["model_config"]["geometry"] == "range_flow_gated"

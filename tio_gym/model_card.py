@@ -69,6 +69,15 @@ def train_command(name: str, run: dict[str, Any]) -> str:
             + _loss_options(tc.get("loss", {})) + " --ship")
 
 
+def recipe_command(name: str, summary: dict[str, Any]) -> str | None:
+    """The one `tio-gym train-estimator --recipe` line that re-makes a file trained by the last stage of a recipe
+    (tio_gym.recipes), or None for a file trained otherwise."""
+    rec = summary.get("recipe")
+    if not rec or rec.get("stage") != rec.get("stages"):
+        return None
+    return f"tio-gym train-estimator --recipe {rec['name']} --variant {name} --data {summary['data']} --ship"
+
+
 def _model_options(name: str, model_config: dict[str, Any]) -> str:
     """The `--geometry` / `--memory` options of a run whose model differs from variant `name`'s there."""
     own = VARIANTS[name].model
@@ -164,7 +173,10 @@ def _recipes(trained: list[tuple[str, dict[str, Any]]], report: dict[str, Any]) 
     lines = ["The datasets, then each file's training runs in order: a run with `--init` fine-tunes the file the "
              "run before it shipped.", "", "```bash"] + [collect_command(f) for f in folders] + ["```"]
     for name, s in trained:
-        lines += ["", f"`{name}.pt`:", "", "```bash"] + [train_command(name, r) for r in lineage(s)] + ["```"]
+        lines += ["", f"`{name}.pt`:", ""]
+        if line := recipe_command(name, s):
+            lines += ["```bash", line, "```", "", f"Its {s['recipe']['stages']} stages as they ran:", ""]
+        lines += ["```bash"] + [train_command(name, r) for r in lineage(s)] + ["```"]
         for run in lineage(s):
             if w := run.get("warm_start_from"):
                 ws = run.get("warm_start") or {"loaded": [], "kept": []}

@@ -118,7 +118,8 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
                   aux_full: float = 0.65, init: str | os.PathLike | None = None, lr: float | None = None,
                   imu_calibration: str | None = None, warm_start: str | os.PathLike | None = None,
                   window: int = 64, geometry: str | None = None, horizons_p: Sequence[int] | None = None,
-                  w_mh_p: float | None = None, memory: str | None = None) -> dict[str, Any]:
+                  w_mh_p: float | None = None, memory: str | None = None,
+                  recipe: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train one named variant on a dataset's train split (validating on val); optionally ship the best
     checkpoint as <variant>.pt with the training summary <variant>.train.json beside it.
 
@@ -137,7 +138,8 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
     window: increments per training (and validation) window [frames] (TrainConfig.window).
     geometry: TIOFormerConfig.geometry for this run (default: the variant's own).
     horizons_p, w_mh_p: horizons [frames] and weight of L_mh^p (estimator.losses.LossConfig; None: the paper's).
-    memory: TIOFormerConfig.memory for this run (default: the variant's own)."""
+    memory: TIOFormerConfig.memory for this run (default: the variant's own).
+    recipe: the run's place in a recipe (tio_gym.recipes: name, stage, stages), recorded in the summary."""
     from estimator.train import TrainConfig, train
 
     if variant not in VARIANTS:
@@ -176,7 +178,7 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
                "rest_s": {str(f): round(still_period_s(f), 6) for f in folders},
                "init": None if init is None else str(init), "init_from": init_from,
                "warm_start_from": None if warm_start is None else {"path": str(warm_start), "sha256": warm_sha},
-               "resumed": bool(resume), **summary}
+               "resumed": bool(resume), **({"recipe": recipe} if recipe is not None else {}), **summary}
     if dest is not None:
         dest.mkdir(parents=True, exist_ok=True)
         tmp = dest / f".{variant}.pt.tmp"
