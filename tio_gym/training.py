@@ -178,7 +178,7 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
                "rest_s": {str(f): round(still_period_s(f), 6) for f in folders},
                "init": None if init is None else str(init), "init_from": init_from,
                "warm_start_from": None if warm_start is None else {"path": str(warm_start), "sha256": warm_sha},
-               "resumed": bool(resume), **({"recipe": recipe} if recipe is not None else {}), **summary}
+               "resumed": bool(resume), "recipe": recipe, **summary}
     if dest is not None:
         dest.mkdir(parents=True, exist_ok=True)
         tmp = dest / f".{variant}.pt.tmp"
