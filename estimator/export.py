@@ -7,16 +7,15 @@ The graph is one streaming step with the memory as explicit inputs and outputs:
 Shapes are fixed for the given batch (default 1) unless dynamic_batch=True. The pose integration stays
 outside the graph, on the host, and by default so does the preprocessing (imputation, gated difference).
 
-With ``preprocessing=True`` the graph is the whole of estimator.step.frame_step: it starts from the
-sensor's readings, holds the reliability mask, the model's IMU calibration, the causal imputation and the gated
-difference as well, and guards the state (an env without a previous frame or with a non-finite increment gets
-zero deltas and keeps its memory):
-    inputs  range_mm (B, 6, 8, 8) [mm] and status (B, 6, 8, 8) codes, both float (non-finite: no target),
-            imu (B, 8, 6) as measured, imu_offset (B, 6) (read only by a model calibrated at rest; the exporter
-            drops it otherwise), in_prev_filled (B, 6, 8, 8) [m], in_prev_A (B, 6, 8, 8), in_has_prev (B,)
-            bool, then the state tensors in_<name>
-    outputs delta_p, delta_phi, out_prev_filled (the imputed grids of this frame), out_prev_A, out_has_prev,
-            then out_<name>
+With ``frame=True`` the graph is estimator.step.network_step, the learned part of a streaming frame: it
+takes what estimator.step.host_inputs makes of the sensor's readings (the traced runtimes compute that on the host,
+compiled: estimator.preprocess_kernel), holds the model's IMU calibration as well and guards the state (an env
+without a previous frame or with a non-finite increment gets zero deltas and keeps its memory):
+    inputs  x (B, 6, 4, 8, 8) [m], imu (B, 8, 6) as measured, imu_offset (B, 6) (read only by a model calibrated
+            at rest; the exporter drops it otherwise), has_prev (B,) bool, [geometry (B, NUM_FEATURES) the
+            range-flow features, geometry token only], [view_valid (B, 6) bool, mean_pool fusion only], then the
+            state tensors in_<name>
+    outputs delta_p, delta_phi, then out_<name>
 the form the onnx and torchscript runtimes of the step run (estimator.runtimes), one call per frame.
 """
 
@@ -32,31 +31,37 @@ from torch import nn
 from .constants import FRAME_DT_S, GRAVITY_MPS2
 from .memory import MemoryState
 from .model import TIOFormer
-from .preprocess import X_CHANNELS, ImputeState
+from . import range_flow
+from .preprocess import X_CHANNELS
 from .pose import integrate_step
-from .step import frame_step
+from .step import network_step
 
 OPSET = 17
 
 
 class StepGraph(nn.Module):
     """The streaming step with the memory as explicit tensors, the form ONNX export and the TorchScript
-    runtime trace: (x, imu, [view_valid], *state) -> (delta_p, delta_phi, *next state), or with
-    ``preprocessing`` (range_mm, status, imu, imu_offset, prev_filled, prev_A, has_prev, *state) -> (delta_p,
-    delta_phi, filled, A, has_prev, *next state) (module docstring)."""
+    runtime trace: (x, imu, [view_valid], *state) -> (delta_p, delta_phi, *next state), or with ``frame``
+    (x, imu, imu_offset, has_prev, [geometry], [view_valid], *state) -> (delta_p, delta_phi, *next state)
+    (module docstring)."""
 
-    def __init__(self, model: TIOFormer, names: tuple[str, ...], preprocessing: bool = False):
+    def __init__(self, model: TIOFormer, names: tuple[str, ...], frame: bool = False):
         super().__init__()
-        self.model, self.names, self.preprocessing = model, names, preprocessing
+        self.model, self.names, self.frame = model, names, frame
         self.masked = model.config.fusion == "mean_pool"
+        self.geometry = frame and model.geometry_encoder is not None
 
     def forward(self, *inputs):
-        if self.preprocessing:
-            range_mm, status, imu, imu_offset, prev_filled, prev_a, has_prev = inputs[:7]
-            memory = MemoryState(dict(zip(self.names, inputs[7:])))
-            dp, dphi, _, new, pre = frame_step(self.model, range_mm, status, imu, imu_offset,
-                                               ImputeState(prev_filled, prev_a, has_prev), memory)
-            return (dp, dphi, pre.prev_filled, pre.prev_A, pre.has_prev) + tuple(new[n] for n in self.names)
+        if self.frame:
+            x, imu, imu_offset, has_prev = inputs[:4]
+            k = 4
+            geometry = inputs[k] if self.geometry else None
+            k += self.geometry
+            view_valid = inputs[k] if self.masked else None
+            k += self.masked
+            memory = MemoryState(dict(zip(self.names, inputs[k:])))
+            dp, dphi, _, new = network_step(self.model, x, imu, imu_offset, has_prev, geometry, view_valid, memory)
+            return (dp, dphi) + tuple(new[n] for n in self.names)
         x, imu = inputs[:2]
         view_valid, state = (inputs[2], inputs[3:]) if self.masked else (None, inputs[2:])
         dp, dphi, _, new = self.model._step(x, imu, MemoryState(dict(zip(self.names, state))), view_valid)
@@ -72,28 +77,29 @@ def state_names(model: TIOFormer) -> tuple[str, ...]:
     return model.init_state(1).names()
 
 
-def step_signature(model: TIOFormer, batch_size: int, preprocessing: bool = False
+def step_signature(model: TIOFormer, batch_size: int, frame: bool = False
                    ) -> tuple[tuple[torch.Tensor, ...], list[str], list[str]]:
     """Example inputs (zeros, an empty memory) and the input and output names of the StepGraph of `model`."""
     names = state_names(model)
     state = model.init_state(batch_size)
     p = next(model.parameters())
-    grid = torch.zeros(batch_size, 6, 8, 8, device=p.device)
+    x = torch.zeros(batch_size, 6, X_CHANNELS, 8, 8, device=p.device)
     imu = torch.zeros(batch_size, 8, 6, device=p.device)
     memory = tuple(state[n] for n in names)
-    if preprocessing:
-        has_prev = torch.zeros(batch_size, dtype=torch.bool, device=p.device)
-        offset = torch.zeros(batch_size, 6, device=p.device)
-        args = (grid, grid.clone(), imu, offset, grid.clone(), grid.clone(), has_prev) + memory
-        inputs = ["range_mm", "status", "imu", "imu_offset", "in_prev_filled", "in_prev_A", "in_has_prev"]
-        outputs = ["delta_p", "delta_phi", "out_prev_filled", "out_prev_A", "out_has_prev"]
+    extra = (torch.ones(batch_size, 6, dtype=torch.bool, device=p.device),) if _extra_inputs(model) else ()
+    if frame:
+        head = (x, imu, torch.zeros(batch_size, 6, device=p.device),
+                torch.zeros(batch_size, dtype=torch.bool, device=p.device))
+        inputs = ["x", "imu", "imu_offset", "has_prev"]
+        if model.geometry_encoder is not None:
+            head += (torch.zeros(batch_size, range_flow.NUM_FEATURES, device=p.device),)
+            inputs.append("geometry")
+        args = head + extra + memory
     else:
-        x = torch.zeros(batch_size, 6, X_CHANNELS, 8, 8, device=p.device)
-        extra = (torch.ones(batch_size, 6, dtype=torch.bool, device=p.device),) if _extra_inputs(model) else ()
         args = (x, imu) + extra + memory
-        inputs = ["x", "imu", *_extra_inputs(model)]
-        outputs = ["delta_p", "delta_phi"]
-    return args, inputs + [f"in_{n}" for n in names], outputs + [f"out_{n}" for n in names]
+        inputs = ["x", "imu"]
+    inputs += list(_extra_inputs(model))
+    return args, inputs + [f"in_{n}" for n in names], ["delta_p", "delta_phi"] + [f"out_{n}" for n in names]
 
 
 def _inverse_symbolic(g, x):
@@ -102,15 +108,15 @@ def _inverse_symbolic(g, x):
 
 
 def export_onnx(model: TIOFormer, path, batch_size: int = 1, dynamic_batch: bool = False, opset: int = OPSET,
-                preprocessing: bool = False) -> Path:
-    """Write the streaming step of `model` (eval, CPU, float32) as an ONNX graph at path, with the
-    preprocessing inside when `preprocessing` (module docstring); returns the path."""
+                frame: bool = False) -> Path:
+    """Write the streaming step of `model` (eval, CPU, float32) as an ONNX graph at path, the runtimes' frame form
+    when `frame` (module docstring); returns the path."""
     if opset < 17:
         raise ValueError(f"opset {opset} < 17 is not supported")
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     model = model.eval()
-    args, inputs, outputs = step_signature(model, batch_size, preprocessing)
+    args, inputs, outputs = step_signature(model, batch_size, frame)
     dyn = {n: {0: "batch"} for n in inputs + outputs} if dynamic_batch else None
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -118,7 +124,7 @@ def export_onnx(model: TIOFormer, path, batch_size: int = 1, dynamic_batch: bool
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
         torch.onnx.export(
-            StepGraph(model, state_names(model), preprocessing), args, str(path),
+            StepGraph(model, state_names(model), frame), args, str(path),
             input_names=inputs, output_names=outputs, dynamic_axes=dyn, opset_version=opset, dynamo=False,
         )
     return path

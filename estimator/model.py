@@ -208,11 +208,18 @@ class GeometryEncoder(nn.Module):
         self.net = nn.Sequential(nn.Linear(range_flow.NUM_FEATURES, cfg.head_hidden), nn.GELU(),
                                  nn.Linear(cfg.head_hidden, cfg.d_model))
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """x: (N, 6, 4, 8, 8) model input -> token (N, d_model), features (N, NUM_FEATURES), delta_p (N, 3) [m]."""
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, NUM_FEATURES) range-flow features of x (N, 6, 4, 8, 8) over the views the model uses."""
         if not self.all_views:
             x = torch.cat([x[:, :, :3], x[:, :, 3:] * self.view_used], dim=2)  # gate 0: the view is not used
-        feats = range_flow.range_flow_features(x, *self.scales)
+        return range_flow.range_flow_features(x, *self.scales)
+
+    def forward(self, x: torch.Tensor, feats: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """x: (N, 6, 4, 8, 8) model input -> token (N, d_model), features (N, NUM_FEATURES), delta_p (N, 3) [m].
+        feats: the features of x when computed outside (estimator.preprocess_kernel), else computed here."""
+        if feats is None:
+            feats = self.features(x)
         return self.net(feats), feats, feats[:, :3] * self.scales[0]
 
 
@@ -338,9 +345,11 @@ class TIOFormer(nn.Module):
         self.imu_scale.copy_(scale)
 
     # --- per-frame encoder (shared by both forms) ---------------------------------------------------
-    def _encode(self, x: torch.Tensor, imu: torch.Tensor, view_valid: torch.Tensor | None):
+    def _encode(self, x: torch.Tensor, imu: torch.Tensor, view_valid: torch.Tensor | None,
+                geometry: torch.Tensor | None = None):
         """x (N, 6, 4, 8, 8), imu (N, 8, 6) -> z (N, d), alpha (N, heads, V) | None, geo: (features, delta_p) of
-        the range-flow solve for the gated head, or None."""
+        the range-flow solve for the gated head, or None. geometry: the range-flow features of x when computed
+        outside the model (GeometryEncoder.features), else computed here."""
         n = imu.shape[0]
         h = self.imu_encoder((imu - self.imu_mean) / self.imu_scale) if self.use_imu else None
         f = None
@@ -354,7 +363,7 @@ class TIOFormer(nn.Module):
         z, alpha = self.fusion(h, f, view_valid)
         geo = None
         if self.geometry_encoder is not None:
-            token, feats, rf_dp = self.geometry_encoder(x)
+            token, feats, rf_dp = self.geometry_encoder(x, geometry)
             z = z + token
             geo = (feats, rf_dp) if self.gate is not None else None
         return z, alpha, geo
@@ -428,9 +437,9 @@ class TIOFormer(nn.Module):
         dp, dphi, alpha, state = self._step(x_t, imu_t, state, view_valid)
         return {"delta_p": dp, "delta_phi": dphi, "view_attn": alpha}, state
 
-    def _step(self, x_t, imu_t, state: MemoryState, view_valid=None):
-        """Unchecked streaming step (also traced by export.py)."""
-        z, alpha, geo = self._encode(x_t, imu_t, view_valid)
+    def _step(self, x_t, imu_t, state: MemoryState, view_valid=None, geometry=None):
+        """Unchecked streaming step (also traced by export.py); geometry as in `_encode`."""
+        z, alpha, geo = self._encode(x_t, imu_t, view_valid, geometry)
         y, state = self.temporal.step(z, state)
         dp, dphi = self._head(y, geo)
         return dp, dphi, alpha, state

@@ -1,6 +1,6 @@
 """The on-disk cache of exported ONNX step graphs: an estimator env exports its graph once, then loads it.
 
-    session = onnx_session(model, batch_size=8)   # estimator.export's graph with preprocessing=True, 1 thread
+    session = onnx_session(model, batch_size=8)   # estimator.export's graph with frame=True, 1 thread
 
 (estimator.runtimes.OnnxStep runs it as a ModelStep.)
 
@@ -8,7 +8,7 @@ Each graph is stored under a key, the SHA-256 of everything the exported graph d
 - the model: its config (TIOFormerConfig.to_dict; ``imu_calibration`` changes the graph, not the weights) and
   every state_dict tensor's name, dtype, shape and bytes (`weights_sha256`), so that a model trained further,
   or loaded from another checkpoint, gets its own entry;
-- the export settings: batch size, ``preprocessing``, opset, ``dynamic_batch``;
+- the export settings: batch size, ``frame``, opset, ``dynamic_batch``;
 - the versions of torch (the exporter), onnx and onnxruntime;
 - the source of the estimator package (`source_sha256`): the graph is traced from estimator.step.frame_step
   and the model's code, so an edit there changes the graph while the weights stay the same.
@@ -45,7 +45,7 @@ if TYPE_CHECKING:
 
 CACHE_ENV = "TIO_GYM_CACHE"
 # Bumped when the file layout or the key's fields change, so that older entries are never read.
-CACHE_FORMAT = 1
+CACHE_FORMAT = 2
 _CONTENT_DIGITS = 16  # hex digits of the file's SHA-256 in its name: 64 bits, to detect a damaged file
 
 
@@ -82,7 +82,7 @@ def _version(package: str) -> str:
         return "absent"
 
 
-def graph_key(model: TIOFormer, batch_size: int = 1, preprocessing: bool = True, opset: int = OPSET,
+def graph_key(model: TIOFormer, batch_size: int = 1, frame: bool = True, opset: int = OPSET,
               dynamic_batch: bool = False) -> str:
     """The cache key (32 hex digits of a SHA-256, module docstring) of the graph estimator.export.export_onnx
     writes for these arguments."""
@@ -90,7 +90,7 @@ def graph_key(model: TIOFormer, batch_size: int = 1, preprocessing: bool = True,
         "format": CACHE_FORMAT,
         "config": model.config.to_dict(),
         "weights": weights_sha256(model),
-        "export": {"batch_size": int(batch_size), "preprocessing": bool(preprocessing), "opset": int(opset),
+        "export": {"batch_size": int(batch_size), "frame": bool(frame), "opset": int(opset),
                    "dynamic_batch": bool(dynamic_batch)},
         "versions": {"torch": torch.__version__, "onnx": _version("onnx"), "onnxruntime": _version("onnxruntime")},
         "source": source_sha256(),
@@ -138,13 +138,13 @@ def _export(model: TIOFormer, folder: Path, key: str, **settings) -> bytes:
     return data
 
 
-def onnx_session(model: TIOFormer, batch_size: int = 1, preprocessing: bool = True, opset: int = OPSET,
+def onnx_session(model: TIOFormer, batch_size: int = 1, frame: bool = True, opset: int = OPSET,
                  threads: int = 1) -> onnxruntime.InferenceSession:
     """An onnxruntime CPU session (`threads` intra- and inter-op threads) of `model`'s streaming step graph
     (estimator.export.export_onnx with these arguments), loaded from the cache or exported into it (module
     docstring). model: a float32 TIOFormer on the CPU."""
     folder = cache_dir()
-    key = graph_key(model, batch_size, preprocessing, opset)
+    key = graph_key(model, batch_size, frame, opset)
     for path in sorted(folder.glob(f"{key}-*.onnx")):
         try:
             data = path.read_bytes()
@@ -156,5 +156,5 @@ def onnx_session(model: TIOFormer, batch_size: int = 1, preprocessing: bool = Tr
             except Exception:  # onnxruntime's Fail, InvalidProtobuf, InvalidGraph...: a damaged file, exported again
                 pass
         _discard(path)
-    data = _export(model, folder, key, batch_size=batch_size, preprocessing=preprocessing, opset=opset)
+    data = _export(model, folder, key, batch_size=batch_size, frame=frame, opset=opset)
     return _session(data, threads)

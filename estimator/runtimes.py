@@ -5,11 +5,14 @@ them:
 
 - ``torch`` (TorchStep): estimator.step.frame_step in eager PyTorch, any dtype and device and any batch size;
   the only runtime that returns the view attention.
-- ``torchscript`` (TorchScriptStep): the same step traced (estimator.export.StepGraph with preprocessing=True)
-  and frozen as a TorchScript module for a fixed batch size: PyTorch's own JIT, no extra dependency, without the
-  Python overhead of the eager module.
-- ``onnx`` (OnnxStep): the exported ONNX graph of that step in ONNX Runtime on one thread, loaded from the
+- ``torchscript`` (TorchScriptStep): the step's learned part (estimator.step.network_step) traced
+  (estimator.export.StepGraph with frame=True) and frozen as a TorchScript module for a fixed batch size:
+  PyTorch's own JIT, no extra dependency, without the Python overhead of the eager module.
+- ``onnx`` (OnnxStep): the exported ONNX graph of that part in ONNX Runtime on one thread, loaded from the
   on-disk cache (estimator.onnx_cache) or exported into it on the first use of a model and batch size.
+
+Both run the step's host part (estimator.step.host_inputs: Eq. 2, the causal imputation, Eq. 3 and the range-flow
+solve) compiled by numba (estimator.preprocess_kernel) into the arrays the graph reads.
 
 The traced runtimes need a float32 model (ONNX: on the CPU) and give the eager numbers up to float32 rounding
 (tests/test_streaming.py, tests/test_export.py); which is fastest is measured by `tio-gym bench --only latency`.
@@ -55,37 +58,60 @@ class TorchStep:
         return frame_step(self.model, range_mm, status, imu, imu_offset, impute, memory)
 
 
-def _graph_output(out, names: tuple[str, ...]) -> StepOutput:
-    """The StepOutput of the StepGraph outputs (delta_p, delta_phi, filled, A, has_prev, *memory)."""
-    return StepOutput(out[0], out[1], None, MemoryState(dict(zip(names, out[5:]))), preprocess.ImputeState(*out[2:5]))
+class _TracedStep:
+    """What the two traced runtimes share: the host-side part of the frame compiled (estimator.preprocess_kernel)
+    into arrays the graph reads, and the StepOutput of the graph's outputs."""
+
+    def _host(self, model: TIOFormer, batch_size: int) -> None:
+        from .export import state_names
+        from .preprocess_kernel import HostFrame
+
+        _float32(model, self.runtime)
+        self.batch_size = _batch(batch_size)
+        self.names = state_names(model)
+        self.host = HostFrame(model, self.batch_size)
+
+    def _preprocess(self, range_mm: torch.Tensor, status: torch.Tensor, impute: preprocess.ImputeState) -> None:
+        self.host(range_mm.numpy(), status.numpy(), impute.prev_filled.numpy(), impute.prev_A.numpy(),
+                  impute.has_prev.numpy())
+
+    def _output(self, dp: torch.Tensor, dphi: torch.Tensor, memory) -> StepOutput:
+        h = self.host
+        impute = preprocess.ImputeState(torch.from_numpy(h.filled.copy()), torch.from_numpy(h.a.copy()),
+                                        torch.ones(self.batch_size, dtype=torch.bool))
+        return StepOutput(dp, dphi, None, MemoryState(dict(zip(self.names, memory))), impute)
 
 
-class TorchScriptStep:
-    """frame_step as a frozen TorchScript trace of estimator.export.StepGraph (preprocessing=True: memory and
-    previous frame as explicit tensors) for `batch_size` envs; freezing folds the weights in as constants."""
+class TorchScriptStep(_TracedStep):
+    """frame_step with its learned part (estimator.step.network_step, export.StepGraph with frame=True: memory
+    and previous frame as explicit tensors) a frozen TorchScript trace for `batch_size` envs, freezing folding the
+    weights in as constants, and its host part compiled (estimator.preprocess_kernel)."""
 
     runtime = "torchscript"
 
     def __init__(self, model: TIOFormer, batch_size: int):
         import warnings
 
-        from .export import StepGraph, state_names, step_signature
+        from .export import StepGraph, step_signature
 
-        _float32(model, self.runtime)
-        self.batch_size = _batch(batch_size)
-        self.names = state_names(model)
-        args, _, _ = step_signature(model, self.batch_size, preprocessing=True)
+        self._host(model, batch_size)
+        self.geometry, self.masked = model.geometry_encoder is not None, model.config.fusion == "mean_pool"
+        args, _, _ = step_signature(model, self.batch_size, frame=True)
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # tracer warnings on shape arithmetic, constant for a fixed batch
-            traced = torch.jit.trace(StepGraph(model.eval(), self.names, preprocessing=True), args, check_trace=False)
+            traced = torch.jit.trace(StepGraph(model.eval(), self.names, frame=True), args, check_trace=False)
             self.graph = torch.jit.optimize_for_inference(torch.jit.freeze(traced.eval()))
 
     @torch.no_grad()
     def __call__(self, range_mm: torch.Tensor, status: torch.Tensor, imu: torch.Tensor, imu_offset: torch.Tensor,
                  impute: preprocess.ImputeState, memory: MemoryState) -> StepOutput:
-        out = self.graph(range_mm, status, imu, imu_offset, impute.prev_filled, impute.prev_A, impute.has_prev,
+        self._preprocess(range_mm, status, impute)
+        h = self.host
+        extra = ((torch.from_numpy(h.features),) if self.geometry else ()) + (
+            (torch.from_numpy(h.view_valid),) if self.masked else ())
+        out = self.graph(torch.from_numpy(h.x), imu, imu_offset, impute.has_prev, *extra,
                          *(memory[n] for n in self.names))
-        return _graph_output(out, self.names)
+        return self._output(out[0], out[1], out[2:])
 
 
 # ONNX tensor element types of the step graph's inputs and outputs, as numpy dtypes.
@@ -100,38 +126,39 @@ def _bound_array(arg) -> np.ndarray:
     return np.zeros(arg.shape, dtype=_ONNX_DTYPES[arg.type])
 
 
-class OnnxStep:
-    """frame_step's exported graph (estimator.export with preprocessing=True) in ONNX Runtime, one thread, for
-    `batch_size` envs; the graph comes from estimator.onnx_cache."""
+class OnnxStep(_TracedStep):
+    """frame_step with its learned part the exported graph (estimator.export with frame=True) in ONNX Runtime, one
+    thread, for `batch_size` envs, from estimator.onnx_cache, and its host part compiled
+    (estimator.preprocess_kernel)."""
 
     runtime = "onnx"
 
     def __init__(self, model: TIOFormer, batch_size: int):
         import onnxruntime as ort
 
-        from .export import state_names
         from .onnx_cache import onnx_session
 
         device = next(model.parameters()).device
         if device.type != "cpu":
             raise ValueError(f"the onnx runtime runs on the CPU, the model is on {device}; move the model there or "
                              "use runtime='torch'")
-        _float32(model, self.runtime)
-        self.batch_size = _batch(batch_size)
-        self.names = state_names(model)
-        self.session = onnx_session(model, self.batch_size, preprocessing=True)
-        # The graph's inputs by their position in the step's arguments (range_mm, status, imu, imu_offset, the three
-        # preprocessing tensors, then the memory in state_names order): the exporter drops the inputs the graph does
-        # not read (imu_offset of a model without IMU calibration).
-        names = ("range_mm", "status", "imu", "imu_offset", "in_prev_filled", "in_prev_A", "in_has_prev") \
-            + tuple(f"in_{n}" for n in self.names)
-        # Every input and output is bound once to a host array of the graph's fixed shape (IOBinding): a call copies
-        # the step's arguments into the input arrays and its results out of the output arrays, without the per-call
-        # feed dict, input validation and output allocation of session.run. The arrays make a step object
-        # single-threaded (one per env batch, as StreamingOdometry holds it).
+        self._host(model, batch_size)
+        self.session = onnx_session(model, self.batch_size, frame=True)
+        # Every input and output is bound once to a host array of the graph's fixed shape (IOBinding): the host
+        # kernel writes x, geometry and view_valid straight into the arrays the graph reads; a call copies the other
+        # arguments (imu, imu_offset, has_prev and the memory, in state_names order) into theirs and the results out
+        # of the output arrays, without the per-call feed dict, input validation and output allocation of
+        # session.run. The arrays make a step object single-threaded (one per env batch, as StreamingOdometry holds
+        # it). The exporter drops the inputs the graph does not read (imu_offset of a model without IMU
+        # calibration).
+        h = self.host
         graph_inputs = {i.name: i for i in self.session.get_inputs()}
         self._binding = self.session.io_binding()
-        bound = [(k, name, _bound_array(graph_inputs[name])) for k, name in enumerate(names) if name in graph_inputs]
+        for name, array in (("x", h.x), ("geometry", h.features), ("view_valid", h.view_valid)):
+            if name in graph_inputs:
+                self._binding.bind_cpu_input(name, array)
+        copied = ("imu", "imu_offset", "has_prev") + tuple(f"in_{n}" for n in self.names)
+        bound = [(k, name, _bound_array(graph_inputs[name])) for k, name in enumerate(copied) if name in graph_inputs]
         for _, name, array in bound:
             self._binding.bind_cpu_input(name, array)
         self._inputs = tuple((k, array) for k, _, array in bound)
@@ -142,12 +169,13 @@ class OnnxStep:
 
     def __call__(self, range_mm: torch.Tensor, status: torch.Tensor, imu: torch.Tensor, imu_offset: torch.Tensor,
                  impute: preprocess.ImputeState, memory: MemoryState) -> StepOutput:
-        args = (range_mm, status, imu, imu_offset, impute.prev_filled, impute.prev_A, impute.has_prev,
-                *(memory[n] for n in self.names))
+        self._preprocess(range_mm, status, impute)
+        args = (imu, imu_offset, impute.has_prev, *(memory[n] for n in self.names))
         for k, array in self._inputs:
             np.copyto(array, args[k].numpy())
         self.session.run_with_iobinding(self._binding)
-        return _graph_output([torch.from_numpy(a.copy()) for a in self._outputs], self.names)
+        out = [torch.from_numpy(a.copy()) for a in self._outputs]
+        return self._output(out[0], out[1], out[2:])
 
 
 def model_step(model: TIOFormer, batch_size: int = 1, runtime: str = "torch") -> ModelStep:

@@ -32,11 +32,12 @@ def _stream(step: ModelStep, model, b: int = 2, t: int = 12) -> list[StepOutput]
     return outs
 
 
+@pytest.mark.parametrize("cfg", [dict(imu_calibration="at_rest"), dict(geometry="range_flow_gated")])
 @pytest.mark.parametrize("runtime", RUNTIMES)
-def test_every_runtime_is_a_model_step_with_the_eager_numbers(runtime):
+def test_every_runtime_is_a_model_step_with_the_eager_numbers(runtime, cfg):
     if runtime == "onnx":
         pytest.importorskip("onnxruntime")
-    model = small_model(imu_calibration="at_rest")
+    model = small_model(**cfg)
     step = model_step(model, batch_size=2, runtime=runtime)
     assert isinstance(step, ModelStep) and step.runtime == runtime
     assert step.batch_size == (None if runtime == "torch" else 2)
