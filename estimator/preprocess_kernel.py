@@ -113,97 +113,111 @@ def _cholesky_solve(h: np.ndarray, g: np.ndarray, out: np.ndarray) -> None:
         out[i] = s / h[i, i]
 
 
+_PAIRS = [(p, q) for p in range(6) for q in range(p + 1)]  # the 21 entries of a symmetric 6x6 matrix
+_PAIR_P = np.array([p for p, _ in _PAIRS])
+_PAIR_Q = np.array([q for _, q in _PAIRS])
+NUM_PRODUCTS = len(_PAIRS) + 6  # per zone: J_p J_q of the pairs, then J_p dD
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def _dot(a: np.ndarray, b: np.ndarray, n: int) -> float:
+    """sum_z a[z] b[z] over the first n entries (fastmath: vectorised, in any summation order)."""
+    s = 0.0
+    for z in range(n):
+        s += a[z] * b[z]
+    return s
+
+
 @numba.njit(cache=True, nogil=True)
-def _weighted_solve(jac: np.ndarray, w: np.ndarray, res: np.ndarray, prior: np.ndarray, h: np.ndarray,
-                    g: np.ndarray, out: np.ndarray) -> None:
-    """out = (J^T W J + P)^-1 J^T W res over the zones with w > 0."""
-    h[:] = 0.0
-    g[:] = 0.0
-    for z in range(jac.shape[0]):
-        if w[z] == 0.0:
-            continue
-        for p in range(6):
-            wp = w[z] * jac[z, p]
-            g[p] += wp * res[z]
-            for q in range(p + 1):
-                h[p, q] += wp * jac[z, q]
+def _weighted_solve(n: int, prod: np.ndarray, w: np.ndarray, prior: np.ndarray, pair_p: np.ndarray,
+                    pair_q: np.ndarray, h: np.ndarray, g: np.ndarray, out: np.ndarray) -> None:
+    """out = (J^T W J + P)^-1 J^T W dD over the first n zones, from their products prod (NUM_PRODUCTS, >= n)."""
+    npair = pair_p.shape[0]
+    for k in range(npair):
+        v = _dot(prod[k], w, n)
+        h[pair_p[k], pair_q[k]] = v
+        h[pair_q[k], pair_p[k]] = v
     for p in range(6):
         h[p, p] += prior[p]
-        for q in range(p):
-            h[q, p] = h[p, q]
+        g[p] = _dot(prod[npair + p], w, n)
     _cholesky_solve(h, g, out)
 
 
 @numba.njit(cache=True, nogil=True)
-def _range_flow(prev: np.ndarray, cur: np.ndarray, gate: np.ndarray, axes: np.ndarray, zone_a: np.ndarray,
-                zone_e: np.ndarray, prior: np.ndarray, scale_p: float, scale_phi: float, out: np.ndarray) -> None:
-    """out (NUM_FEATURES,): estimator.range_flow.range_flow_features of one frame pair: prev, cur (6, 8, 8) [m] the
-    filled grids, gate (6, 8, 8) A_{t-1} A_t (zero in a view the model does not use), axes (6, 4, 3) per view its
-    boresight b, image right r, image up u and sensor origin [m]."""
-    nz = NUM_VIEWS * GRID * GRID
-    jac = np.zeros((nz, 6))
-    w = np.zeros(nz)
-    dd = np.zeros(nz)
-    sig = np.ones(nz)
+def _range_flow(x: np.ndarray, gate: np.ndarray, axes: np.ndarray, zone_a: np.ndarray, zone_e: np.ndarray,
+                prior: np.ndarray, pair_p: np.ndarray, pair_q: np.ndarray, scale_p: float, scale_phi: float,
+                jac: np.ndarray, prod: np.ndarray, w: np.ndarray, dd: np.ndarray, sig: np.ndarray, wh: np.ndarray,
+                out: np.ndarray) -> None:
+    """out (NUM_FEATURES,): estimator.range_flow.range_flow_features of one frame pair: x (6, 4, 8, 8) the model
+    input (channels 0 and 1 the filled grids [m]), gate (6, 8, 8) A_{t-1} A_t (zero in a view the model does not
+    use), axes (6, 4, 3) per view its boresight b, image right r, image up u and sensor origin [m]; jac (384, 6),
+    prod (NUM_PRODUCTS, 384), w, dd, sig, wh (384,) workspace, the zones in the solve packed at their front."""
     d = np.empty((GRID, GRID))
     both = np.empty((GRID, GRID), dtype=np.bool_)
+    n = 0
     for v in range(NUM_VIEWS):
-        used = 0.0
+        n_view = n
         for i in range(GRID):
             for j in range(GRID):
                 both[i, j] = gate[v, i, j] > 0.0
-                d[i, j] = 0.5 * (prev[v, i, j] + cur[v, i, j]) if both[i, j] else 1.0
+                d[i, j] = 0.5 * (float(x[v, 0, i, j]) + float(x[v, 1, i, j])) if both[i, j] else 1.0
         for i in range(GRID):
             for j in range(GRID):
-                z = (v * GRID + i) * GRID + j
+                if not both[i, j]:
+                    continue
+                change = float(x[v, 1, i, j]) - float(x[v, 0, i, j])
+                if not abs(change) < rf.MAX_STEP_M:
+                    continue
                 g_a, ok_a = _gradient(d, both, i, j, 0, 1)
                 g_e, ok_e = _gradient(d, both, i, j, 1, 0)
+                if not (ok_a and ok_e):
+                    continue
                 dz = d[i, j]
                 d_a, d_e = g_a * rf.FOCAL, -g_e * rf.FOCAL
-                change = cur[v, i, j] - prev[v, i, j]
                 kb = 1.0 + (zone_a[j] * d_a + zone_e[i] * d_e) / dz
-                for c in range(3):
-                    k_c = kb * axes[v, 0, c] - (d_a / dz) * axes[v, 1, c] - (d_e / dz) * axes[v, 2, c]
-                    jac[z, c] = k_c
-                kx, ky, kz = jac[z, 0], jac[z, 1], jac[z, 2]
-                px = axes[v, 3, 0] + dz * (axes[v, 0, 0] + zone_a[j] * axes[v, 1, 0] + zone_e[i] * axes[v, 2, 0])
-                py = axes[v, 3, 1] + dz * (axes[v, 0, 1] + zone_a[j] * axes[v, 1, 1] + zone_e[i] * axes[v, 2, 1])
-                pz = axes[v, 3, 2] + dz * (axes[v, 0, 2] + zone_a[j] * axes[v, 1, 2] + zone_e[i] * axes[v, 2, 2])
-                jac[z, 0], jac[z, 1], jac[z, 2] = -kx, -ky, -kz
-                jac[z, 3], jac[z, 4], jac[z, 5] = ky * pz - kz * py, kz * px - kx * pz, kx * py - ky * px
-                sig[z] = rf.SIGMA_M + rf.SIGMA_REL * dz
-                dd[z] = change
-                if both[i, j] and ok_a and ok_e and abs(change) < rf.MAX_STEP_M:
-                    w[z] = gate[v, i, j] / (sig[z] * sig[z])
-                    used += 1.0
-        out[12 + v] = used / (GRID * GRID)
+                aj, ei = zone_a[j], zone_e[i]
+                ka, ke = d_a / dz, d_e / dz
+                kx = kb * axes[v, 0, 0] - ka * axes[v, 1, 0] - ke * axes[v, 2, 0]
+                ky = kb * axes[v, 0, 1] - ka * axes[v, 1, 1] - ke * axes[v, 2, 1]
+                kz = kb * axes[v, 0, 2] - ka * axes[v, 1, 2] - ke * axes[v, 2, 2]
+                px = axes[v, 3, 0] + dz * (axes[v, 0, 0] + aj * axes[v, 1, 0] + ei * axes[v, 2, 0])
+                py = axes[v, 3, 1] + dz * (axes[v, 0, 1] + aj * axes[v, 1, 1] + ei * axes[v, 2, 1])
+                pz = axes[v, 3, 2] + dz * (axes[v, 0, 2] + aj * axes[v, 1, 2] + ei * axes[v, 2, 2])
+                jac[n, 0], jac[n, 1], jac[n, 2] = -kx, -ky, -kz
+                jac[n, 3], jac[n, 4], jac[n, 5] = ky * pz - kz * py, kz * px - kx * pz, kx * py - ky * px
+                sig[n] = rf.SIGMA_M + rf.SIGMA_REL * dz
+                w[n] = gate[v, i, j] / (sig[n] * sig[n])
+                dd[n] = change
+                for k in range(pair_p.shape[0]):
+                    prod[k, n] = jac[n, pair_p[k]] * jac[n, pair_q[k]]
+                for p in range(6):
+                    prod[pair_p.shape[0] + p, n] = jac[n, p] * change
+                n += 1
+        out[12 + v] = (n - n_view) / (GRID * GRID)
     h = np.empty((6, 6))
     g = np.empty(6)
     sol = np.empty(6)
-    _weighted_solve(jac, w, dd, prior, h, g, sol)
-    wh = np.empty(nz)
+    _weighted_solve(n, prod, w, prior, pair_p, pair_q, h, g, sol)
     for _ in range(rf.HUBER_PASSES):  # Huber weights of the previous solution's residuals
-        for z in range(nz):
+        for z in range(n):
             r = dd[z]
             for p in range(6):
                 r -= jac[z, p] * sol[p]
             r = abs(r)
             lim = rf.HUBER_K * sig[z]
             wh[z] = w[z] if r <= lim else w[z] * lim / max(r, 1e-9)
-        _weighted_solve(jac, wh, dd, prior, h, g, sol)
+        _weighted_solve(n, prod, wh, prior, pair_p, pair_q, h, g, sol)
     ref2 = rf.INFO_REF_M * rf.INFO_REF_M
     for p in range(6):
-        info = 0.0
-        for z in range(nz):
-            info += w[z] * jac[z, p] * jac[z, p]
         out[p] = sol[p] / (scale_p if p < 3 else scale_phi)
-        out[6 + p] = math.log1p(info * ref2)
+        out[6 + p] = math.log1p(_dot(prod[p * (p + 3) // 2], w, n) * ref2)  # the pair (p, p)
 
 
 @numba.njit(cache=True, nogil=True)
 def frame_inputs(range_mm: np.ndarray, status: np.ndarray, prev_filled: np.ndarray, prev_a: np.ndarray,
                  has_prev: np.ndarray, view_used: np.ndarray, geometry: bool, axes: np.ndarray, zone_a: np.ndarray,
-                 zone_e: np.ndarray, prior: np.ndarray, scale_p: float, scale_phi: float, x: np.ndarray,
+                 zone_e: np.ndarray, prior: np.ndarray, pair_p: np.ndarray, pair_q: np.ndarray, scale_p: float,
+                 scale_phi: float, x: np.ndarray,
                  filled: np.ndarray, a_out: np.ndarray, view_valid: np.ndarray, features: np.ndarray) -> None:
     """One frame for every env b of the batch (the arrays' first axis), into the output arrays:
     x[b] (6, 4, 8, 8) Eq. 3's input, filled[b] and a_out[b] (6, 8, 8) the next preprocessing state, view_valid[b]
@@ -214,6 +228,10 @@ def frame_inputs(range_mm: np.ndarray, status: np.ndarray, prev_filled: np.ndarr
     a = np.empty((GRID, GRID))
     fill = np.empty((GRID, GRID))
     gate = np.empty((NUM_VIEWS, GRID, GRID))
+    nz = NUM_VIEWS * GRID * GRID
+    jac = np.empty((nz, 6))
+    prod = np.empty((NUM_PRODUCTS, nz))
+    w, dd, sig, wh = np.empty(nz), np.empty(nz), np.empty(nz), np.empty(nz)
     for b in range(range_mm.shape[0]):
         for v in range(NUM_VIEWS):
             valid = False
@@ -237,8 +255,8 @@ def frame_inputs(range_mm: np.ndarray, status: np.ndarray, prev_filled: np.ndarr
                     filled[b, v, i, j] = fill[i, j]
                     a_out[b, v, i, j] = a[i, j]
         if geometry:
-            _range_flow(x[b, :, 0].astype(np.float64), x[b, :, 1].astype(np.float64), gate, axes, zone_a, zone_e,
-                        prior, scale_p, scale_phi, features[b])
+            _range_flow(x[b], gate, axes, zone_a, zone_e, prior, pair_p, pair_q, scale_p, scale_phi, jac, prod, w, dd,
+                        sig, wh, features[b])
 
 
 class HostFrame:
@@ -253,7 +271,7 @@ class HostFrame:
         used[list(cfg.views)] = 1.0
         self._consts = (used, self.geometry,
                         np.stack([BORESIGHT, IMAGE_RIGHT, IMAGE_UP, MOUNT_OFFSET_M * BORESIGHT], axis=1),
-                        _ZONE_A.copy(), _ZONE_E.copy(), _PRIOR_DIAG.copy(), float(cfg.delta_p_scale_m),
+                        _ZONE_A.copy(), _ZONE_E.copy(), _PRIOR_DIAG.copy(), _PAIR_P, _PAIR_Q, float(cfg.delta_p_scale_m),
                         float(cfg.delta_phi_scale_rad))
         b = batch_size
         self.x = np.zeros((b, NUM_VIEWS, pp.X_CHANNELS, GRID, GRID), np.float32)
