@@ -568,6 +568,33 @@ def demo_wall_time() -> Figure:
                   f"{flown:.1f} s flown over {len(figures['rows'])} closed-loop episodes, report and plots")
 
 
+# PPO env steps/s of `train-policy --algo ppo --n-envs 8` on the shipped estimator, measured when the flight-core
+# work began on this 2-core machine; the target is three times it.
+PPO_REFERENCE_STEPS_PER_S = 205.0
+
+
+def ppo_throughput(steps: int = 6144, n_envs: int = 8, workers: tuple[int, ...] = (1, 2)) -> list[Figure]:
+    """Env steps per second of wall time of PPO training (policies.rl.train_policy: rollouts on the default Hover
+    env with the shipped estimator and SB3's updates) over `n_envs` simulations in 1 and in 2 worker processes:
+    `steps` env steps each (three rollouts of 256 frames per env), no TensorBoard, in a temporary folder."""
+    from policies.rl import train_policy
+
+    figures, rates = [], {}
+    for w in workers:
+        with tempfile.TemporaryDirectory() as out:
+            res = train_policy("tio_gym/Hover-v0", "ppo", steps=steps, n_envs=n_envs, out_dir=out, tensorboard=False,
+                               workers=w, checkpoint_every=steps)
+        rates[w] = res["steps_per_s"]
+        target = 3 * PPO_REFERENCE_STEPS_PER_S
+        figures.append(Figure(f"train-policy --algo ppo --n-envs {n_envs} --workers {w}", rates[w], "env steps/s",
+                              f">= {target:.0f} (3x {PPO_REFERENCE_STEPS_PER_S:.0f})", rates[w] >= target,
+                              f"{res['num_timesteps']} env steps in {res['wall_s']:.1f} s, rollouts and updates"))
+    if 1 in rates and 2 in rates:
+        figures.append(Figure("PPO training, 2 workers / 1", rates[2] / rates[1], "x", "> 1x on 2 CPUs",
+                              rates[2] > rates[1], "the same run's two rows"))
+    return figures
+
+
 def peer_realtime_factors(realism: str = "datasheet") -> list[Figure]:
     """The envs' real-time factors beside PyFlyt's QuadX-Waypoints-v4 in the same run (tio_gym.peers)."""
     from tio_gym.peers import realtime_factors
@@ -584,6 +611,7 @@ BENCHES: dict[str, Callable[[], Figure | list[Figure]]] = {
     "train": training_throughput,
     "env": env_realtime_factor,
     "peers": peer_realtime_factors,
+    "ppo": ppo_throughput,
     "make": env_construction_time,
     "raycast": raycast_cost,
     "core": flight_core_cost,
