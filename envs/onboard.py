@@ -95,16 +95,21 @@ class ActionConfig:
 class VelocityFilterConfig:
     """The onboard velocity filter (module docstring); gains are fractions of the gap closed per 15 Hz frame.
 
-    The gains were chosen on closed-loop office episodes of the waypoint follower on the shipped estimator
-    (reset seeds 100-109, apart from the evaluation's 0-19; reference shaping on, follower capped at 0.4 m/s):
-    source_gain 0.10-0.25 with drag_gain 0.5, and drag_gain 0.3-0.7 with source_gain 0.15, all flew
-    13.5-16.9 s per episode before the estimate diverged, against 2.0 s with the source's velocity held
-    ('hold') and 4.3 s without the drag term (drag_gain 0). 0.15 and 0.5 sit inside that plateau.
+    The gains are chosen for the flight preset's sensing (envs.realism), on closed-loop episodes of the shaped
+    waypoint follower on the flight-trained TIO-Former, reset seeds 100-109 (the evaluations use others). There
+    the accelerometer carries rotor vibration through the firmware's filters, the drag coefficient spreads from
+    flight to flight and the air moves, so the drag reading is noisy and biased: pulled most of the way to it
+    every frame, the velocity follows that error, and without it the propagated velocity drifts between the
+    source's noisy corrections. Office, source_gain 0.15: drag_gain 0 / 0.1 / 0.2 / 0.5 gave 60 / 90 / 100 / 0 %
+    success; source_gain 0.3: drag_gain 0 / 0.1 gave 90 / 100 %. Corridor and meeting room: (0.15, 0.2) 20 % and 80 %,
+    (0.3, 0.1) 40 % and 50 %, (0.3, 0.2) 10 % and 90 %, (0.15, 0.3) 20 % and 70 %. On the datasheet preset's clean
+    accelerometer (0.15, 0.2) flies the office and the corridor at 100 % and 90 % of those seeds. A policy trained
+    with other gains carries them in its sidecar (policies.rl.PolicyFlight.velocity_filter).
     """
 
     imu_propagation: bool = True  # integrate the accelerometer between frames (False: hold the source's velocity)
     source_gain: float = 0.15  # fraction of the gap to the state source's velocity closed per frame, (0, 1]
-    drag_gain: float = 0.5  # fraction of the body-horizontal gap to the rotor-drag reading closed per frame, [0, 1)
+    drag_gain: float = 0.2  # fraction of the body-horizontal gap to the rotor-drag reading closed per frame, [0, 1)
 
     def __post_init__(self) -> None:
         if not isinstance(self.imu_propagation, bool):
@@ -114,6 +119,13 @@ class VelocityFilterConfig:
             raise ValueError(f"VelocityFilterConfig.source_gain={g!r}: expected a fraction in (0, 1]")
         if isinstance(d, bool) or not (isinstance(d, (int, float)) and 0.0 <= d < 1.0):
             raise ValueError(f"VelocityFilterConfig.drag_gain={d!r}: expected a fraction in [0, 1)")
+
+
+def velocity_filter_text(config: VelocityFilterConfig | None) -> str:
+    """The text parse_velocity_filter reads back as `config`: 'source' for None, 'hold' or 'S,D'."""
+    if config is None:
+        return "source"
+    return f"{config.source_gain:g},{config.drag_gain:g}" if config.imu_propagation else "hold"
 
 
 def parse_velocity_filter(text: str) -> VelocityFilterConfig | None:
@@ -131,7 +143,7 @@ def parse_velocity_filter(text: str) -> VelocityFilterConfig | None:
         gains = []
     if len(gains) != 2:
         raise ValueError(f"velocity filter {text!r}: expected 'source', 'hold' or two gains 'S,D' "
-                         "(source_gain in (0, 1], drag_gain in [0, 1)), e.g. '0.15,0.5'")
+                         "(source_gain in (0, 1], drag_gain in [0, 1)), e.g. '0.15,0.2'")
     return VelocityFilterConfig(source_gain=gains[0], drag_gain=gains[1])
 
 

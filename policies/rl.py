@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from envs.onboard import ActionConfig
+from envs.onboard import ActionConfig, parse_velocity_filter
 from envs.registration import ENV_IDS
 from envs.state_source import DEFAULT_ESTIMATOR_ROTATION, ESTIMATOR_ROTATIONS
 
@@ -189,12 +189,16 @@ def train_policy(env_id: str, algo: str = "ppo", steps: int = 200_000, n_envs: i
 
 @dataclass(frozen=True)
 class PolicyFlight:
-    """The flight settings a policy is flown with (its <name>.flight.json sidecar): the action scale and the shaper
-    it was trained with, and the estimator's attitude source of its card's figures."""
+    """The flight settings a policy is flown with (its <name>.flight.json sidecar): the action scale, the shaper
+    and the onboard velocity filter it was trained with, and the estimator's attitude source of its card's
+    figures."""
 
     action_max_speed: float = ActionConfig.max_speed_xy_mps  # m/s per horizontal axis an action of 1 commands
     reference_shaping: bool = False  # velocity actions through the onboard loop's shaper (ActionConfig)
     estimator_rotation: str = DEFAULT_ESTIMATOR_ROTATION  # the estimator's attitude increment: gyro or model
+    # the onboard loop's velocity filter as `--velocity-filter` writes it (envs.onboard.parse_velocity_filter:
+    # "source", "hold" or "S,D"); "source": the state source's own (envs.flights.SOURCE_VELOCITY_FILTERS)
+    velocity_filter: str = "source"
 
     def __post_init__(self) -> None:
         v = self.action_max_speed
@@ -205,13 +209,17 @@ class PolicyFlight:
         if self.estimator_rotation not in ESTIMATOR_ROTATIONS:
             raise ValueError(f"PolicyFlight.estimator_rotation={self.estimator_rotation!r}: expected one of "
                              f"{', '.join(ESTIMATOR_ROTATIONS)}")
+        if not isinstance(self.velocity_filter, str):
+            raise ValueError(f"PolicyFlight.velocity_filter={self.velocity_filter!r}: expected 'source', 'hold' or 'S,D'")
+        parse_velocity_filter(self.velocity_filter)  # ValueError naming the text
 
     def flight_config(self, **fields: Any) -> Any:
         """An envs.flights.FlightConfig with these settings, and any other FlightConfig fields given."""
         from envs.flights import FlightConfig
 
         action = ActionConfig(reference_shaping=self.reference_shaping, max_speed_xy_mps=float(self.action_max_speed))
-        return FlightConfig(estimator_rotation=self.estimator_rotation, action=action, **fields)
+        return FlightConfig(estimator_rotation=self.estimator_rotation, action=action,
+                            velocity_filter=parse_velocity_filter(self.velocity_filter), **fields)
 
 
 def flight_sidecar(policy: str | os.PathLike) -> Path:

@@ -83,4 +83,4 @@ def test_train_policy_ships_the_trained_zip_and_its_flight_settings_into_the_nam
                                                       "ppo_waypoints_ground_truth.zip"]
     # the sidecar holds the settings it was trained with, which fly applies (tests/test_policy_flight.py)
     assert read_policy_flight(dest / "ppo_waypoints_ground_truth.zip") == PolicyFlight(
-        action_max_speed=0.6, reference_shaping=True, estimator_rotation="gyro")
+        action_max_speed=0.6, reference_shaping=True, estimator_rotation="gyro", velocity_filter="hold")

@@ -518,11 +518,11 @@ def _fly_args(p: argparse.ArgumentParser) -> None:
                         "(1.5 m/s^2, 3 m/s^3): flights within the estimator's training envelope (default: on for "
                         "the waypoint follower, a PPO/SAC policy's own from its .flight.json, else off)")
     p.add_argument("--velocity-filter", type=_velocity_filter, default=None, metavar="source|hold|S,D",
-                   help="the onboard loop's velocity: 'source' (default: the state source's own; IMU-propagated "
-                        "and corrected towards the estimate and the rotor-drag reading for the estimators, held "
-                        "for ground truth), 'hold' (the source's velocity held over each frame) or the "
-                        "propagated filter with gains S,D (fractions per frame towards the source and the drag "
-                        "reading, default 0.15,0.5)")
+                   help="the onboard loop's velocity: 'source' (default: a PPO/SAC policy's own from its "
+                        ".flight.json, else the state source's own: IMU-propagated and corrected towards the "
+                        "estimate and the rotor-drag reading for the estimators, held for ground truth), 'hold' "
+                        "(the source's velocity held over each frame) or the propagated filter with gains S,D "
+                        "(fractions per frame towards the source and the drag reading, default 0.15,0.2)")
     p.add_argument("--save-trajectories", action="store_true",
                    help="also write each episode's true and estimated poses as TUM files (t x y z qx qy qz qw), "
                         "OUT/trajectories/<episode>_true.tum and <episode>_estimate.tum")
@@ -657,7 +657,11 @@ def train_policy_cmd(args: argparse.Namespace) -> dict[str, Any]:
           f"{len(s['checkpoints'])} checkpoints, TensorBoard logs in {s['tensorboard']}")
     if ship_to is not None:
         scale = {} if args.action_max_speed is None else {"action_max_speed": args.action_max_speed}
+        from envs.flights import SOURCE_VELOCITY_FILTERS
+        from envs.onboard import velocity_filter_text
+
         flight = PolicyFlight(reference_shaping=args.reference_shaping, estimator_rotation=args.estimator_rotation,
+                              velocity_filter=velocity_filter_text(SOURCE_VELOCITY_FILTERS[args.state_source]),
                               **scale)
         s["shipped"] = str(ship_policy(s["policy"], ship_to / f"{args.algo}_{task_of(args.env)}_{args.state_source}.zip",
                                        flight))

@@ -38,7 +38,7 @@ import numpy as np
 
 from envs.controller import ControllerConfig
 from envs.flights import FlightConfig
-from envs.onboard import ActionConfig, VelocityFilterConfig
+from envs.onboard import ActionConfig, VelocityFilterConfig, parse_velocity_filter
 from envs.registration import ENV_IDS
 from envs.rotations import quat_to_tilt
 from envs.scenes import SCENE_NAMES
@@ -259,10 +259,10 @@ def _check_positive(name: str, v: Any, zero_ok: bool = False) -> None:
 @dataclass(frozen=True)
 class FlyConfig:
     """What fly() flies and where it writes (module docstring). Validated on construction: ValueError naming the
-    field. The three onboard settings left None (reference_shaping, action_max_speed_mps, estimator_rotation) take
-    a PPO/SAC policy's sidecar (policies.rl.read_policy_flight), so it flies as it was trained, else the defaults
-    of the project's figures: the waypoint follower shaped, the explorer unshaped, the envs' action scale and
-    attitude source; `resolved()` fills them in."""
+    field. The four onboard settings left None (reference_shaping, action_max_speed_mps, estimator_rotation,
+    velocity_filter) take a PPO/SAC policy's sidecar (policies.rl.read_policy_flight), so it flies as it was
+    trained, else the defaults of the project's figures: the waypoint follower shaped, the explorer unshaped, the
+    envs' action scale, attitude source and velocity filter; `resolved()` fills them in."""
 
     env_id: str  # a tio-gym env id (envs.registration.ENV_IDS)
     policy: str  # waypoint, explore or the path of a stable-baselines3 .zip (policies.rl.load_policy)
@@ -383,7 +383,8 @@ class FlyConfig:
 
     def resolved(self) -> FlyConfig:
         """This config with the onboard settings left None filled in (class docstring)."""
-        unset = None in (self.reference_shaping, self.action_max_speed_mps, self.estimator_rotation)
+        unset = None in (self.reference_shaping, self.action_max_speed_mps, self.estimator_rotation,
+                         self.velocity_filter)
         trained = self.policy_flight() if unset else None
         shaping = self.reference_shaping
         if shaping is None:
@@ -394,8 +395,11 @@ class FlyConfig:
         rotation = self.estimator_rotation
         if rotation is None:
             rotation = trained.estimator_rotation if trained is not None else DEFAULT_ESTIMATOR_ROTATION
+        velocity = self.velocity_filter
+        if velocity is None and trained is not None:
+            velocity = parse_velocity_filter(trained.velocity_filter)
         return dataclasses.replace(self, reference_shaping=shaping, action_max_speed_mps=scale,
-                                   estimator_rotation=rotation)
+                                   estimator_rotation=rotation, velocity_filter=velocity)
 
     def controller_config(self) -> ControllerConfig:
         """The onboard cascade: its defaults, with max_tilt_deg where given."""
