@@ -41,12 +41,19 @@ from typing import Any
 import numpy as np
 
 from envs.flights import STATE_DIM, TOF_DIM
-from envs.onboard import ACTION_DIM, ActionConfig
+from envs.onboard import ACTION_DIM, ActionConfig, VelocityFilterConfig
 from envs.rotations import quat_to_yaw
 from envs.tof import VIEW_NAMES
 from policies.waypoint import OBS_QUAT, OBS_TARGET, as_batch, flights_of
 
 FRONT, RIGHT, BACK, DOWN, LEFT, UP = (VIEW_NAMES.index(n) for n in ("front", "right", "back", "down", "left", "up"))
+
+
+# The onboard velocity filter the explorer flies an estimate with: the gains its settings were tuned on
+# (source_gain 0.15, drag_gain 0.5). Unshaped, it turns harder than the waypoint follower and leans on the drag
+# reading: on the datasheet preset, office and meeting room, seeds 100-104, it succeeds in 80 % and 80 % of the
+# episodes with these gains and in 40 % and 60 % with the loop's default drag_gain 0.2.
+VELOCITY_FILTER = VelocityFilterConfig(source_gain=0.15, drag_gain=0.5)
 
 
 @dataclass(frozen=True)

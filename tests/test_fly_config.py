@@ -64,3 +64,12 @@ def test_an_estimator_checkpoint_needs_the_estimator_and_a_model_is_given_once(t
         FlyConfig(WAYPOINTS, "waypoint", "ground_truth", estimator_checkpoint=tmp_path / "m.pt")
     with pytest.raises(ValueError, match="not both"):
         FlyConfig(WAYPOINTS, "waypoint", estimator_checkpoint=tmp_path / "m.pt").env_kwargs(model=object())
+
+
+def test_the_explorer_flies_an_estimate_with_the_velocity_filter_it_was_tuned_on():
+    from policies.explore import VELOCITY_FILTER
+    from tio_gym.fly import FlyConfig
+
+    assert FlyConfig("tio_gym/Explore-v0", "explore", "estimator").resolved().velocity_filter == VELOCITY_FILTER
+    assert FlyConfig("tio_gym/Explore-v0", "explore", "ground_truth").resolved().velocity_filter is None  # held
+    assert FlyConfig("tio_gym/Waypoints-v0", "waypoint", "estimator").resolved().velocity_filter is None

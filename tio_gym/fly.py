@@ -37,7 +37,7 @@ from typing import Any, Callable
 import numpy as np
 
 from envs.controller import ControllerConfig
-from envs.flights import FlightConfig
+from envs.flights import SOURCE_VELOCITY_FILTERS, FlightConfig
 from envs.onboard import ActionConfig, VelocityFilterConfig, parse_velocity_filter
 from envs.registration import ENV_IDS
 from envs.rotations import quat_to_tilt
@@ -47,6 +47,7 @@ from envs.state_source import (DEFAULT_ESTIMATOR_ROTATION, DEFAULT_ESTIMATOR_RUN
 from envs.tasks import REACH_RADIUS_M
 from estimator.constants import FRAME_DT_S
 from estimator.metrics import ate_p, path_length
+from policies.explore import VELOCITY_FILTER as EXPLORER_VELOCITY_FILTER
 from policies.rl import PolicyFlight, load_policy, read_policy_flight, task_of
 
 BUILTIN_POLICIES = ("waypoint", "explore")
@@ -262,7 +263,8 @@ class FlyConfig:
     field. The four onboard settings left None (reference_shaping, action_max_speed_mps, estimator_rotation,
     velocity_filter) take a PPO/SAC policy's sidecar (policies.rl.read_policy_flight), so it flies as it was
     trained, else the defaults of the project's figures: the waypoint follower shaped, the explorer unshaped, the
-    envs' action scale, attitude source and velocity filter; `resolved()` fills them in."""
+    envs' action scale, attitude source and velocity filter (the explorer's own on an estimate,
+    policies.explore.VELOCITY_FILTER); `resolved()` fills them in."""
 
     env_id: str  # a tio-gym env id (envs.registration.ENV_IDS)
     policy: str  # waypoint, explore or the path of a stable-baselines3 .zip (policies.rl.load_policy)
@@ -398,6 +400,8 @@ class FlyConfig:
         velocity = self.velocity_filter
         if velocity is None and trained is not None:
             velocity = parse_velocity_filter(trained.velocity_filter)
+        if velocity is None and self.policy_kind == "explore" and SOURCE_VELOCITY_FILTERS[self.state_source].imu_propagation:
+            velocity = EXPLORER_VELOCITY_FILTER
         return dataclasses.replace(self, reference_shaping=shaping, action_max_speed_mps=scale,
                                    estimator_rotation=rotation, velocity_filter=velocity)
 
