@@ -59,12 +59,17 @@ class TrainPolicyConfig:
     batch_size: int = 256  # minibatch (PPO) / replay batch (SAC)
     sac_buffer_size: int = 300_000  # SAC replay capacity in transitions (capped at steps)
     sac_learning_starts: int = 2_000  # SAC random-action steps before learning (capped at steps / 4)
+    # PyTorch threads of the training process. SB3's MLPs on 8 observations gain nothing from more, and idle intra-op
+    # threads that spin for work take the cores from the env workers: PPO on 8 Hover envs with the estimator, on
+    # both cores of this machine, flew 585 / 361 env steps/s in 1 / 2 worker processes with 2 threads and
+    # 660 / 624 with 1 (runs of 6144 steps in one session, nothing else running).
+    torch_threads: int = 1
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
             raise ValueError(f"unknown algo {self.algo!r}; expected one of {', '.join(ALGOS)}")
         for name in ("steps", "n_envs", "checkpoint_every", "ppo_rollout_per_env", "batch_size", "sac_buffer_size",
-                     "sac_learning_starts"):
+                     "sac_learning_starts", "torch_threads"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"TrainPolicyConfig.{name}={v!r}: expected an integer >= 1")
@@ -142,6 +147,7 @@ def train_policy(env_id: str, algo: str = "ppo", steps: int = 200_000, n_envs: i
     fields go in **config; metadata is recorded in OUT/policy.json. Returns a summary with the saved paths
     and the training speed (env steps per second of wall time).
     """
+    import torch
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
     from stable_baselines3.common.vec_env import VecMonitor
 
@@ -157,7 +163,9 @@ def train_policy(env_id: str, algo: str = "ppo", steps: int = 200_000, n_envs: i
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     vec = VecMonitor(TioSB3VecEnv(task, cfg.n_envs, workers=workers, **kwargs))
+    threads = torch.get_num_threads()
     try:
+        torch.set_num_threads(cfg.torch_threads)
         model = _algorithm(cfg, vec, out / "tb" if tensorboard else None)
         callbacks = [CheckpointCallback(save_freq=max(cfg.checkpoint_every // cfg.n_envs, 1),
                                         save_path=str(out / "checkpoints"), name_prefix=cfg.algo)]
@@ -182,6 +190,7 @@ def train_policy(env_id: str, algo: str = "ppo", steps: int = 200_000, n_envs: i
         os.replace(tmp_meta, out / META_FILE)
     finally:
         vec.close()
+        torch.set_num_threads(threads)
     checkpoints = sorted(str(p) for p in (out / "checkpoints").glob("*.zip"))
     return {**meta, "policy": str(final), "checkpoints": checkpoints,
             "tensorboard": str(out / "tb") if tensorboard else None}

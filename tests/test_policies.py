@@ -450,3 +450,26 @@ def test_the_shipped_ppo_policies_fit_the_waypoints_env_and_act_within_bounds(na
         assert env.observation_space.contains(obs)
     finally:
         env.close()
+
+
+def test_policy_training_runs_on_its_torch_threads_and_gives_the_callers_back(tmp_path, monkeypatch):
+    from policies import rl
+
+    seen = []
+    real = rl._algorithm
+
+    def spy(cfg, env, tb):
+        seen.append(torch.get_num_threads())
+        return real(cfg, env, tb)
+
+    monkeypatch.setattr(rl, "_algorithm", spy)
+    caller = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        rl.train_policy("tio_gym/Hover-v0", "ppo", steps=16, n_envs=2, out_dir=tmp_path, tensorboard=False,
+                        env_kwargs={"state_source": "ground_truth"})
+        assert seen == [1] and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(caller)
+    with pytest.raises(ValueError, match="torch_threads=0"):
+        rl.TrainPolicyConfig(torch_threads=0)
