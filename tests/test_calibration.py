@@ -50,3 +50,20 @@ def test_unknown_term_is_rejected(flight_dataset, tmp_path):
     root, jobs = flight_dataset
     with pytest.raises(ValueError, match="unknown realism term 'gremlins'"):
         calibrate(root / "ckpt", root / "paper-flight", terms=("gremlins",), out_dir=tmp_path, progress=False)
+
+
+def test_a_rerun_into_the_same_folder_evaluates_only_what_is_missing(flight_dataset, tmp_path, monkeypatch):
+    import tio_gym.calibration as calibration
+
+    root, jobs = flight_dataset
+    calls = []
+    real = calibration._evaluate
+    monkeypatch.setattr(calibration, "_evaluate", lambda models, folder: calls.append(sorted(models)) or real(models, folder))
+    first = calibrate(root / "ckpt", root / "paper-flight", terms=(), out_dir=tmp_path, progress=False, jobs=jobs)
+    assert len(calls) == 3  # one evaluation per variant, each kept as it finishes
+    (tmp_path / "calibration.json").unlink()
+    again = calibrate(root / "ckpt", root / "paper-flight", terms=(), out_dir=tmp_path, progress=False, jobs=jobs)
+    assert len(calls) == 3 and again["rows"] == first["rows"]
+    (tmp_path / "evaluations.json").write_text("{not json")  # a damaged cache is evaluated again
+    calibrate(root / "ckpt", root / "paper-flight", terms=(), out_dir=tmp_path, progress=False, jobs=jobs)
+    assert len(calls) == 6

@@ -16,6 +16,7 @@ Procedure (`tio-gym calibrate-realism`):
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import platform
@@ -50,11 +51,43 @@ def _evaluate(models: dict[str, Any], folder: str | os.PathLike) -> dict[str, di
                 if k != "method"} for n, m in models.items()}
 
 
+CACHE_FILE = "evaluations.json"  # OUT/evaluations.json: each evaluation of the run, kept across restarts
+
+
+def _file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _cached_evaluate(models: dict[str, Any], files: dict[str, Path], folder: str | os.PathLike,
+                     cache: Path) -> dict[str, dict[str, float]]:
+    """_evaluate of the models not yet in `cache` (a JSON object keyed by test folder, variant and checkpoint
+    SHA-256), each result written to it atomically as soon as it is known, so that a stopped run resumes where it
+    was; an unreadable cache file counts as empty."""
+    try:
+        done = json.loads(cache.read_text()) if cache.is_file() else {}
+    except (OSError, ValueError):
+        done = {}
+    if not isinstance(done, dict):
+        done = {}
+    out: dict[str, dict[str, float]] = {}
+    for n, m in models.items():
+        key = f"{Path(folder).resolve()}|{n}|{_file_sha256(files[n])}"
+        if key not in done:
+            done[key] = _evaluate({n: m}, folder)[n]
+            cache.parent.mkdir(parents=True, exist_ok=True)
+            tmp = cache.with_name(f".{cache.name}.tmp")
+            tmp.write_text(json.dumps(done, indent=1))
+            os.replace(tmp, cache)
+        out[n] = done[key]
+    return out
+
+
 def calibrate(checkpoints: str | os.PathLike, data: str | os.PathLike, realism: str = "flight",
               terms: tuple[str, ...] | None = None, workers: int = 2, out_dir: str | os.PathLike = "runs/calibrate",
               progress: bool = True, jobs: list | None = None) -> dict[str, Any]:
     """Run the procedure of the module docstring; returns the report and writes OUT/calibration.json and
-    OUT/realism.md. terms: the imperfections of the sensitivity table (default every TERMS entry; () skips
+    OUT/realism.md (and OUT/evaluations.json, each evaluation as it finishes: a rerun into the same OUT evaluates
+    only what is missing). terms: the imperfections of the sensitivity table (default every TERMS entry; () skips
     it); their test sets are collected where missing, with `workers` processes, from the test split of
     `jobs` (default the paper preset's, tio_gym.collect.paper_jobs: the job list `data` was collected from)."""
     from envs.realism import TERMS, sim_config
@@ -66,9 +99,11 @@ def calibrate(checkpoints: str | os.PathLike, data: str | os.PathLike, realism: 
     names = [n for n in VARIANTS if (ckpt / f"{n}.pt").is_file()]
     if "tio_former" not in names:
         raise FileNotFoundError(f"{ckpt}: no tio_former.pt; the ratios are to the TIO-Former's ATE")
-    models = {n: load_checkpoint(ckpt / f"{n}.pt")[0] for n in names}
+    files = {n: ckpt / f"{n}.pt" for n in names}
+    models = {n: load_checkpoint(files[n])[0] for n in names}
+    cache = Path(out_dir) / CACHE_FILE
     t0 = time.time()
-    nominal = _evaluate(models, data)
+    nominal = _cached_evaluate(models, files, data, cache)
     ref = nominal["tio_former"]["ate_p"]
     rows = []
     for n in names:
@@ -89,7 +124,7 @@ def calibrate(checkpoints: str | os.PathLike, data: str | os.PathLike, realism: 
         if not (folder / "manifest.json").is_file():
             collect(paper_jobs(0) if jobs is None else jobs, folder, sim_config(f"{realism}-{t}"), workers=workers,
                     progress=progress, only_split="test")
-        res = _evaluate({n: models[n] for n in base}, folder)
+        res = _cached_evaluate({n: models[n] for n in base}, files, folder, cache)
         sensitivity.append({"term": t, "data": str(folder),
                             "ate_p": {n: res[n]["ate_p"] for n in base},
                             "ratio": {n: res[n]["ate_p"] / res["tio_former"]["ate_p"] for n in base}})
