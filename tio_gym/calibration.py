@@ -58,10 +58,10 @@ def _file_sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _cached_evaluate(models: dict[str, Any], files: dict[str, Path], folder: str | os.PathLike,
+def _cached_evaluate(models: dict[str, Any], digests: dict[str, str], folder: str | os.PathLike,
                      cache: Path) -> dict[str, dict[str, float]]:
     """_evaluate of the models not yet in `cache` (a JSON object keyed by test folder, variant and checkpoint
-    SHA-256), each result written to it atomically as soon as it is known, so that a stopped run resumes where it
+    SHA-256, `digests`), each result written to it atomically as soon as it is known, so that a stopped run resumes where it
     was; an unreadable cache file counts as empty."""
     try:
         done = json.loads(cache.read_text()) if cache.is_file() else {}
@@ -71,7 +71,7 @@ def _cached_evaluate(models: dict[str, Any], files: dict[str, Path], folder: str
         done = {}
     out: dict[str, dict[str, float]] = {}
     for n, m in models.items():
-        key = f"{Path(folder).resolve()}|{n}|{_file_sha256(files[n])}"
+        key = f"{Path(folder).resolve()}|{n}|{digests[n]}"
         if key not in done:
             done[key] = _evaluate({n: m}, folder)[n]
             cache.parent.mkdir(parents=True, exist_ok=True)
@@ -99,11 +99,11 @@ def calibrate(checkpoints: str | os.PathLike, data: str | os.PathLike, realism: 
     names = [n for n in VARIANTS if (ckpt / f"{n}.pt").is_file()]
     if "tio_former" not in names:
         raise FileNotFoundError(f"{ckpt}: no tio_former.pt; the ratios are to the TIO-Former's ATE")
-    files = {n: ckpt / f"{n}.pt" for n in names}
-    models = {n: load_checkpoint(files[n])[0] for n in names}
+    models = {n: load_checkpoint(ckpt / f"{n}.pt")[0] for n in names}
+    digests = {n: _file_sha256(ckpt / f"{n}.pt") for n in names}  # read once: the cache keys of every evaluation
     cache = Path(out_dir) / CACHE_FILE
     t0 = time.time()
-    nominal = _cached_evaluate(models, files, data, cache)
+    nominal = _cached_evaluate(models, digests, data, cache)
     ref = nominal["tio_former"]["ate_p"]
     rows = []
     for n in names:
@@ -124,7 +124,7 @@ def calibrate(checkpoints: str | os.PathLike, data: str | os.PathLike, realism: 
         if not (folder / "manifest.json").is_file():
             collect(paper_jobs(0) if jobs is None else jobs, folder, sim_config(f"{realism}-{t}"), workers=workers,
                     progress=progress, only_split="test")
-        res = _cached_evaluate({n: models[n] for n in base}, files, folder, cache)
+        res = _cached_evaluate({n: models[n] for n in base}, digests, folder, cache)
         sensitivity.append({"term": t, "data": str(folder),
                             "ate_p": {n: res[n]["ate_p"] for n in base},
                             "ratio": {n: res[n]["ate_p"] / res["tio_former"]["ate_p"] for n in base}})
