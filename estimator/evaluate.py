@@ -3,7 +3,8 @@
 Each test flight is cut into segments of 4-7 m (:func:`estimator.data.segment_bounds`). An estimator
 predicts the increments of a whole segment at once (the model's whole-sequence form; strapdown from
 the segment's true initial velocity), the increments are integrated (Eq. 1) from the segment's true
-initial pose, and ATE_p, RPE_p, RPE_R and EDR are computed against the truth without alignment.
+initial pose, and ATE_p, RPE_p, RPE_R and EDR are computed against the truth without alignment; ATE_p
+also after the rigid alignment of evo's ``--align`` (estimator.metrics.ate_p_aligned).
 """
 
 from __future__ import annotations
@@ -213,7 +214,8 @@ def evaluate(
 
     agg = aggregate(per_seq)
     method = name or (estimator if isinstance(estimator, str) else "TIO-Former")
-    row = {"method": method} | {k: agg[k] for k in ("ate_p", "rpe_p", "rpe_r_deg", "edr_pct", "failure_rate_pct", "num_sequences")}
+    row = {"method": method} | {k: agg[k] for k in ("ate_p", "ate_p_aligned", "rpe_p", "rpe_r_deg", "edr_pct",
+                                                    "failure_rate_pct", "num_sequences")}
     agreement = {h: increment_agreement(pred_dp, true_dp, h) for h in AGREEMENT_HORIZONS}
     by_condition = {name: conditional_agreement(pred_dp, true_dp, [c[key] for c in conds], lo, hi, CONDITION_HORIZON)
                     for name, (key, lo, hi) in CONDITIONS.items()}

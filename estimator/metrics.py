@@ -1,6 +1,11 @@
 """The open-loop metrics of docs/design.md section 10, numpy float64.
 
 - ATE_p: RMSE of the position error of the trajectory integrated from the initial pose, no alignment [m].
+- ATE_p aligned: the same RMSE after the rigid motion (rotation and translation, no scale) that minimises
+  it (Umeyama 1991, "Least-squares estimation of transformation parameters between two point patterns";
+  the alignment of evo's `evo_ape --align`) [m]. Trajectory benchmarks commonly report this form; the
+  paper's Table I ATE:EDR proportions (0.26-0.40 of the endpoint error for every method, where an
+  unaligned open-loop drift from a true start gives about 0.75) match it, not the unaligned one.
 - RPE_p, RPE_R: RMSE over frames of the one-frame (66.7 ms) relative translation error norm [m] and
   relative rotation angle [deg]; with body-frame increments the translation error of
   ``(dT_gt)^-1 dT_est`` has norm ``||delta_p_est - delta_p_gt||``.
@@ -16,7 +21,7 @@ import numpy as np
 from estimator.rotations import rotation_angle
 
 FAILURE_EDR_PCT = 20.0  # paper, Fig. 5/6: failure rate = share of flights with EDR > 20 %
-METRIC_KEYS = ("ate_p", "rpe_p", "rpe_r_deg", "edr_pct")
+METRIC_KEYS = ("ate_p", "ate_p_aligned", "rpe_p", "rpe_r_deg", "edr_pct")
 
 
 def path_length(pos: np.ndarray) -> float:
@@ -28,6 +33,25 @@ def ate_p(pos_est: np.ndarray, pos_gt: np.ndarray) -> float:
     """Position ATE [m]: RMSE of ||p_est - p_gt|| over frames, no alignment."""
     err = np.asarray(pos_est, dtype=np.float64) - np.asarray(pos_gt, dtype=np.float64)
     return float(np.sqrt(np.mean(np.sum(err**2, axis=-1))))
+
+
+def rigid_alignment(pos_est: np.ndarray, pos_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) of the rotation and translation minimising sum ||R p_est + t - p_gt||^2 over frames (Umeyama
+    1991 without scale: SVD of the cross-covariance, its reflection removed). (T, 3) inputs."""
+    a, b = np.asarray(pos_est, dtype=np.float64), np.asarray(pos_gt, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 2 or a.shape[1] != 3 or len(a) < 1:
+        raise ValueError(f"rigid_alignment needs two (T, 3) position arrays of equal shape, got {a.shape}/{b.shape}")
+    ma, mb = a.mean(axis=0), b.mean(axis=0)
+    u, _, vt = np.linalg.svd((b - mb).T @ (a - ma))
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    rot = u @ d @ vt
+    return rot, mb - rot @ ma
+
+
+def ate_p_aligned(pos_est: np.ndarray, pos_gt: np.ndarray) -> float:
+    """Position ATE [m] after the rigid alignment of :func:`rigid_alignment` (evo's ``--align``)."""
+    rot, t = rigid_alignment(pos_est, pos_gt)
+    return ate_p(np.asarray(pos_est, dtype=np.float64) @ rot.T + t, pos_gt)
 
 
 def rpe(
@@ -57,7 +81,7 @@ def trajectory_metrics(
 ) -> dict:
     """All metrics of one trajectory ((T, 3) positions, (T, 3, 3) rotations) as a dict.
 
-    Keys: ate_p [m], rpe_p [m], rpe_r_deg [deg], edr_pct [%], failed (EDR > 20 %), path_length_m,
+    Keys: ate_p [m], ate_p_aligned [m], rpe_p [m], rpe_r_deg [deg], edr_pct [%], failed (EDR > 20 %), path_length_m,
     num_frames.
     """
     if np.shape(pos_est) != np.shape(pos_gt) or np.shape(rot_est) != np.shape(rot_gt) or len(pos_gt) < 2:
@@ -68,6 +92,7 @@ def trajectory_metrics(
     edr = edr_pct(pos_est, pos_gt)
     return {
         "ate_p": ate_p(pos_est, pos_gt),
+        "ate_p_aligned": ate_p_aligned(pos_est, pos_gt),
         "rpe_p": rpe_p,
         "rpe_r_deg": rpe_r,
         "edr_pct": edr,

@@ -105,9 +105,11 @@ def test_export_onnx_reports_parity_over_test_flights(small_dataset, trained, tm
 
 
 def test_markdown_table_formats_rows():
-    row = {"method": "X", "ate_p": 0.1234, "rpe_p": 0.00391, "rpe_r_deg": 0.5, "edr_pct": 7.181,
-           "failure_rate_pct": 0.0, "num_sequences": 3}
-    assert markdown_table([row]).splitlines()[-1] == "| X | 0.123 | 0.0039 | 0.500 | 7.18 | 0.0 | 3 |"
+    row = {"method": "X", "ate_p": 0.1234, "ate_p_aligned": 0.0567, "rpe_p": 0.00391, "rpe_r_deg": 0.5,
+           "edr_pct": 7.181, "failure_rate_pct": 0.0, "num_sequences": 3}
+    assert markdown_table([row]).splitlines()[-1] == "| X | 0.123 | 0.057 | 0.0039 | 0.500 | 7.18 | 0.0 | 3 |"
+    del row["ate_p_aligned"]  # a row of a report written without the aligned ATE
+    assert markdown_table([row]).splitlines()[-1] == "| X | 0.123 | - | 0.0039 | 0.500 | 7.18 | 0.0 | 3 |"
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -5,7 +5,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from estimator.data import relative_motion
-from estimator.metrics import aggregate, ate_p, edr_pct, rpe, trajectory_metrics
+from estimator.metrics import aggregate, ate_p, ate_p_aligned, edr_pct, rigid_alignment, rpe, trajectory_metrics
 from estimator.pose import integrate, integrate_step
 from estimator.rotations import quat_left, quat_multiply, quat_right, quat_to_matrix
 
@@ -32,6 +32,27 @@ def test_constant_offset_gives_its_norm_as_ate_and_no_relative_error():
     assert m["rpe_r_deg"] == pytest.approx(0.0, abs=1e-9)
     assert m["edr_pct"] == pytest.approx(0.5 / 5.0 * 100.0, rel=1e-12)  # 0.5 m drift over a 5 m line
     assert m["path_length_m"] == pytest.approx(5.0)
+
+
+def test_aligned_ate_removes_a_rigid_motion_and_keeps_what_is_not_rigid():
+    rng = np.random.default_rng(3)
+    pos, _ = _random_flight(rng)
+    rot = Rotation.from_euler("zyx", [25.0, -8.0, 4.0], degrees=True).as_matrix()
+    moved = pos @ rot.T + np.array([0.7, -0.2, 1.1])
+    assert ate_p(moved, pos) > 0.1
+    assert ate_p_aligned(moved, pos) == pytest.approx(0.0, abs=1e-9)
+    r, t = rigid_alignment(moved, pos)
+    assert np.allclose(r @ rot, np.eye(3), atol=1e-9) and np.linalg.det(r) == pytest.approx(1.0)
+    # A mirror image is not a rigid motion: the reflection stays in the error.
+    assert ate_p_aligned(pos * np.array([1.0, -1.0, 1.0]), pos) > 0.05
+    # A scale error is not removed either (no scale in the alignment): on a line through the origin
+    # scaled by 1.1 the best rigid fit leaves the residual of the centred 10 %.
+    line, _ = _line()
+    centred = line - line.mean(axis=0)
+    assert ate_p_aligned(1.1 * line, line) == pytest.approx(np.sqrt(np.mean(np.sum((0.1 * centred) ** 2, -1))), rel=1e-9)
+    assert ate_p_aligned(moved, pos) <= ate_p(moved, pos)
+    with pytest.raises(ValueError, match="equal shape"):
+        ate_p_aligned(pos[:5], pos[:6])
 
 
 def test_ten_percent_scale_error_on_a_line():
@@ -94,7 +115,7 @@ def test_aggregate_means_and_failure_rate():
     assert agg["failure_rate_pct"] == pytest.approx(50.0)
 
 
-def test_ate_matches_evo_ape_without_alignment():
+def test_ate_matches_evo_ape_without_and_with_alignment():
     from evo.core import metrics as evo_metrics
     from evo.core.trajectory import PosePath3D
 
@@ -107,6 +128,10 @@ def test_ate_matches_evo_ape_without_alignment():
     ape = evo_metrics.APE(evo_metrics.PoseRelation.translation_part)
     ape.process_data((ref, est))
     assert ate_p(pos_est, pos_gt) == pytest.approx(ape.get_statistic(evo_metrics.StatisticsType.rmse), rel=1e-10)
+    est.align(ref, correct_scale=False)  # evo_ape --align
+    ape.process_data((ref, est))
+    assert ate_p_aligned(pos_est, pos_gt) == pytest.approx(ape.get_statistic(evo_metrics.StatisticsType.rmse),
+                                                           rel=1e-9)
 
 
 def test_edr_of_zero_length_path_is_infinite_and_mismatched_shapes_raise():

@@ -24,7 +24,7 @@ def runs(tmp_path):
     bench = _write(tmp_path / "bench" / "bench.json", {**META, "command": "tio-gym bench --only sim", "figures": [
         {"name": "simulator real-time factor", "value": 41.23, "unit": "x", "target": ">= 30x", "ok": True,
          "how": "120 s flight in 2.9 s"}]})
-    row = {"method": "TIO-Former", "ate_p": 0.0771, "rpe_p": 0.0123, "rpe_r_deg": 0.456, "edr_pct": 1.5,
+    row = {"method": "TIO-Former", "ate_p": 0.0771, "ate_p_aligned": 0.0412, "rpe_p": 0.0123, "rpe_r_deg": 0.456, "edr_pct": 1.5,
            "failure_rate_pct": 0.0, "num_sequences": 12}
     ev = _write(tmp_path / "eval" / "eval_estimator.json", {**META, "command": "tio-gym eval-estimator --data d",
                                                            "data": "data/paper", "test_flights": 7, "rows": [row]})
@@ -57,7 +57,7 @@ def test_report_puts_each_figure_beside_the_command_date_and_machine_of_its_run(
     order = [text.index(f"(`tio-gym {k}`)") for k in ("bench", "eval-estimator", "fly", "stress")]
     assert order == sorted(order)
     assert "| simulator real-time factor | 41.2 x | >= 30x | yes | 120 s flight in 2.9 s | [2] |" in text
-    assert "| TIO-Former | 0.077 | 0.0123 | 0.456 | 1.50 | 0.0 | 12 |" in text
+    assert "| TIO-Former | 0.077 | 0.041 | 0.0123 | 0.456 | 1.50 | 0.0 | 12 |" in text
     assert "| `tio_gym/Waypoints-v0` | waypoint | estimator | office | none | default | 4 | 75 % | 25 % | 0.212 | " \
            "0.133 | 3.50 waypoints reached | 42.0 | [1] |" in text
     assert "| tio_former | cross_attention | 3.5 % | 0.035 | 0.0 % |" in text

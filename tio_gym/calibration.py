@@ -5,8 +5,9 @@ Procedure (`tio-gym calibrate-realism`):
 
 1. Every variant in the checkpoint folder, trained from scratch on the preset's training flights, is
    evaluated open loop on the preset's held-out test split (4-7 m segments from the true initial pose, no
-   alignment, docs/design.md section 10). Each ATE is given as a multiple of the TIO-Former's beside the same
-   multiple on the paper's real flights (Tables I, III and IV of the paper, three-seed means).
+   alignment, docs/design.md section 10; and after evo's rigid alignment, the form the paper's ATE:EDR
+   proportions match, estimator.metrics). Each ATE is given as a multiple of the TIO-Former's beside the
+   same multiple on the paper's real flights (Tables I, III and IV of the paper, three-seed means).
 2. Sensitivity: for each imperfection of the flight preset (envs.realism.TERMS), the same test paths are
    recorded with that one imperfection off (`flight-TERM`, `collect --split test`) and the same models
    are evaluated on them. The table gives each baseline's ATE ratio with the term off: how much of the
@@ -104,12 +105,13 @@ def calibrate(checkpoints: str | os.PathLike, data: str | os.PathLike, realism: 
     cache = Path(out_dir) / CACHE_FILE
     t0 = time.time()
     nominal = _cached_evaluate(models, digests, data, cache)
-    ref = nominal["tio_former"]["ate_p"]
+    ref, ref_aligned = nominal["tio_former"]["ate_p"], nominal["tio_former"]["ate_p_aligned"]
     rows = []
     for n in names:
         r = nominal[n]
         paper = PAPER.get(n)
         rows.append({"variant": n, "ate_p": r["ate_p"], "edr_pct": r["edr_pct"], "ratio": r["ate_p"] / ref,
+                     "ate_p_aligned": r["ate_p_aligned"], "ratio_aligned": r["ate_p_aligned"] / ref_aligned,
                      "paper_ate_p": paper[0] if paper else None,
                      "paper_ratio": paper[0] / PAPER["tio_former"][0] if paper else None,
                      "target": TARGET_RATIOS.get(n)})
@@ -156,11 +158,13 @@ def markdown(report: dict[str, Any]) -> str:
         lines.append(f"- {title}: " + ", ".join(f"`{k}={v:g}`" if isinstance(v, float) else f"`{k}={v}`"
                                                  for k, v in values.items()))
     lines += ["", "## Open-loop accuracy on the held-out test split", "",
-              "| variant | ATE_p (m) | EDR (%) | x TIO-Former | paper ATE_p (m) | paper x TIO-Former | target |",
-              "| --- | --- | --- | --- | --- | --- | --- |"]
+              "| variant | ATE_p (m) | EDR (%) | x TIO-Former | ATE_p aligned (m) | x TIO-Former (aligned) | "
+              "paper ATE_p (m) | paper x TIO-Former | target |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in report["rows"]:
         target = "-" if r["target"] is None else f"{r['target'][0]:g}-{r['target'][1]:g}x"
         lines.append(f"| {r['variant']} | {r['ate_p']:.3f} | {r['edr_pct']:.2f} | {r['ratio']:.2f} | "
+                     f"{r['ate_p_aligned']:.3f} | {r['ratio_aligned']:.2f} | "
                      f"{_fmt(r['paper_ate_p'])} | {_fmt(r['paper_ratio'], '.2f')} | {target} |")
     if report["sensitivity"]:
         base = list(report["sensitivity"][0]["ratio"])

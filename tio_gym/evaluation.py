@@ -19,17 +19,18 @@ from tio_gym.training import VARIANTS, load_split, plain
 # Table labels of the input ablations (estimator.evaluate.INPUT_ABLATIONS).
 ABLATION_LABELS = {"imu_at_rest": "IMU held at rest (inference)", "tof_static": "ToF without motion (inference)"}
 
-TABLE_COLUMNS = (("ate_p", "ATE_p (m)", 3), ("rpe_p", "RPE_p (m)", 4), ("rpe_r_deg", "RPE_R (deg)", 3),
-                 ("edr_pct", "EDR (%)", 2), ("failure_rate_pct", "fail (%)", 1))
+TABLE_COLUMNS = (("ate_p", "ATE_p (m)", 3), ("ate_p_aligned", "ATE_p aligned (m)", 3), ("rpe_p", "RPE_p (m)", 4),
+                 ("rpe_r_deg", "RPE_R (deg)", 3), ("edr_pct", "EDR (%)", 2), ("failure_rate_pct", "fail (%)", 1))
 
 
 def markdown_table(rows: list[dict[str, Any]]) -> str:
-    """The paper's main-table layout from evaluate() rows."""
+    """The paper's main-table layout from evaluate() rows ("-" for a metric a row lacks: rows of reports
+    written before that metric existed)."""
     head = "| Method | " + " | ".join(c[1] for c in TABLE_COLUMNS) + " | segments |"
     sep = "| --- |" + " --- |" * (len(TABLE_COLUMNS) + 1)
     lines = [head, sep]
     for r in rows:
-        cells = [f"{r[k]:.{d}f}" for k, _, d in TABLE_COLUMNS]
+        cells = ["-" if r.get(k) is None else f"{r[k]:.{d}f}" for k, _, d in TABLE_COLUMNS]
         lines.append(f"| {r['method']} | " + " | ".join(cells) + f" | {r['num_sequences']} |")
     return "\n".join(lines)
 
