@@ -100,11 +100,8 @@ class VelocityFilterConfig:
     the accelerometer carries rotor vibration through the firmware's filters, the drag coefficient spreads from
     flight to flight and the air moves, so the drag reading is noisy and biased: pulled most of the way to it
     every frame, the velocity follows that error, and without it the propagated velocity drifts between the
-    source's noisy corrections. Office, source_gain 0.15: drag_gain 0 / 0.1 / 0.2 / 0.5 gave 60 / 90 / 100 / 0 %
-    success; source_gain 0.3: drag_gain 0 / 0.1 gave 90 / 100 %. Corridor and meeting room: (0.15, 0.2) 20 % and 80 %,
-    (0.3, 0.1) 40 % and 50 %, (0.3, 0.2) 10 % and 90 %, (0.15, 0.3) 20 % and 70 %. On the datasheet preset's clean
-    accelerometer (0.15, 0.2) flies the office and the corridor at 100 % and 90 % of those seeds. A policy trained
-    with other gains carries them in its sidecar (policies.rl.PolicyFlight.velocity_filter).
+    source's noisy corrections; a small drag gain sits between the two. A policy trained with other gains
+    carries them in its sidecar (policies.rl.PolicyFlight.velocity_filter).
     """
 
     imu_propagation: bool = True  # integrate the accelerometer between frames (False: hold the source's velocity)
