@@ -328,7 +328,9 @@ def test_train_policy_cli_writes_policy_checkpoints_and_tensorboard_logs(trained
     meta = json.loads((trained_zip / "policy.json").read_text())
     assert meta["num_timesteps"] == 64 and meta["env_kwargs"]["state_source"] == "ground_truth"
     assert meta["command"].startswith("tio-gym train-policy --env tio_gym/Waypoints-v0")
-    assert "--seed 0 " in meta["command"] and " --reference-shaping --out " in meta["command"]
+    from envs.realism import DEFAULT_REALISM
+
+    assert "--seed 0 " in meta["command"] and f" --reference-shaping --realism {DEFAULT_REALISM} --out " in meta["command"]
     assert "--tof-obs" not in meta["command"] and meta["reference_shaping"] is True
 
 
@@ -356,6 +358,12 @@ def test_train_policy_cli_passes_the_reference_shaper_and_runtime_to_the_envs(mo
     seen.clear()
     assert main(["train-policy", "--env", "tio_gym/Waypoints-v0", "--out", str(tmp_path)]) == 0
     assert "flight_config" not in seen  # the env's own defaults: unshaped, the default runtime
+    from envs.realism import DEFAULT_REALISM
+
+    assert seen["realism"] == DEFAULT_REALISM
+    seen.clear()
+    assert main(["train-policy", "--env", "tio_gym/Waypoints-v0", "--realism", "flight:0.5", "--out", str(tmp_path)]) == 0
+    assert seen["realism"] == "flight:0.5"
     seen.clear()
     assert main(["train-policy", "--env", "tio_gym/Waypoints-v0", "--estimator-runtime", "torch",
                  "--out", str(tmp_path)]) == 0

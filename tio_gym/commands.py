@@ -606,6 +606,7 @@ def _train_policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--action-max-speed", type=_positive_float, default=None,
                    help="velocity mode: the horizontal speed in m/s per axis an action of 1 commands (default 1.0); "
                         "fly the policy with the same value")
+    _realism_arg(p)
     p.add_argument("--ship", action="store_true",
                    help="copy the trained policy to policies/pretrained/<algo>_<task>_<state source>.zip of the "
                         "source checkout tio-gym runs from (an installed tio-gym needs --ship-to)")
@@ -622,7 +623,8 @@ def train_policy_cmd(args: argparse.Namespace) -> dict[str, Any]:
     scenes = [name.strip() for name in args.scene.split(",")]
     env_kwargs: dict[str, Any] = {"state_source": args.state_source, "scene": scenes[0] if len(scenes) == 1 else scenes,
                                   "degradation": args.degradation, "tof_obs": args.tof_obs,
-                                  "action_mode": args.action_mode, "max_episode_steps": args.max_steps}
+                                  "action_mode": args.action_mode, "max_episode_steps": args.max_steps,
+                                  "realism": args.realism}
     if args.estimator_runtime != DEFAULT_ESTIMATOR_RUNTIME or args.estimator_rotation != DEFAULT_ESTIMATOR_ROTATION \
             or args.reference_shaping or args.action_max_speed is not None:
         from envs.flights import FlightConfig
