@@ -28,7 +28,7 @@ from estimator.rotations import matrix_to_quat
 
 STATE_SOURCES = ("estimator", "ground_truth", "imu_only")
 # Where the estimator's model step runs: estimator.runtimes.RUNTIMES, named here without importing torch.
-ESTIMATOR_RUNTIMES = ("torch", "onnx", "torchscript")
+ESTIMATOR_RUNTIMES = ("torch", "onnx", "torchscript", "numba")
 
 
 def _onnx_installed() -> bool:

@@ -1,4 +1,4 @@
-"""The three runtimes of the per-frame model step, each an estimator.step.ModelStep, and the one call that builds
+"""The four runtimes of the per-frame model step, each an estimator.step.ModelStep, and the one call that builds
 them:
 
     step = model_step(model, batch_size=8, runtime="onnx")
@@ -10,12 +10,17 @@ them:
   PyTorch's own JIT, no extra dependency, without the Python overhead of the eager module.
 - ``onnx`` (OnnxStep): the exported ONNX graph of that part in ONNX Runtime on one thread, loaded from the
   on-disk cache (estimator.onnx_cache) or exported into it on the first use of a model and batch size.
+- ``numba`` (NumbaStep): that part as one compiled function (estimator.network_kernel) over the model's weights
+  packed once, without the per-node dispatch of a graph runtime; the configurations it computes are listed there
+  (ValueError for another).
 
-Both run the step's host part (estimator.step.host_inputs: Eq. 2, the causal imputation, Eq. 3 and the range-flow
-solve) compiled by numba (estimator.preprocess_kernel) into the arrays the graph reads.
+The traced ones and ``numba`` run the step's host part (estimator.step.host_inputs: Eq. 2, the causal
+imputation, Eq. 3 and the range-flow solve) compiled by numba (estimator.preprocess_kernel) into the arrays the
+learned part reads.
 
-The traced runtimes need a float32 model (ONNX: on the CPU) and give the eager numbers up to float32 rounding
-(tests/test_streaming.py, tests/test_export.py); which is fastest is measured by `tio-gym bench --only latency`.
+The traced runtimes and ``numba`` need a float32 model (ONNX and numba: on the CPU) and give the eager numbers up
+to float32 rounding (tests/test_streaming.py, tests/test_export.py, tests/test_network_kernel.py); which is
+fastest is measured by `tio-gym bench --only latency`.
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ from .memory import MemoryState
 from .model import TIOFormer
 from .step import ModelStep, StepOutput, frame_step
 
-RUNTIMES = ("torch", "onnx", "torchscript")
+RUNTIMES = ("torch", "onnx", "torchscript", "numba")
 
 
 def _float32(model: TIOFormer, runtime: str) -> None:
@@ -59,7 +64,7 @@ class TorchStep:
 
 
 class _TracedStep:
-    """What the two traced runtimes share: the host-side part of the frame compiled (estimator.preprocess_kernel)
+    """What the traced runtimes and the numba one share: the host-side part of the frame compiled (estimator.preprocess_kernel)
     into arrays the graph reads, and the StepOutput of the graph's outputs."""
 
     def _host(self, model: TIOFormer, batch_size: int) -> None:
@@ -178,6 +183,42 @@ class OnnxStep(_TracedStep):
         return self._output(out[0], out[1], out[2:])
 
 
+class NumbaStep(_TracedStep):
+    """frame_step with its learned part the compiled kernel of estimator.network_kernel (the weights packed once
+    at construction) for `batch_size` envs, and its host part compiled (estimator.preprocess_kernel), as OnnxStep
+    runs them; one call computes every env of the batch."""
+
+    runtime = "numba"
+
+    def __init__(self, model: TIOFormer, batch_size: int):
+        from .network_kernel import NetworkKernel
+
+        device = next(model.parameters()).device
+        if device.type != "cpu":
+            raise ValueError(f"the numba runtime runs on the CPU, the model is on {device}; move the model there or "
+                             "use runtime='torch'")
+        self._host(model, batch_size)
+        self.kernel = NetworkKernel(model.eval())
+        self._kv_names = tuple(n for n in self.names if n.startswith("kv_"))
+
+    def __call__(self, range_mm: torch.Tensor, status: torch.Tensor, imu: torch.Tensor, imu_offset: torch.Tensor,
+                 impute: preprocess.ImputeState, memory: MemoryState) -> StepOutput:
+        self._preprocess(range_mm, status, impute)
+        h, b = self.host, self.batch_size
+        kv_in = tuple(np.ascontiguousarray(memory[n].numpy()) for n in self._kv_names)
+        # New arrays for the next state: a step replaces the state, never mutates it (StreamingOdometry holds the
+        # previous one for its inactive envs).
+        out = {n: np.empty_like(a) for n, a in zip(self._kv_names, kv_in)}
+        out["n_local"], out["n_fifo"] = np.empty(b, np.int64), np.empty(b, np.int64)
+        dp, dphi = np.empty((b, 3), np.float32), np.empty((b, 3), np.float32)
+        c = np.ascontiguousarray
+        self.kernel(h.x, c(imu.numpy()), c(imu_offset.numpy()), c(impute.has_prev.numpy()), h.features, kv_in,
+                    c(memory["n_local"].numpy()), c(memory["n_fifo"].numpy()), dp, dphi,
+                    tuple(out[n] for n in self._kv_names), out["n_local"], out["n_fifo"])
+        return self._output(torch.from_numpy(dp), torch.from_numpy(dphi),
+                            [torch.from_numpy(out[n]) for n in self.names])
+
+
 def model_step(model: TIOFormer, batch_size: int = 1, runtime: str = "torch") -> ModelStep:
     """The ModelStep of `model` in `runtime` (one of RUNTIMES, module docstring) for `batch_size` envs; ValueError
     for another runtime or a model the runtime cannot run."""
@@ -189,4 +230,6 @@ def model_step(model: TIOFormer, batch_size: int = 1, runtime: str = "torch") ->
         return TorchScriptStep(model, batch_size)
     if runtime == "onnx":
         return OnnxStep(model, batch_size)
+    if runtime == "numba":
+        return NumbaStep(model, batch_size)
     raise ValueError(f"runtime={runtime!r}; expected one of {RUNTIMES}")

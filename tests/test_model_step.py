@@ -61,7 +61,7 @@ def test_streaming_odometry_runs_the_model_step_of_its_runtime():
         "torchscript", 3)
 
 
-@pytest.mark.parametrize("runtime", ["torchscript", "onnx"])
+@pytest.mark.parametrize("runtime", ["torchscript", "onnx", "numba"])
 def test_a_traced_runtime_refuses_a_float64_model_naming_the_eager_one(runtime):
     with pytest.raises(ValueError, match=f"the {runtime} runtime needs a float32 model.*runtime='torch'"):
         model_step(small_model().double(), 1, runtime)
