@@ -36,13 +36,19 @@ def test_report_gives_ratios_beside_the_paper_and_a_sensitivity_row_per_term(fli
     assert rows["tio_former"]["ratio"] == pytest.approx(1.0)
     assert rows["imu_only"]["paper_ratio"] == pytest.approx(0.816 / 0.118)
     assert rows["tof_only"]["target"] == (1.1, 1.6)
+    # The ATE's share of the endpoint error: the paper's Table I figures against this run's segments.
+    for r in rows.values():
+        assert r["ate_p_aligned"] <= r["ate_p"] + 1e-12 and r["endpoint_share_aligned"] <= r["endpoint_share"] + 1e-12
+        assert r["endpoint_share"] == pytest.approx(r["ate_p"] / (r["edr_pct"] / 100 * report["mean_segment_m"]))
+    assert rows["tio_former"]["paper_endpoint_share"] == pytest.approx(0.118 / (0.0718 * report["mean_segment_m"]))
+    assert 4.0 <= report["mean_segment_m"] <= 7.0
     (row,) = report["sensitivity"]
     assert row["term"] == "air" and row["ratio"]["tio_former"] == pytest.approx(1.0)
     air_off = split_folder(root / "paper-flight", "flight-air")
     config = read_attrs(next(air_off.glob("*.h5")))["config"]
     assert config["realism"] == "flight-air" and config["air"]["speed_std_mps"] == 0.0
     page = (tmp_path / "realism.md").read_text()
-    assert "| air |" in page and "x TIO-Former" in page
+    assert "| air |" in page and "x TIO-Former" in page and "## Which ATE the paper reports" in page
     assert json.loads((tmp_path / "calibration.json").read_text())["realism"] == "flight"
 
 

@@ -105,6 +105,7 @@ def calibrate(checkpoints: str | os.PathLike, data: str | os.PathLike, realism: 
     cache = Path(out_dir) / CACHE_FILE
     t0 = time.time()
     nominal = _cached_evaluate(models, digests, data, cache)
+    segment_m = _mean_segment_length(data)
     ref, ref_aligned = nominal["tio_former"]["ate_p"], nominal["tio_former"]["ate_p_aligned"]
     rows = []
     for n in names:
@@ -112,6 +113,9 @@ def calibrate(checkpoints: str | os.PathLike, data: str | os.PathLike, realism: 
         paper = PAPER.get(n)
         rows.append({"variant": n, "ate_p": r["ate_p"], "edr_pct": r["edr_pct"], "ratio": r["ate_p"] / ref,
                      "ate_p_aligned": r["ate_p_aligned"], "ratio_aligned": r["ate_p_aligned"] / ref_aligned,
+                     "endpoint_share": r["ate_p"] / (r["edr_pct"] / 100.0 * segment_m),
+                     "endpoint_share_aligned": r["ate_p_aligned"] / (r["edr_pct"] / 100.0 * segment_m),
+                     "paper_endpoint_share": paper[0] / (paper[1] / 100.0 * segment_m) if paper else None,
                      "paper_ate_p": paper[0] if paper else None,
                      "paper_ratio": paper[0] / PAPER["tio_former"][0] if paper else None,
                      "target": TARGET_RATIOS.get(n)})
@@ -132,13 +136,23 @@ def calibrate(checkpoints: str | os.PathLike, data: str | os.PathLike, realism: 
                             "ratio": {n: res[n]["ate_p"] / res["tio_former"]["ate_p"] for n in base}})
     report = {"date": time.strftime("%Y-%m-%d %H:%M"), "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
               "command": f"tio-gym calibrate-realism --checkpoints {ckpt} --data {data} --realism {realism}",
-              "checkpoints": str(ckpt), "data": str(data), "realism": realism, "rows": rows,
+              "checkpoints": str(ckpt), "data": str(data), "realism": realism, "mean_segment_m": segment_m, "rows": rows,
               "sensitivity": sensitivity, "wall_s": time.time() - t0}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "calibration.json").write_text(json.dumps(report, indent=1))
     (out / "realism.md").write_text(markdown(report))
     return report
+
+
+def _mean_segment_length(data: str | os.PathLike) -> float:
+    """Mean true path length [m] of the 4-7 m evaluation segments of the test split of `data`."""
+    from estimator.data import segment_sequences
+    from estimator.metrics import path_length
+    from tio_gym.training import load_split
+
+    segs = segment_sequences(load_split(data, "test"))
+    return float(sum(path_length(s.pos) for s in segs) / len(segs))
 
 
 def _fmt(v: float | None, spec: str = ".3f") -> str:
@@ -166,6 +180,16 @@ def markdown(report: dict[str, Any]) -> str:
         lines.append(f"| {r['variant']} | {r['ate_p']:.3f} | {r['edr_pct']:.2f} | {r['ratio']:.2f} | "
                      f"{r['ate_p_aligned']:.3f} | {r['ratio_aligned']:.2f} | "
                      f"{_fmt(r['paper_ate_p'])} | {_fmt(r['paper_ratio'], '.2f')} | {target} |")
+    lines += ["", "## Which ATE the paper reports", "",
+              f"Each ATE as a share of the endpoint error (EDR x the mean segment length, "
+              f"{report['mean_segment_m']:.2f} m here; the paper's 4-7 m protocol gives about the same). An "
+              "open-loop drift from the true initial pose, scored without alignment, gives about 0.75 (the RMSE "
+              "of an error growing from zero); after evo's rigid alignment about 0.4. The paper's Table I and III "
+              "figures give 0.26-0.40 for every method, the proportion of an aligned ATE.", "",
+              "| variant | unaligned | aligned | paper |", "| --- | --- | --- | --- |"]
+    for r in report["rows"]:
+        lines.append(f"| {r['variant']} | {r['endpoint_share']:.2f} | {r['endpoint_share_aligned']:.2f} | "
+                     f"{_fmt(r['paper_endpoint_share'], '.2f')} |")
     if report["sensitivity"]:
         base = list(report["sensitivity"][0]["ratio"])
         lines += ["", "## Sensitivity: each imperfection off at inference", "",
