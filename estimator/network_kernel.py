@@ -507,101 +507,104 @@ def _fuse(buf, tab, cfg, h, f):
                        _vec(buf, tab, FUSE_LN_G), _vec(buf, tab, FUSE_LN_B))
 
 
-@_jit(fastmath=FASTMATH)
-def _temporal(buf, tab, cfg, z, kv_in, n_local, n_fifo, kv_new, n_local_new, n_fifo_new):
-    """y_t of the Streaming Causal Transformer's step (estimator.memory.StreamingCausalTransformer.step, Eq. 6-7):
-    each layer's new (k, v) enters local slot 0, the G oldest local pairs, when the cache is full, are pooled and
-    summarised by phi_m into FIFO slot 0; the query attends to the filled slots with their recency biases. Writes
-    every env's next cache into kv_new and counts into n_local_new, n_fifo_new; returns y (B, d)."""
-    nb, d = z.shape
-    c_loc, g, s_fifo, heads = cfg[C_LOCAL], cfg[C_CHUNK], cfg[C_FIFO], cfg[C_TEMPORAL_HEADS]
-    dh, tokens = d // heads, c_loc + s_fifo
-    scale = 1.0 / math.sqrt(dh)
-    full = np.empty(nb, np.bool_)
-    for b in range(nb):
+@_jit
+def _memory_counts(cfg, n_local, n_fifo, full, n_local_new, n_fifo_new) -> None:
+    """The fill counts after inserting this frame's token (estimator.memory.StreamingCausalTransformer.step): full
+    (B,) whether the local cache was full (its G oldest pairs leave for the FIFO), n_local_new, n_fifo_new."""
+    c_loc, g, s_fifo = cfg[C_LOCAL], cfg[C_CHUNK], cfg[C_FIFO]
+    for b in range(n_local.shape[0]):
         full[b] = n_local[b] >= c_loc
         n_fifo_new[b] = min(n_fifo[b] + 1, s_fifo) if (s_fifo > 0 and full[b]) else n_fifo[b]
         n_local_new[b] = (n_local[b] - g if full[b] else n_local[b]) + 1
+
+
+@_jit(fastmath=FASTMATH)
+def _temporal_layer(buf, tab, cfg, layer, x, old, new, full, n_local_new, n_fifo_new):
+    """One pre-LN block of the Streaming Causal Transformer's step (estimator.memory.TemporalBlock, Eq. 6-7) on
+    x (B, d): the new (k, v) enters local slot 0; when the cache is full its G oldest pairs, pooled and summarised
+    by phi_m, enter FIFO slot 0; the query attends to the filled slots with their recency biases. old, new
+    (B, 2, H, C + S, dh) the layer's cache before and after (written); returns the block's output (B, d)."""
+    nb, d = x.shape
+    c_loc, g, s_fifo, heads = cfg[C_LOCAL], cfg[C_CHUNK], cfg[C_FIFO], cfg[C_TEMPORAL_HEADS]
+    dh, tokens = d // heads, c_loc + s_fifo
+    scale = 1.0 / math.sqrt(dh)
     n_full = 0
     for b in range(nb):
         n_full += full[b]
     s = np.empty(tokens)
-    x = z
-    for layer in range(cfg[C_LAYERS]):
-        base = NUM_FIXED + layer * NUM_LAYER
-        old, new = kv_in[layer], kv_new[layer]
-        qkv = _affine(_layer_norm(x, _vec(buf, tab, base + L_LN1_G), _vec(buf, tab, base + L_LN1_B)),
-                      _mat(buf, tab, base + L_QKV_W), _vec(buf, tab, base + L_QKV_B))
-        for b in range(nb):
-            for p in range(2):
-                for hh in range(heads):
-                    for c in range(dh):
-                        new[b, p, hh, 0, c] = qkv[b, (1 + p) * d + hh * dh + c]
-                    for j in range(1, c_loc):
-                        for c in range(dh):
-                            new[b, p, hh, j, c] = old[b, p, hh, j - 1, c]
-                    if s_fifo > 0 and full[b]:
-                        for j in range(1, s_fifo):
-                            for c in range(dh):
-                                new[b, p, hh, c_loc + j, c] = old[b, p, hh, c_loc + j - 1, c]
-                    else:
-                        for j in range(s_fifo):
-                            for c in range(dh):
-                                new[b, p, hh, c_loc + j, c] = old[b, p, hh, c_loc + j, c]
-        if s_fifo > 0 and n_full > 0:
-            # Eq. 6: [k_bar; v_bar] = phi_m(mean of the G oldest local pairs), phi_m(u) = u + MLP(LN(u))
-            u = np.zeros((n_full, 2 * d), np.float32)
-            r = 0
-            for b in range(nb):
-                if full[b]:
-                    for p in range(2):
-                        for hh in range(heads):
-                            o = (p * heads + hh) * dh
-                            for j in range(c_loc - g, c_loc):
-                                for c in range(dh):
-                                    u[r, o + c] += old[b, p, hh, j, c]
-                            for c in range(dh):
-                                u[r, o + c] /= np.float32(g)
-                    r += 1
-            if cfg[C_PROJECT]:
-                u = u + _mlp(_layer_norm(u, _vec(buf, tab, base + L_PHI_LN_G), _vec(buf, tab, base + L_PHI_LN_B)),
-                             buf, tab, base + L_PHI1_W, base + L_PHI2_W)
-            r = 0
-            for b in range(nb):
-                if full[b]:
-                    for p in range(2):
-                        for hh in range(heads):
-                            for c in range(dh):
-                                new[b, p, hh, c_loc, c] = u[r, (p * heads + hh) * dh + c]
-                    r += 1
-        bias = _mat(buf, tab, base + L_SLOT_BIAS)
-        att = np.empty((nb, d), np.float32)
-        for b in range(nb):
-            nl, nf = n_local_new[b], n_fifo_new[b]
+    base = NUM_FIXED + layer * NUM_LAYER
+    qkv = _affine(_layer_norm(x, _vec(buf, tab, base + L_LN1_G), _vec(buf, tab, base + L_LN1_B)),
+                  _mat(buf, tab, base + L_QKV_W), _vec(buf, tab, base + L_QKV_B))
+    for b in range(nb):
+        for p in range(2):
             for hh in range(heads):
-                o = hh * dh
-                m = 0
-                for j in range(tokens):  # the filled slots: local 0..nl-1, FIFO 0..nf-1 (Eq. 7's C_t)
-                    if (j < c_loc and j < nl) or (j >= c_loc and j - c_loc < nf):
-                        acc = np.float32(0.0)
-                        for c in range(dh):
-                            acc += qkv[b, o + c] * new[b, 0, hh, j, c]
-                        s[m] = acc * scale + bias[hh, j]
-                        m += 1
-                _softmax(s, m)
                 for c in range(dh):
-                    att[b, o + c] = 0.0
-                m = 0
-                for j in range(tokens):
-                    if (j < c_loc and j < nl) or (j >= c_loc and j - c_loc < nf):
-                        w = np.float32(s[m])
+                    new[b, p, hh, 0, c] = qkv[b, (1 + p) * d + hh * dh + c]
+                for j in range(1, c_loc):
+                    for c in range(dh):
+                        new[b, p, hh, j, c] = old[b, p, hh, j - 1, c]
+                if s_fifo > 0 and full[b]:
+                    for j in range(1, s_fifo):
                         for c in range(dh):
-                            att[b, o + c] += w * new[b, 1, hh, j, c]
-                        m += 1
-        x = x + _affine(att, _mat(buf, tab, base + L_PROJ_W), _vec(buf, tab, base + L_PROJ_B))
-        x = x + _mlp(_layer_norm(x, _vec(buf, tab, base + L_LN2_G), _vec(buf, tab, base + L_LN2_B)),
-                     buf, tab, base + L_FF1_W, base + L_FF2_W)
-    return _layer_norm(x, _vec(buf, tab, TEMPORAL_LN_G), _vec(buf, tab, TEMPORAL_LN_B))
+                            new[b, p, hh, c_loc + j, c] = old[b, p, hh, c_loc + j - 1, c]
+                else:
+                    for j in range(s_fifo):
+                        for c in range(dh):
+                            new[b, p, hh, c_loc + j, c] = old[b, p, hh, c_loc + j, c]
+    if s_fifo > 0 and n_full > 0:
+        # Eq. 6: [k_bar; v_bar] = phi_m(mean of the G oldest local pairs), phi_m(u) = u + MLP(LN(u))
+        u = np.zeros((n_full, 2 * d), np.float32)
+        r = 0
+        for b in range(nb):
+            if full[b]:
+                for p in range(2):
+                    for hh in range(heads):
+                        o = (p * heads + hh) * dh
+                        for j in range(c_loc - g, c_loc):
+                            for c in range(dh):
+                                u[r, o + c] += old[b, p, hh, j, c]
+                        for c in range(dh):
+                            u[r, o + c] /= np.float32(g)
+                r += 1
+        if cfg[C_PROJECT]:
+            u = u + _mlp(_layer_norm(u, _vec(buf, tab, base + L_PHI_LN_G), _vec(buf, tab, base + L_PHI_LN_B)),
+                         buf, tab, base + L_PHI1_W, base + L_PHI2_W)
+        r = 0
+        for b in range(nb):
+            if full[b]:
+                for p in range(2):
+                    for hh in range(heads):
+                        for c in range(dh):
+                            new[b, p, hh, c_loc, c] = u[r, (p * heads + hh) * dh + c]
+                r += 1
+    bias = _mat(buf, tab, base + L_SLOT_BIAS)
+    att = np.empty((nb, d), np.float32)
+    for b in range(nb):
+        nl, nf = n_local_new[b], n_fifo_new[b]
+        for hh in range(heads):
+            o = hh * dh
+            m = 0
+            for j in range(tokens):  # the filled slots: local 0..nl-1, FIFO 0..nf-1 (Eq. 7's C_t)
+                if (j < c_loc and j < nl) or (j >= c_loc and j - c_loc < nf):
+                    acc = np.float32(0.0)
+                    for c in range(dh):
+                        acc += qkv[b, o + c] * new[b, 0, hh, j, c]
+                    s[m] = acc * scale + bias[hh, j]
+                    m += 1
+            _softmax(s, m)
+            for c in range(dh):
+                att[b, o + c] = 0.0
+            m = 0
+            for j in range(tokens):
+                if (j < c_loc and j < nl) or (j >= c_loc and j - c_loc < nf):
+                    w = np.float32(s[m])
+                    for c in range(dh):
+                        att[b, o + c] += w * new[b, 1, hh, j, c]
+                    m += 1
+    x = x + _affine(att, _mat(buf, tab, base + L_PROJ_W), _vec(buf, tab, base + L_PROJ_B))
+    x = x + _mlp(_layer_norm(x, _vec(buf, tab, base + L_LN2_G), _vec(buf, tab, base + L_LN2_B)),
+                 buf, tab, base + L_FF1_W, base + L_FF2_W)
+    return x
 
 
 @_jit
@@ -620,7 +623,13 @@ def network_step_kernel(buf, tab, cfg, views, chans, x, imu, imu_offset, has_pre
     geometry = cfg[C_GEOMETRY]
     if geometry > 0:
         z = z + _mlp(features, buf, tab, GEO1_W, GEO2_W)
-    y = _temporal(buf, tab, cfg, z, kv_in, n_local, n_fifo, kv_out, n_local_out, n_fifo_out)
+    # The Streaming Causal Transformer's step, layer by layer (the tuple of caches stays in this function, so that
+    # only it is compiled once per number of layers), then its final LayerNorm: y_t.
+    full = np.empty(nb, np.bool_)
+    _memory_counts(cfg, n_local, n_fifo, full, n_local_out, n_fifo_out)
+    for layer in range(cfg[C_LAYERS]):
+        z = _temporal_layer(buf, tab, cfg, layer, z, kv_in[layer], kv_out[layer], full, n_local_out, n_fifo_out)
+    y = _layer_norm(z, _vec(buf, tab, TEMPORAL_LN_G), _vec(buf, tab, TEMPORAL_LN_B))
     out = _mlp(y, buf, tab, HEAD1_W, HEAD2_W)
     out_scale = _vec(buf, tab, OUT_SCALE)
     m = np.zeros((nb, 3), np.float32)
