@@ -64,9 +64,9 @@ class FlightConfig:
     failure_penalty: float = 10.0  # reward subtracted on a crash, leaving the room or a diverged estimate
     max_obs_speed_mps: float = 5.0  # m/s, estimated velocities are clipped to this in the observation
     velocity_tau_s: float = 0.0  # s, low-pass on the estimator's frame-difference velocity (0 = none)
-    # onnx | torchscript | torch: where the estimator's model step runs (estimator.streaming); onnx by default where
-    # the `onnx` extra is installed, else torch (envs.state_source.DEFAULT_ESTIMATOR_RUNTIME). torch: eager PyTorch,
-    # for a float64 model or one on a GPU
+    # auto | numba | onnx | torchscript | torch: where the estimator's model step runs (estimator.streaming); auto
+    # by default, the fastest that computes the model (envs.state_source.DEFAULT_ESTIMATOR_RUNTIME). torch: eager
+    # PyTorch, for a float64 model or one on a GPU
     estimator_runtime: str = DEFAULT_ESTIMATOR_RUNTIME
     # model | gyro: where the estimator's attitude increment comes from (estimator.streaming; gyro by default,
     # envs.state_source)

@@ -28,23 +28,12 @@ from estimator.rotations import matrix_to_quat
 
 STATE_SOURCES = ("estimator", "ground_truth", "imu_only")
 # Where the estimator's model step runs: estimator.runtimes.RUNTIMES, named here without importing torch.
-ESTIMATOR_RUNTIMES = ("torch", "onnx", "torchscript", "numba")
-
-
-def _onnx_installed() -> bool:
-    """Whether onnx (the exporter's) and onnxruntime, the `onnx` extra, can be imported; neither is imported."""
-    import importlib.util
-
-    try:
-        return all(importlib.util.find_spec(name) is not None for name in ("onnx", "onnxruntime"))
-    except (ImportError, ValueError):
-        return False
-
-
-# The envs' estimator runtime unless FlightConfig.estimator_runtime names one: ONNX Runtime, the fastest of the three
-# at batch 1 and 8 with PyTorch's numbers up to float32 rounding (`tio-gym bench --only latency`,
-# tests/test_streaming.py), its graph cached on disk (estimator.onnx_cache); eager PyTorch without the `onnx` extra.
-DEFAULT_ESTIMATOR_RUNTIME = "onnx" if _onnx_installed() else "torch"
+ESTIMATOR_RUNTIMES = ("auto", "torch", "onnx", "torchscript", "numba")
+# The envs' estimator runtime unless FlightConfig.estimator_runtime names one: the fastest that computes the model
+# with PyTorch's numbers up to float32 rounding (estimator.runtimes.fastest_runtime: the compiled numba kernel for
+# the configurations it computes, else ONNX Runtime with the `onnx` extra, else eager PyTorch; `tio-gym bench
+# --only latency`, tests/test_network_kernel.py).
+DEFAULT_ESTIMATOR_RUNTIME = "auto"
 # Where the estimator's attitude increment comes from: estimator.streaming.ROTATIONS, likewise. The envs fly on
 # the at-rest calibrated gyro's attitude with the model's translation by default (a departure from the paper's
 # Eq. 1, which integrates the model's delta_phi too): exploring the office, the model's heading drifts 7.9 deg

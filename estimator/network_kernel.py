@@ -78,7 +78,8 @@ def _ln(m: torch.nn.LayerNorm) -> tuple[np.ndarray, np.ndarray]:
     return _np(m.weight)[None], _np(m.bias)[None]
 
 
-def _unsupported(model: TIOFormer) -> str | None:
+def unsupported_feature(model: TIOFormer) -> str | None:
+    """The configuration field (and value) of `model` this kernel does not compute, or None when it computes the model."""
     cfg = model.config
     if cfg.fusion != "cross_attention":
         return f"TIOFormerConfig.fusion={cfg.fusion!r} (supported: 'cross_attention')"
@@ -96,7 +97,7 @@ class NetworkWeights:
     and input channels the model reads. ValueError naming a configuration feature the kernel does not compute."""
 
     def __init__(self, model: TIOFormer):
-        why = _unsupported(model)
+        why = unsupported_feature(model)
         if why is not None:
             raise ValueError(f"the numba network kernel does not support {why}; runtime='onnx' runs every model")
         cfg, spec = model.config, model.config.memory_spec

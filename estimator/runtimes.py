@@ -3,6 +3,8 @@ them:
 
     step = model_step(model, batch_size=8, runtime="onnx")
 
+``auto`` picks the fastest of them that computes the model (fastest_runtime); the step's ``runtime`` names it.
+
 - ``torch`` (TorchStep): estimator.step.frame_step in eager PyTorch, any dtype and device and any batch size;
   the only runtime that returns the view attention.
 - ``torchscript`` (TorchScriptStep): the step's learned part (estimator.step.network_step) traced
@@ -33,7 +35,29 @@ from .memory import MemoryState
 from .model import TIOFormer
 from .step import ModelStep, StepOutput, frame_step
 
-RUNTIMES = ("torch", "onnx", "torchscript", "numba")
+# "auto" names no runtime of its own: the fastest that computes the model (fastest_runtime).
+RUNTIMES = ("auto", "torch", "onnx", "torchscript", "numba")
+
+
+def _onnx_installed() -> bool:
+    import importlib.util
+
+    return all(importlib.util.find_spec(name) is not None for name in ("onnx", "onnxruntime"))
+
+
+def fastest_runtime(model: TIOFormer) -> str:
+    """The runtime "auto" picks for `model`: ``numba`` for a float32 model on the CPU whose configuration
+    estimator.network_kernel computes, else ``onnx`` for a float32 model on the CPU when the `onnx` extra is
+    installed, else ``torch``. The order is `tio-gym bench --only latency`'s: at batch 1 and 8 numba's step is
+    the fastest, ONNX Runtime's the next (the graph's per-node dispatch), eager PyTorch the slowest."""
+    from .network_kernel import unsupported_feature
+
+    p = next(model.parameters())
+    if p.dtype != torch.float32 or p.device.type != "cpu":
+        return "torch"
+    if unsupported_feature(model) is None:
+        return "numba"
+    return "onnx" if _onnx_installed() else "torch"
 
 
 def _float32(model: TIOFormer, runtime: str) -> None:
@@ -224,6 +248,8 @@ def model_step(model: TIOFormer, batch_size: int = 1, runtime: str = "torch") ->
     for another runtime or a model the runtime cannot run."""
     if not isinstance(model, TIOFormer):
         raise ValueError(f"model must be a TIOFormer, got {type(model).__name__}")
+    if runtime == "auto":
+        runtime = fastest_runtime(model)
     if runtime == "torch":
         return TorchStep(model)
     if runtime == "torchscript":

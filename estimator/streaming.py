@@ -20,10 +20,11 @@ The per-frame work after the input handling (estimator.step.frame_step: reliabil
 imputation, gated difference, model step and the state guard below) is one call of a ModelStep
 (`StreamingOdometry.model_step`, estimator.runtimes.model_step), in the runtime `runtime` names: ``torch``
 (eager PyTorch), ``onnx`` (the estimator.export graph for this batch size in ONNX Runtime, one thread, cached on
-disk by estimator.onnx_cache; the fastest of the three on a CPU at batch 1 and 8, `tio-gym bench --only latency`,
-and the envs' default, envs.state_source) or ``torchscript`` (the same traced graph as a frozen TorchScript
-module). The traced runtimes give the numbers of ``torch`` up to float32 rounding, without the view attention
-(``Estimate.view_attn`` is None).
+disk by estimator.onnx_cache), ``torchscript`` (the same traced graph as a frozen TorchScript module), ``numba``
+(that part as one compiled kernel, estimator.network_kernel) or ``auto``, the fastest of them that computes the
+model (estimator.runtimes.fastest_runtime: numba, else onnx; `tio-gym bench --only latency`), the envs' default
+(envs.state_source). The traced and compiled runtimes give the numbers of ``torch`` up to float32 rounding, without
+the view attention (``Estimate.view_attn`` is None).
 The state has a fixed size whatever the flight's length: preprocessing grids, the model's bounded memory,
 the last IMU sample, the IMU offsets and the pose.
 
@@ -193,6 +194,7 @@ class StreamingOdometry:
         self._offset64 = np.zeros((b, IMU_AT_REST.size))
         self._all_calibrated = False
         self.model_step: ModelStep = model_step(self.model, b, runtime)
+        self.runtime = self.model_step.runtime  # "auto" resolved (estimator.runtimes.fastest_runtime)
 
     def _sync_offsets(self) -> None:
         """Refresh the host-side mirrors of _imu_offset and _calibrated after they change."""

@@ -169,14 +169,13 @@ def test_compiled_estimator_runtimes_fly_the_episode_the_torch_runtime_flies(com
     np.testing.assert_allclose(paths[compiled], paths["torch"], rtol=0, atol=1e-4)
 
 
-def test_the_default_estimator_runtime_is_onnx_and_flies_the_torch_runtimes_episode():
-    pytest.importorskip("onnxruntime")
-    assert FlightConfig().estimator_runtime == "onnx"
+def test_the_default_estimator_runtime_is_the_fastest_and_flies_the_torch_runtimes_episode():
+    assert FlightConfig().estimator_runtime == "auto"
     paths = {}
     for runtime in (None, "torch"):
         named = {} if runtime is None else {"estimator_runtime": runtime}
         env = gym.make("tio_gym/Hover-v0", model=tiny_model(), flight_config=FlightConfig(diverge_m=50.0, **named))
-        assert env.unwrapped.flights.source.odometry.runtime == (runtime or "onnx")
+        assert env.unwrapped.flights.source.odometry.runtime == (runtime or "numba")  # its config: the kernel's
         paths[runtime] = _estimated_path(env)
     assert len(paths["torch"]) > 5 and np.abs(np.diff(paths["torch"], axis=0)).max() > 1e-4  # it moves
     np.testing.assert_allclose(paths[None], paths["torch"], rtol=0, atol=1e-4)  # the compiled runtimes' tolerance

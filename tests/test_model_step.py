@@ -33,7 +33,7 @@ def _stream(step: ModelStep, model, b: int = 2, t: int = 12) -> list[StepOutput]
 
 
 @pytest.mark.parametrize("cfg", [dict(imu_calibration="at_rest"), dict(geometry="range_flow_gated")])
-@pytest.mark.parametrize("runtime", RUNTIMES)
+@pytest.mark.parametrize("runtime", [r for r in RUNTIMES if r != "auto"])  # auto: tests/test_network_kernel.py
 def test_every_runtime_is_a_model_step_with_the_eager_numbers(runtime, cfg):
     if runtime == "onnx":
         pytest.importorskip("onnxruntime")

@@ -114,3 +114,13 @@ def test_the_numba_runtime_gives_the_shipped_checkpoints_increments():
 def test_the_numba_runtime_names_a_configuration_it_does_not_compute(cfg, named):
     with pytest.raises(ValueError, match=f"numba network kernel does not support TIOFormerConfig.{named}"):
         model_step(perturbed_model(**cfg), 2, "numba")
+
+
+def test_auto_picks_the_kernel_where_it_computes_the_model_and_another_runtime_elsewhere():
+    from estimator.runtimes import fastest_runtime
+
+    assert fastest_runtime(perturbed_model(**SHIPPED)) == "numba"
+    assert StreamingOdometry(perturbed_model(**GATED), 2, runtime="auto").runtime == "numba"
+    concat = perturbed_model(fusion="concat")
+    assert fastest_runtime(concat) in ("onnx", "torch") and model_step(concat, 1, "auto").runtime == fastest_runtime(concat)
+    assert fastest_runtime(perturbed_model(**SHIPPED).double()) == "torch"  # the compiled runtimes are float32

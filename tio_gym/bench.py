@@ -132,18 +132,20 @@ def _odometry_step_ms(model: Any, runtime: str, rng_mm: np.ndarray, status: np.n
 
 def estimator_step_latency(steps: int = 5000, batch_steps: int = 1000) -> list[Figure]:
     """Streaming step latency on one thread: StreamingOdometry.step (preprocessing, model, integration) on each
-    runtime (eager PyTorch, the frozen TorchScript trace, ONNX Runtime) over `steps` steps of one env and
-    `batch_steps` steps of a batch of 8, after 50 warm-up steps each; the ONNX Runtime model step alone; and the
-    ONNX runtime's mean step as a multiple of the fastest other runtime's at both batch sizes (the envs run the
-    fastest by default, envs.state_source.DEFAULT_ESTIMATOR_RUNTIME)."""
+    runtime (eager PyTorch, the frozen TorchScript trace, ONNX Runtime, the numba kernel) over `steps` steps of one
+    env and `batch_steps` steps of a batch of 8, after 50 warm-up steps each; the ONNX Runtime model step alone; and
+    the mean step of the runtime "auto" picks for the model (estimator.runtimes.fastest_runtime, the envs' default)
+    as a multiple of the fastest other runtime's at both batch sizes."""
     import torch
 
     from estimator.export import export_onnx, onnx_parity, synthetic_inputs
+    from estimator.runtimes import fastest_runtime
 
     torch.set_num_threads(1)
     model, which = _bench_model()
     stream = _raw_stream(steps + 50)
-    labels = {"torch": "PyTorch", "torchscript": "PyTorch TorchScript (frozen trace)", "onnx": "ONNX Runtime"}
+    labels = {"torch": "PyTorch", "torchscript": "PyTorch TorchScript (frozen trace)", "onnx": "ONNX Runtime",
+              "numba": "numba kernel"}
     figs = []
     means: dict[int, dict[str, float]] = {1: {}, 8: {}}
     for runtime, label in labels.items():
@@ -158,12 +160,12 @@ def estimator_step_latency(steps: int = 5000, batch_steps: int = 1000) -> list[F
         means[8][runtime] = float(ms.mean())
         figs.append(Figure(f"{label} streaming step of 8 envs, mean (1 thread)", means[8][runtime], "ms", "reported",
                            True, f"{batch_steps} steps: {_stats(ms)}; one batched call for the 8"))
+    auto = fastest_runtime(model)
     for b, m in means.items():
-        other = min((r for r in m if r != "onnx"), key=m.get)
-        ratio = m["onnx"] / m[other]
-        figs.append(Figure(f"ONNX Runtime mean step / fastest other runtime's, batch {b}", ratio, "x",
-                           "<= 1x (the envs' default)", ratio <= 1.0,
-                           f"{m['onnx']:.3f} ms vs {other} {m[other]:.3f} ms"))
+        other = min((r for r in m if r != auto), key=m.get)
+        ratio = m[auto] / m[other]
+        figs.append(Figure(f"default runtime ({auto}) mean step / fastest other runtime's, batch {b}", ratio, "x",
+                           "<= 1x", ratio <= 1.0, f"{m[auto]:.3f} ms vs {other} {m[other]:.3f} ms"))
     with tempfile.TemporaryDirectory() as tmp:
         path = export_onnx(model, f"{tmp}/step.onnx")
         res = onnx_parity(model, path, inputs=synthetic_inputs(steps, np.random.default_rng(0)))
@@ -328,7 +330,7 @@ def env_realtime_factor(steps: int = 300, realism: str = "datasheet") -> list[Fi
     model, which = _bench_model()
     figs = []
     for source, runtime in (("ground_truth", None), ("estimator", "torch"), ("estimator", "torchscript"),
-                            ("estimator", "onnx")):
+                            ("estimator", "onnx"), ("estimator", "numba")):
         kw = {"model": model, "flight_config": FlightConfig(estimator_runtime=runtime)} if runtime else {}
         sps = _env_steps_per_s(lambda: HoverEnv(scene="office", state_source=source, realism=realism, **kw), steps, 1)
         name = source if runtime is None else f"{source} ({runtime})"
@@ -342,12 +344,11 @@ def env_realtime_factor(steps: int = 300, realism: str = "datasheet") -> list[Fi
     figs.append(Figure("vector env N=8 / 8 separate envs (estimator, torch)", vec / single, "x", ">= 1.5x",
                        vec / single >= 1.5,
                        f"{vec:.0f} vs {single:.0f} env steps/s, one batched estimator call per step"))
-    onnx = FlightConfig(estimator_runtime="onnx")
-    vec_onnx = _env_steps_per_s(lambda: HoverVectorEnv(num_envs=8, scene="office", state_source="estimator",
-                                                       model=model, flight_config=onnx, realism=realism), steps // 4, 8)
-    figs.append(Figure("vector env N=8 real-time factor, estimator (onnx) (1 core)", vec_onnx / 15.0, "x", ">= 25x",
-                       vec_onnx / 15.0 >= 25, f"{vec_onnx:.0f} env steps/s; the simulation alone (ground truth "
-                       f"row) bounds it"))
+    vec_auto = _env_steps_per_s(lambda: HoverVectorEnv(num_envs=8, scene="office", state_source="estimator",
+                                                       model=model, realism=realism), steps // 4, 8)
+    figs.append(Figure("vector env N=8 real-time factor, estimator (default runtime) (1 core)", vec_auto / 15.0, "x",
+                       ">= 25x", vec_auto / 15.0 >= 25, f"{vec_auto:.0f} env steps/s; the simulation alone (ground "
+                       f"truth row) bounds it"))
     return figs
 
 
@@ -523,35 +524,41 @@ import tio_gym
 t1 = time.perf_counter()
 env = gym.make("tio_gym/Hover-v0")
 t2 = time.perf_counter()
-print(env.unwrapped.flights.source.odometry.runtime, t1 - t0, t2 - t1)
+env.reset(seed=0)
+env.step(env.action_space.sample() * 0.0)
+t3 = time.perf_counter()
+print(env.unwrapped.flights.source.odometry.runtime, t1 - t0, t2 - t1, t3 - t2)
 env.close()
 """
 
 
-def _first_make(cache_dir: str) -> tuple[str, float, float]:
-    """(estimator runtime, import seconds, gym.make seconds) of the first make of the shipped estimator's Hover env
-    in a fresh process whose graph cache (estimator.onnx_cache) is `cache_dir`."""
+def _first_make(cache_dir: str) -> tuple[str, float, float, float]:
+    """(estimator runtime, import seconds, gym.make seconds, reset and first step seconds) of the first make of the
+    shipped estimator's Hover env in a fresh process whose graph cache (estimator.onnx_cache) and numba cache
+    (NUMBA_CACHE_DIR: the compiled kernels a first call compiles or loads) are under `cache_dir`."""
     import os
     import subprocess
     import sys
 
-    out = subprocess.run([sys.executable, "-c", _FIRST_MAKE], env={**os.environ, "TIO_GYM_CACHE": cache_dir},
-                         capture_output=True, text=True, check=True)
-    runtime, imports, make = out.stdout.strip().splitlines()[-1].split()
-    return runtime, float(imports), float(make)
+    env = {**os.environ, "TIO_GYM_CACHE": cache_dir, "NUMBA_CACHE_DIR": os.path.join(cache_dir, "numba")}
+    out = subprocess.run([sys.executable, "-c", _FIRST_MAKE], env=env, capture_output=True, text=True, check=True)
+    runtime, imports, make, first = out.stdout.strip().splitlines()[-1].split()
+    return runtime, float(imports), float(make), float(first)
 
 
 def env_construction_time() -> list[Figure]:
-    """Seconds of the first `gym.make("tio_gym/Hover-v0")` (the shipped estimator on the default runtime) in a fresh
-    process, with an empty graph cache (the ONNX export included) and then with the cache it filled; the imports
-    before it (torch, pybullet, the envs) timed apart."""
+    """Seconds of the first `gym.make("tio_gym/Hover-v0")` (the shipped estimator on the default runtime) and of its
+    first reset and step in a fresh process, with empty caches (the ONNX export and every numba compilation
+    included) and then with the caches it filled; the imports before it (torch, pybullet, the envs) timed apart."""
     with tempfile.TemporaryDirectory() as cache:
-        runtime, cold_imports, cold = _first_make(cache)
-        _, warm_imports, warm = _first_make(cache)
-    return [Figure(f"first gym.make of an estimator env, cold graph cache ({runtime})", cold, "s", "reported", True,
-                   f"Hover-v0 in a fresh process, the export included; the imports before it {cold_imports:.2f} s"),
-            Figure(f"first gym.make of an estimator env, warm graph cache ({runtime})", warm, "s", "< 1 s", warm < 1.0,
-                   f"Hover-v0 in a fresh process, the graph loaded from the cache; the imports before it "
+        runtime, cold_imports, cold, cold_first = _first_make(cache)
+        _, warm_imports, warm, warm_first = _first_make(cache)
+    return [Figure(f"first gym.make, reset and step of an estimator env, cold caches ({runtime})", cold + cold_first,
+                   "s", "reported", True, f"Hover-v0 in a fresh process: make {cold:.2f} s, first reset and step "
+                   f"{cold_first:.2f} s (the export and compilations); the imports before it {cold_imports:.2f} s"),
+            Figure(f"first gym.make, reset and step of an estimator env, warm caches ({runtime})", warm + warm_first,
+                   "s", "< 1 s", warm + warm_first < 1.0, f"Hover-v0 in a fresh process: make {warm:.2f} s, first "
+                   f"reset and step {warm_first:.2f} s (loaded from the caches); the imports before it "
                    f"{warm_imports:.2f} s")]
 
 

@@ -498,8 +498,8 @@ def _fly_args(p: argparse.ArgumentParser) -> None:
                    help="TIO-Former checkpoint for --state-source estimator (default: the shipped one)")
     p.add_argument("--plots", type=_nonnegative_int, default=4, help="episodes to plot (default 4)")
     p.add_argument("--estimator-runtime", choices=list(ESTIMATOR_RUNTIMES), default=DEFAULT_ESTIMATOR_RUNTIME,
-                   help="where the estimator's model step runs (default %(default)s: onnx, the fastest, when the "
-                        "onnx extra is installed, else torch, eager PyTorch)")
+                   help="where the estimator's model step runs (default %(default)s: the fastest that computes the "
+                        "model, numba's compiled kernel, else onnx with the onnx extra, else torch, eager PyTorch)")
     _estimator_rotation_arg(p, policy_default=True)
     p.add_argument("--max-tilt-deg", type=_positive_float, default=None,
                    help="the onboard loop's limit on the commanded tilt in degrees (default 35; the attitude "
@@ -597,8 +597,8 @@ def _train_policy_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--estimator-checkpoint", default=None,
                    help="TIO-Former checkpoint for --state-source estimator (default: the shipped one)")
     p.add_argument("--estimator-runtime", choices=list(ESTIMATOR_RUNTIMES), default=DEFAULT_ESTIMATOR_RUNTIME,
-                   help="where the estimator's model step runs (default %(default)s: onnx, the fastest, when the "
-                        "onnx extra is installed, else torch, eager PyTorch)")
+                   help="where the estimator's model step runs (default %(default)s: the fastest that computes the "
+                        "model, numba's compiled kernel, else onnx with the onnx extra, else torch, eager PyTorch)")
     _estimator_rotation_arg(p)
     p.add_argument("--reference-shaping", action="store_true",
                    help="velocity actions through the onboard loop's bounded reference shaper (as fly's option): "
