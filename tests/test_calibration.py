@@ -73,3 +73,16 @@ def test_a_rerun_into_the_same_folder_evaluates_only_what_is_missing(flight_data
     (tmp_path / "evaluations.json").write_text("{not json")  # a damaged cache is evaluated again
     calibrate(root / "ckpt", root / "paper-flight", terms=(), out_dir=tmp_path, progress=False, jobs=jobs)
     assert len(calls) == 6
+
+
+def test_the_page_gives_the_spread_of_a_baseline_over_the_terms_that_leave_its_inputs_alone():
+    from tio_gym.calibration import markdown
+
+    row = dict(edr_pct=5.0, ratio=1.0, ate_p_aligned=0.1, ratio_aligned=1.0, endpoint_share=0.7,
+               endpoint_share_aligned=0.4, paper_endpoint_share=None, paper_ate_p=None, paper_ratio=None, target=None)
+    rows = [dict(row, variant="tio_former", ate_p=0.2), dict(row, variant="imu_only", ate_p=0.9)]
+    sens = [{"term": t, "ate_p": {"tio_former": 0.2, "imu_only": a}, "ratio": {"tio_former": 1.0, "imu_only": a / 0.2}}
+            for t, a in (("detection", 0.85), ("timing", 0.95), ("air", 0.6))]
+    page = markdown({"realism": "flight", "date": "d", "machine": "m", "command": "c", "mean_segment_m": 5.5,
+                     "rows": rows, "sensitivity": sens})
+    assert "imu_only 0.850-0.950 m over 2 such terms" in page  # air reaches the IMU: not in the spread

@@ -35,6 +35,9 @@ PAPER = {
 # The calibration's targets: each sensor-only baseline's ATE as a multiple of the TIO-Former's (issue card).
 TARGET_RATIOS = {"imu_only": (5.0, 9.0), "tof_only": (1.1, 1.6)}
 SENSITIVITY_BASELINES = ("tio_former", "imu_only", "tof_only")
+# The parts of the realism model (envs.realism.TERMS) whose errors reach each sensor-only baseline's inputs: the
+# vehicle and the air move the flown path, which both sensors see.
+BASELINE_INPUTS = {"imu_only": {"imu", "quad", "air"}, "tof_only": {"tof", "quad", "air"}}
 
 
 def split_folder(data: str | os.PathLike, realism: str) -> Path:
@@ -161,7 +164,7 @@ def _fmt(v: float | None, spec: str = ".3f") -> str:
 
 def markdown(report: dict[str, Any]) -> str:
     """The report as a markdown page: the values and their sources, the ratios, the sensitivity table."""
-    from envs.realism import FLIGHT_AIR, FLIGHT_IMU, FLIGHT_QUAD, FLIGHT_TOF
+    from envs.realism import FLIGHT_AIR, FLIGHT_IMU, FLIGHT_QUAD, FLIGHT_TOF, TERMS
 
     lines = [f"# Realism calibration: `{report['realism']}`", "",
              f"Generated {report['date']} on {report['machine']} by `{report['command']}`.", "",
@@ -202,4 +205,15 @@ def markdown(report: dict[str, Any]) -> str:
         for s in report["sensitivity"]:
             lines.append(f"| {s['term']} | " + " | ".join(f"{s['ate_p'][n]:.3f}" for n in base) + " | "
                          + " | ".join(f"{s['ratio'][n]:.2f}" for n in base if n != "tio_former") + " |")
+        spreads = []
+        for n in base:
+            untouched = [s["ate_p"][n] for s in report["sensitivity"] if s["term"] in TERMS
+                         and not set(TERMS[s["term"]]) & BASELINE_INPUTS.get(n, set(TERMS[s["term"]]))]
+            if untouched:
+                vals = [nominal[n]["ate_p"], *untouched]
+                spreads.append(f"{n} {min(vals):.3f}-{max(vals):.3f} m over {len(untouched)} such terms")
+        if spreads:
+            lines += ["", "A term that leaves a baseline's inputs as they are (the ToF terms for imu_only, the IMU "
+                      "terms for tof_only) still moves its ATE: each test set draws its random numbers in another "
+                      "order. That spread is the table's resolution: " + "; ".join(spreads) + "."]
     return "\n".join(lines) + "\n"
