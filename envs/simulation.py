@@ -54,6 +54,15 @@ DYNAMICS = ("core", "pybullet")
 CONTACT_QUERY_MARGIN_M = 0.1
 
 
+def sensor_streams(seed: int | None) -> tuple[np.random.Generator, np.random.Generator]:
+    """The flight's two random streams from one seed: (IMU, vehicle and air; the ToF arrays'). The ToF model's draws
+    (per-flight errors, per-frame noise, detection, read-out jitter) never shift the others', so two flights that
+    differ in one ToF imperfection draw the same IMU noise, rotor spread and air (the calibration report's
+    sensitivity table compares such flights: tio_gym.calibration)."""
+    main, tof = np.random.SeedSequence(seed).spawn(2)
+    return np.random.default_rng(main), np.random.default_rng(tof)
+
+
 class SealedTruth:
     """Stands in for the truth passed to an onboard controller (`reset(controller_sees_truth=False)`):
     reading any attribute raises, so a controller that peeks at the truth fails loudly."""
@@ -181,7 +190,7 @@ class Simulation:
             reach = float(np.linalg.norm(cfg.quad.collision_half_extents_m)) + CONTACT_QUERY_MARGIN_M
             self._near_lo = np.array([b.lo for b in self.scene.boxes]) - reach
             self._near_hi = np.array([b.hi for b in self.scene.boxes]) + reach
-        self.rng = np.random.default_rng(seed)
+        self.rng, self.tof_rng = sensor_streams(seed)
         self._state: QuadState | None = None
         self.log = StreamLog()
         self._step = 0
@@ -225,7 +234,7 @@ class Simulation:
         at t = 0). The IMU samples of that still period are kept in `rest_imu`. With
         `controller_sees_truth=False` the controller gets a SealedTruth instead of the true state."""
         if seed is not None:
-            self.rng = np.random.default_rng(seed)
+            self.rng, self.tof_rng = sensor_streams(seed)
         pos = np.asarray(pos, dtype=np.float64)
         if pos.shape != (3,) or not np.all(np.isfinite(pos)):
             raise ValueError(f"reset position must be 3 finite numbers, got {pos!r}")
@@ -237,7 +246,7 @@ class Simulation:
         # spread and the air, and a flight stack calibrates on a still drone.
         self._hold = (pos.tolist(), start_quat.tolist())
         self.imu.reset(self.rng)
-        self.tof.reset(self.rng)
+        self.tof.reset(self.tof_rng)
         self.quad.vary(self.rng)
         self.quad.air_velocity = (0.0, 0.0, 0.0) if self.config.air.still else self.air.reset(self.rng)
         if self.core is not None:
@@ -439,7 +448,7 @@ class Simulation:
             rows = poses[view_steps - cfg.steps_per_frame + n_steps - 1]
             pos, quat = rows[:, :3].copy(), rows[:, 3:].copy()
             view_t = self.time + (view_steps - cfg.steps_per_frame) / cfg.physics_hz
-        range_mm, status = self.tof.capture(self.client, self.scene, pos, quat, self.rng,
+        range_mm, status = self.tof.capture(self.client, self.scene, pos, quat, self.tof_rng,
                                             ignore_body=self.quad.body_id, t_s=self.time)
         return Frame(index=self._frame, t=self.time, range_mm=range_mm, status=status,
                      imu=self._imu_window(), truth=truth, view_t=view_t, crashed=self.crashed)
@@ -480,7 +489,7 @@ class Simulation:
             pos = np.stack([view_poses[k][0] for k in view_steps])
             quat = np.stack([view_poses[k][1] for k in view_steps])
             view_t = self.time + (view_steps - cfg.steps_per_frame) / cfg.physics_hz
-        range_mm, status = self.tof.capture(self.client, self.scene, pos, quat, self.rng,
+        range_mm, status = self.tof.capture(self.client, self.scene, pos, quat, self.tof_rng,
                                             ignore_body=self.quad.body_id, t_s=self.time)
         return Frame(index=self._frame, t=self.time, range_mm=range_mm, status=status,
                      imu=self._imu_window(), truth=truth, view_t=view_t, crashed=self.crashed)
@@ -498,7 +507,7 @@ class Simulation:
         offsets = self.tof.view_time_offsets_s - self.tof.view_time_offsets_s[-1]
         latency = tof.latency_s
         if tof.latency_jitter_s > 0.0:
-            latency = max(0.0, latency + tof.latency_jitter_s * float(np.clip(self.rng.standard_normal(), -3, 3)))
+            latency = max(0.0, latency + tof.latency_jitter_s * float(np.clip(self.tof_rng.standard_normal(), -3, 3)))
         steps = self.config.steps_per_frame + np.round((offsets - latency) * self.config.physics_hz).astype(int)
         return np.maximum(steps, 1)
 

@@ -283,3 +283,21 @@ def test_an_env_flown_into_the_scene_crashes_at_the_same_step_on_the_core(monkey
         monkeypatch.undo()
     assert outcome["pybullet"][1]  # it did crash
     assert outcome["core"] == outcome["pybullet"]
+
+
+@pytest.mark.parametrize("term", ["detection", "tof_noise", "timing"])
+def test_a_tof_imperfection_turned_off_leaves_the_imu_vehicle_and_air_draws_as_they_were(term):
+    # The ToF arrays draw from their own stream (envs.simulation.sensor_streams): the calibration report's
+    # sensitivity table compares flights that differ in one term and nothing else.
+    logs = {}
+    for realism in ("flight", f"flight-{term}"):
+        cfg = sim_config(realism)
+        control = _hover_on_truth(cfg, START, vel=np.array([0.3, 0.1, 0.0]))
+        with Simulation("empty_room", 0, cfg) as sim:
+            frames = [sim.reset(START, 0.3, control, seed=5, record=True)]
+            frames += [sim.step_frame(control) for _ in range(8)]
+            logs[realism] = (sim.log.arrays(), frames)
+    (on, frames_on), (off, frames_off) = logs.values()
+    for key in ("t", "pos", "acc", "gyro", "quat"):
+        np.testing.assert_array_equal(on[key], off[key])
+    assert any(not np.array_equal(a.range_mm, b.range_mm) for a, b in zip(frames_on, frames_off))  # the term acts

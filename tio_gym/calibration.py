@@ -213,7 +213,8 @@ def markdown(report: dict[str, Any]) -> str:
                 vals = [nominal[n]["ate_p"], *untouched]
                 spreads.append(f"{n} {min(vals):.3f}-{max(vals):.3f} m over {len(untouched)} such terms")
         if spreads:
-            lines += ["", "A term that leaves a baseline's inputs as they are (the ToF terms for imu_only, the IMU "
-                      "terms for tof_only) still moves its ATE: each test set draws its random numbers in another "
-                      "order. That spread is the table's resolution: " + "; ".join(spreads) + "."]
+            lines += ["", "A baseline's ATE over the terms that leave its inputs as they are (the ToF terms for "
+                      "imu_only, the IMU terms for tof_only) moves only with the random draws of its test sets "
+                      "(envs.simulation.sensor_streams keeps a ToF term's draws apart from the IMU's); that spread is "
+                      "the table's resolution: " + "; ".join(spreads) + "."]
     return "\n".join(lines) + "\n"
