@@ -14,7 +14,8 @@ from typing import Any
 
 from envs.degradation import PIXEL_LOSS_MODES, VIEW_LOSS_MODES, parse_degradation
 from envs.scenes import SCENE_NAMES
-from envs.state_source import DEFAULT_ESTIMATOR_ROTATION, ESTIMATOR_ROTATIONS, ESTIMATOR_RUNTIMES
+from envs.state_source import (DEFAULT_ESTIMATOR_ROTATION, DEFAULT_ESTIMATOR_RUNTIME, ESTIMATOR_ROTATIONS,
+                                ESTIMATOR_RUNTIMES)
 from estimator.checkpoint import CHECKPOINT_DIR
 from tio_gym.training import VARIANTS
 
@@ -83,7 +84,7 @@ class StressConfig:
     closed_references: tuple[str, ...] = REFERENCE_SOURCES
     closed_max_steps: int | None = None
     closed_reference_shaping: bool = True
-    closed_runtime: str = "onnx"
+    closed_runtime: str = DEFAULT_ESTIMATOR_RUNTIME
     closed_rotation: str = DEFAULT_ESTIMATOR_ROTATION
     attention_variant: str = "tio_former"
     closed_realism: str = "datasheet"
