@@ -185,7 +185,7 @@ def test_closed_cells_fly_the_loop_their_config_names(dataset, checkpoints, monk
         with pytest.raises(Stop):
             run_cell((estimator_cell, config))
     assert [(f.action.reference_shaping, f.estimator_runtime, f.estimator_rotation) for f in seen] == [
-        (False, "torch", "model"), (True, "onnx", "gyro")]
+        (False, "torch", "model"), (True, "auto", "gyro")]  # the defaults: shaped, the envs' runtime and rotation
 
 
 @pytest.mark.parametrize("extra, message", [
