@@ -254,14 +254,14 @@ def test_fly_cli_writes_results_table_and_plots(tmp_path):
 
 def test_fly_max_tilt_bounds_how_hard_the_onboard_loop_banks(tmp_path):
     base = FlyConfig("tio_gym/Waypoints-v0", "waypoint", "ground_truth", 1, max_episode_steps=150,
-                     task_params=SHORT_COURSE, plots=0, seed=3)
+                     task_params=SHORT_COURSE, plots=0, seed=5)
     free = fly(dataclasses.replace(base, out_dir=tmp_path / "a", reference_shaping=False),
                progress=False)["episodes"][0]
     held = fly(dataclasses.replace(base, out_dir=tmp_path / "b", max_tilt_deg=6.0, reference_shaping=False),
                progress=False)["episodes"][0]
     # the follower's default: shaped
     shaped = fly(dataclasses.replace(base, out_dir=tmp_path / "d"), progress=False)["episodes"][0]
-    assert free["max_tilt_deg"] > 15.0  # the default 35 deg limit lets the cascade bank hard
+    assert free["max_tilt_deg"] > 15.0 > held["max_tilt_deg"] + 5.0  # the default 35 deg limit lets it bank hard
     # The limit bounds the commanded thrust direction; the attitude loop overshoots it by a few degrees.
     assert held["max_tilt_deg"] < 12.0 and held["success"]  # a gentler flight still reaches the course
     assert shaped["max_tilt_deg"] < 12.0 and shaped["success"]  # so does a shaped one
@@ -298,11 +298,11 @@ def test_fly_explore_on_the_estimator_reports_coverage_and_a_nonzero_ate(tmp_pat
 
 def test_fly_starts_an_episode_after_a_crash_uncrashed(tmp_path):
     # IMU dead reckoning with its velocity held over each frame (no onboard filter) drifts into the wall in
-    # episode 0 (seed 0, empty room); episode 1 must start clean.
+    # episode 0 (seed 4, empty room); episode 1 must start clean.
     from envs.onboard import VelocityFilterConfig
 
     res = fly(FlyConfig("tio_gym/Waypoints-v0", "waypoint", "imu_only", 2, out_dir=tmp_path, max_episode_steps=40,
-                        plots=0, velocity_filter=VelocityFilterConfig(imu_propagation=False)), progress=False)
+                        plots=0, seed=4, velocity_filter=VelocityFilterConfig(imu_propagation=False)), progress=False)
     first, second = res["episodes"]
     assert first["crashed"] and second["steps"] > 1
 
