@@ -66,6 +66,13 @@ def _float32(model: TIOFormer, runtime: str) -> None:
         raise ValueError(f"the {runtime} runtime needs a float32 model, got {dtype}; runtime='torch' runs any dtype")
 
 
+def _on_cpu(model: TIOFormer, runtime: str) -> None:
+    device = next(model.parameters()).device
+    if device.type != "cpu":
+        raise ValueError(f"the {runtime} runtime runs on the CPU, the model is on {device}; move the model there or "
+                         "use runtime='torch'")
+
+
 def _batch(batch_size: int) -> int:
     if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size={batch_size!r}: expected an integer >= 1")
@@ -167,10 +174,7 @@ class OnnxStep(_TracedStep):
 
         from .onnx_cache import onnx_session
 
-        device = next(model.parameters()).device
-        if device.type != "cpu":
-            raise ValueError(f"the onnx runtime runs on the CPU, the model is on {device}; move the model there or "
-                             "use runtime='torch'")
+        _on_cpu(model, self.runtime)
         self._host(model, batch_size)
         self.session = onnx_session(model, self.batch_size, frame=True)
         # Every input and output is bound once to a host array of the graph's fixed shape (IOBinding): the host
@@ -217,10 +221,7 @@ class NumbaStep(_TracedStep):
     def __init__(self, model: TIOFormer, batch_size: int):
         from .network_kernel import NetworkKernel
 
-        device = next(model.parameters()).device
-        if device.type != "cpu":
-            raise ValueError(f"the numba runtime runs on the CPU, the model is on {device}; move the model there or "
-                             "use runtime='torch'")
+        _on_cpu(model, self.runtime)
         self._host(model, batch_size)
         self.kernel = NetworkKernel(model.eval())
         self._kv_names = tuple(n for n in self.names if n.startswith("kv_"))

@@ -177,7 +177,6 @@ class StreamingOdometry:
         if rotation not in ROTATIONS:
             raise ValueError(f"rotation={rotation!r}; expected one of {ROTATIONS}")
         self.model = model.eval()
-        self.runtime = runtime
         self.rotation = rotation
         self.num_envs = b = int(num_envs)
         self._pos = np.zeros((b, 3))
@@ -194,7 +193,11 @@ class StreamingOdometry:
         self._offset64 = np.zeros((b, IMU_AT_REST.size))
         self._all_calibrated = False
         self.model_step: ModelStep = model_step(self.model, b, runtime)
-        self.runtime = self.model_step.runtime  # "auto" resolved (estimator.runtimes.fastest_runtime)
+
+    @property
+    def runtime(self) -> str:
+        """The runtime the model step runs in ("auto" resolved: estimator.runtimes.fastest_runtime)."""
+        return self.model_step.runtime
 
     def _sync_offsets(self) -> None:
         """Refresh the host-side mirrors of _imu_offset and _calibrated after they change."""
