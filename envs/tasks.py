@@ -136,6 +136,7 @@ class WaypointsTask(Task):
         c = self.config
         points, last = [], np.array(start, dtype=np.float64)
         for _ in range(c.count):
+            drawn = []
             for _attempt in range(20):
                 cand = scene.sample_free(rng, c.margin_m, n=64, z_range=c.z_range_m)
                 d = np.linalg.norm(cand - last, axis=1)
@@ -144,13 +145,26 @@ class WaypointsTask(Task):
                 if idx:
                     last = cand[idx[0]]
                     break
+                drawn.append(cand)
             else:
-                raise ValueError(f"scene {scene.name!r}: found no free waypoint {c.min_leg_m}-{c.max_leg_m} m from "
-                                 f"{last.round(2).tolist()} with margin {c.margin_m} m")
+                last = self._nearest_leg(scene, last, np.concatenate(drawn))
             points.append(last)
         self.waypoints = np.stack(points)
         self.index = 0
         self._dist = float(np.linalg.norm(start - self.waypoints[0]))
+
+    def _nearest_leg(self, scene: Scene, last: np.ndarray, cand: np.ndarray) -> np.ndarray:
+        """The drawn free point joined to `last` by a free straight leg whose length is nearest the leg band
+        (a start in a corner or behind furniture can have no leg inside it), and at least twice the reach
+        radius long; ValueError naming the scene and the point where no drawn point is reachable at all."""
+        c = self.config
+        d = np.linalg.norm(cand - last, axis=1)
+        off_band = np.abs(d - np.clip(d, c.min_leg_m, c.max_leg_m))
+        for i in np.argsort(off_band, kind="stable"):
+            if d[i] >= 2.0 * REACH_RADIUS_M and scene.segment_free(last, cand[i], c.margin_m):
+                return cand[i]
+        raise ValueError(f"scene {scene.name!r}: found no free waypoint joined by a free leg to "
+                         f"{last.round(2).tolist()} with margin {c.margin_m} m")
 
     def target(self, est_pos: np.ndarray) -> np.ndarray:
         return self.waypoints[min(self.index, len(self.waypoints) - 1)]

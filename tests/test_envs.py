@@ -245,6 +245,26 @@ def test_waypoints_are_free_space_chains_reached_on_true_error():
     assert info["waypoint_index"] == 1 and r1 > 10 and not done
 
 
+def test_a_start_with_no_leg_in_the_band_gets_the_nearest_free_leg_and_an_enclosed_one_a_clear_error():
+    from types import SimpleNamespace
+
+    from envs.tasks import REACH_RADIUS_M, WaypointsConfig
+
+    env = make_env(WaypointsEnv, "ground_truth")
+    env.reset(seed=4)
+    scene, start = env.flights.scene, env.flights.frames[0].truth.pos
+    task = WaypointsTask(WaypointsConfig(min_leg_m=40.0, max_leg_m=50.0))  # longer than the room
+    task.reset(np.random.default_rng(0), scene, start, start)
+    chain = np.vstack([start, task.waypoints])
+    legs = np.linalg.norm(np.diff(chain, axis=0), axis=1)
+    assert task.waypoints.shape == (4, 3) and np.all(legs >= 2 * REACH_RADIUS_M) and np.all(legs < 40.0)
+    assert all(scene.segment_free(a, b, 0.4) for a, b in zip(chain[:-1], chain[1:]))
+    walled_in = SimpleNamespace(name="cell", sample_free=scene.sample_free, segment_free=lambda *a: False)
+    with pytest.raises(ValueError, match="cell.*no free waypoint joined by a free leg"):
+        WaypointsTask().reset(np.random.default_rng(0), walled_in, start, start)
+    env.close()
+
+
 def test_starts_targets_and_waypoints_lie_in_the_collectors_altitude_band():
     from envs.tasks import FLIGHT_BAND_M, HoverTask
 
