@@ -86,3 +86,17 @@ def test_the_page_gives_the_spread_of_a_baseline_over_the_terms_that_leave_its_i
     page = markdown({"realism": "flight", "date": "d", "machine": "m", "command": "c", "mean_segment_m": 5.5,
                      "rows": rows, "sensitivity": sens})
     assert "imu_only 0.850-0.950 m over 2 such terms" in page  # air reaches the IMU: not in the spread
+
+
+def test_the_page_sets_the_imu_only_drift_beside_the_papers_inertial_learners():
+    from tio_gym.calibration import markdown
+
+    row = dict(ratio_aligned=1.0, endpoint_share=0.7, endpoint_share_aligned=0.4, paper_endpoint_share=None,
+               paper_ate_p=None, paper_ratio=None, target=None)
+    rows = [dict(row, variant="tio_former", ate_p=0.2, ate_p_aligned=0.1, edr_pct=5.0, ratio=1.0),
+            dict(row, variant="imu_only", ate_p=0.8, ate_p_aligned=0.3, edr_pct=20.0, ratio=4.0, ratio_aligned=3.0)]
+    page = markdown({"realism": "flight", "date": "d", "machine": "m", "command": "c", "mean_segment_m": 5.5,
+                     "rows": rows, "sensitivity": []})
+    assert "| imu_only, here | 0.800 (0.300 aligned) | 20.00 | 4.00 (3.00 aligned) | 4.00 |" in page
+    assert f"| AirIO, paper | 0.351 | 24.49 | {0.351 / 0.118:.2f} | {24.49 / 7.18:.2f} |" in page
+    assert f"| IMU-only ablation, paper | 0.816 | 39.48 | {0.816 / 0.118:.2f} | {39.48 / 7.18:.2f} |" in page

@@ -32,6 +32,9 @@ PAPER = {
     "naive": (0.462, 28.46), "concat": (0.128, 7.82), "memoryless": (0.525, 32.04),
     "single_frame": (0.306, 14.29), "down_only": (0.937, 47.52), "lateral_only": (0.129, 7.29),
 }
+# ATE_p [m] and EDR [%] of the paper's learned inertial odometry baselines on the same real flights (Table I,
+# mean over three seeds): how much motion the real drone's IMU carries for a learner built for it.
+PAPER_IMU_LEARNERS = {"AirIO": (0.351, 24.49), "TLIO": (1.084, 57.46)}
 # The calibration's targets: each sensor-only baseline's ATE as a multiple of the TIO-Former's (issue card).
 TARGET_RATIOS = {"imu_only": (5.0, 9.0), "tof_only": (1.1, 1.6)}
 SENSITIVITY_BASELINES = ("tio_former", "imu_only", "tof_only")
@@ -183,6 +186,24 @@ def markdown(report: dict[str, Any]) -> str:
         lines.append(f"| {r['variant']} | {r['ate_p']:.3f} | {r['edr_pct']:.2f} | {r['ratio']:.2f} | "
                      f"{r['ate_p_aligned']:.3f} | {r['ratio_aligned']:.2f} | "
                      f"{_fmt(r['paper_ate_p'])} | {_fmt(r['paper_ratio'], '.2f')} | {target} |")
+    rows = {r["variant"]: r for r in report["rows"]}
+    if "tio_former" in rows and "imu_only" in rows:
+        tio_ate, tio_edr = PAPER["tio_former"]
+        ours = rows["imu_only"]
+        lines += ["", "## The IMU side against the real IMU's information", "",
+                  "EDR needs no alignment, so it compares with the paper's figures directly. The paper's "
+                  "IMU-only ablation is one learner on the real IMU; its inertial baselines (Table I) are others, "
+                  "on the same flights. The one built for drones, AirIO, drifts less than the ablation: the real "
+                  "IMU carries at least AirIO's share of the motion.", "",
+                  "| IMU-only learner | ATE_p (m) | EDR (%) | x TIO-Former (ATE_p) | x TIO-Former (EDR) |",
+                  "| --- | --- | --- | --- | --- |",
+                  f"| imu_only, here | {ours['ate_p']:.3f} ({ours['ate_p_aligned']:.3f} aligned) | "
+                  f"{ours['edr_pct']:.2f} | {ours['ratio']:.2f} ({ours['ratio_aligned']:.2f} aligned) | "
+                  f"{ours['edr_pct'] / rows['tio_former']['edr_pct']:.2f} |",
+                  f"| IMU-only ablation, paper | {PAPER['imu_only'][0]:.3f} | {PAPER['imu_only'][1]:.2f} | "
+                  f"{PAPER['imu_only'][0] / tio_ate:.2f} | {PAPER['imu_only'][1] / tio_edr:.2f} |"]
+        for name, (ate, edr) in PAPER_IMU_LEARNERS.items():
+            lines.append(f"| {name}, paper | {ate:.3f} | {edr:.2f} | {ate / tio_ate:.2f} | {edr / tio_edr:.2f} |")
     lines += ["", "## Which ATE the paper reports", "",
               f"Each ATE as a share of the endpoint error (EDR x the mean segment length, "
               f"{report['mean_segment_m']:.2f} m here; the paper's 4-7 m protocol gives about the same). An "
