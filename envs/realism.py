@@ -4,8 +4,8 @@ Two presets, each a complete `SimConfig`:
 
 - `datasheet`: the sensor models read straight off the datasheets. The ToF's +-5 % ranging accuracy
   (ST DS13754) is independent noise in every frame, the IMU has the BMI088's white noise and biases at
-  rest, the rotor drag is exact and the air still. Kept for comparison and for the checkpoints trained on it.
-- `flight`: the drone as it flies. The ToF error is split as ST defines ranging error, into accuracy (a
+  rest, the rotor drag is exact and the air still. Kept for comparison; `SimConfig()`'s own fields.
+- `flight` (the default, DEFAULT_REALISM): the drone as it flies. The ToF error is split as ST defines ranging error, into accuracy (a
   systematic part: offsets, range-proportional bias and warm-up drift, fixed over a flight) and
   repeatability (a temporal part growing with range and falling with the return signal); returns near the
   detection limit flicker; each sensor sits slightly misaligned and the six are polled in turn with a
@@ -35,7 +35,7 @@ from envs.simulation import SimConfig
 from envs.tof import ToFConfig
 
 REALISM_PRESETS = ("datasheet", "flight")
-DEFAULT_REALISM = "datasheet"
+DEFAULT_REALISM = "flight"
 
 # -- flight: ToF (VL53L5CX / TOFSense-M class) -----------------------------------------------------------
 FLIGHT_TOF = dict(

@@ -18,8 +18,10 @@ from .model import TIOFormer, TIOFormerConfig
 FORMAT = "tio-gym/tio_former"
 VERSION = 1
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
-# The shipped tio_former.pt: the paper's model, fed IMU windows calibrated at rest (estimator.imu_calibration).
-PRETRAINED_CONFIG = TIOFormerConfig(imu_calibration="at_rest")
+# The shipped tio_former.pt, the `flight` recipe's (tio_gym/recipes.py): the paper's model fed IMU windows
+# calibrated at rest (estimator.imu_calibration), a value projection per view, and the gated range-flow
+# geometry path (estimator/range_flow.py).
+PRETRAINED_CONFIG = TIOFormerConfig(imu_calibration="at_rest", view_values="per_view", geometry="range_flow_gated")
 _PLAIN = (str, int, float, bool, type(None))
 
 

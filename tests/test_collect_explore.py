@@ -8,7 +8,7 @@ import pytest
 
 from tio_gym.cli import main
 from tio_gym.collect import FlightJob, fly
-from envs.simulation import SimConfig
+from envs.realism import DEFAULT_REALISM, sim_config
 from tio_gym.dataset import imu_windows, read_manifest, read_sequence
 
 
@@ -41,7 +41,7 @@ def test_an_explore_flight_is_recorded_in_the_dataset_format(explore_file):
 
 
 def test_an_explore_flight_is_reproducible(explore_file):
-    again = fly(FlightJob("office", "explore", 3, 4.0), SimConfig())
+    again = fly(FlightJob("office", "explore", 3, 4.0), sim_config(DEFAULT_REALISM))  # collect's default
     rec = read_sequence(explore_file)
     assert np.array_equal(again.range_mm, rec.range_mm)
     assert np.array_equal(again.frame_pos, rec.frame_pos)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from envs.simulation import SimConfig
+from envs.realism import DEFAULT_REALISM, sim_config
 from policies.rl import PolicyFlight, load_policy, write_policy_flight
 from tio_gym.cli import main
 from tio_gym.collect import FlightJob, plan_jobs, policy_env_id, rng_seed
@@ -61,7 +61,7 @@ def test_the_recorded_flight_is_the_policy_flown_with_its_sidecar(policy, policy
     paths = []
     for flight_config in (FLIGHT.flight_config(), PolicyFlight().flight_config()):
         env = make_env("tio_gym/Waypoints-v0", scene="office", state_source="ground_truth", max_episode_steps=30,
-                       scene_seed=4, sim_config=SimConfig(), flight_config=flight_config)
+                       scene_seed=4, sim_config=sim_config(DEFAULT_REALISM), flight_config=flight_config)
         try:
             paths.append(fly_episode(env, model, rng_seed(job, 0), "waypoints")["gt"])
         finally:

@@ -133,7 +133,10 @@ def test_gyro_rotation_holds_the_heading_of_a_turning_flight_to_the_calibrated_g
 
     errors = {}
     for rotation in ("model", "gyro"):
-        env = make_env(HoverEnv, "estimator", flight_config=FlightConfig(diverge_m=50.0, estimator_rotation=rotation))
+        # The datasheet gyro: its at-rest offset is all of its error but the noise (the flight preset adds scale
+        # and temperature errors that the offset read at rest does not hold).
+        env = make_env(HoverEnv, "estimator", flight_config=FlightConfig(diverge_m=50.0, estimator_rotation=rotation),
+                       realism="datasheet")
         env.reset(seed=2)
         for _ in range(30):  # 2 s turning at up to 0.8 rad/s (the untrained model's own rotation is noise)
             *_, info = env.step(np.array([0.0, 0.0, 0.0, 0.8], dtype=np.float32))

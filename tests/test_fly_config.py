@@ -5,6 +5,7 @@ import dataclasses
 import pytest
 
 from envs.onboard import ActionConfig, VelocityFilterConfig
+from envs.realism import DEFAULT_REALISM
 from envs.state_source import DEFAULT_ESTIMATOR_ROTATION, DEFAULT_ESTIMATOR_RUNTIME
 from tio_gym.cli import build_parser
 from tio_gym.commands import fly_config
@@ -31,7 +32,7 @@ def test_the_cli_builds_the_config_a_python_user_passes(tmp_path):
     assert fly_config(build_parser().parse_args(argv)) == FlyConfig(
         WAYPOINTS, "waypoint", scene="office", episodes=3, seed=7, max_tilt_deg=20.0, max_speed_mps=0.4,
         velocity_filter=VelocityFilterConfig(imu_propagation=False), reference_shaping=False,
-        task_params={"count": 2}, plots=0, out_dir=str(tmp_path), realism="datasheet")
+        task_params={"count": 2}, plots=0, out_dir=str(tmp_path), realism=DEFAULT_REALISM)
 
 
 @pytest.mark.parametrize("field, value, message", [

@@ -115,7 +115,9 @@ def test_in_the_env_the_offset_read_at_rest_is_the_simulated_imus_turn_on_bias()
 
     torch.manual_seed(0)
     model = TIOFormer(TIOFormerConfig(**SMALL, imu_calibration="at_rest")).eval()
-    env = HoverEnv(state_source="estimator", model=model)
+    # The datasheet IMU: its offset at rest is the turn-on bias alone (the flight preset's scale and cross-axis
+    # errors add their reading of gravity to it).
+    env = HoverEnv(state_source="estimator", model=model, realism="datasheet")
     for seed in (0, 1):
         env.reset(seed=seed)
         env.step(np.zeros(4, dtype=np.float32))

@@ -11,9 +11,10 @@ from estimator.checkpoint import CHECKPOINT_DIR, PRETRAINED_CONFIG
 def test_shipped_checkpoint_loads_with_the_default_architecture_on_calibrated_imu():
     model = load_pretrained()
     assert model.config == PRETRAINED_CONFIG
-    assert PRETRAINED_CONFIG == TIOFormerConfig(imu_calibration="at_rest")
+    assert PRETRAINED_CONFIG == TIOFormerConfig(imu_calibration="at_rest", view_values="per_view",
+                                                geometry="range_flow_gated")
     assert not model.training
-    assert abs(model.num_parameters() - 1.117e6) / 1.117e6 < 0.1
+    assert abs(model.num_parameters() - 1.252e6) / 1.252e6 < 0.1
 
 
 def test_shipped_checkpoint_streams_a_hovering_frame_without_drifting_far():

@@ -9,6 +9,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from envs.realism import DEFAULT_REALISM
 from estimator.constants import GRAVITY_MPS2
 
 
@@ -47,7 +48,7 @@ def _timed_flight(scene: str, flight_s: float, seed: int, realism: str) -> tuple
 
 
 def sim_realtime_factor(scene: str = "office", flight_s: float = 120.0, seed: int = 0,
-                        realism: str = "datasheet") -> Figure:
+                        realism: str = DEFAULT_REALISM) -> Figure:
     """Flight time / wall time of one simulation on one core, all sensors on, flying a random trajectory."""
     flight, wall = _timed_flight(scene, flight_s, seed, realism)
     rtf = flight / wall
@@ -316,7 +317,7 @@ def _env_steps_per_s(make: Callable[[], Any], steps: int, batch: int) -> float:
     return steps * batch / wall
 
 
-def env_realtime_factor(steps: int = 300, realism: str = "datasheet") -> list[Figure]:
+def env_realtime_factor(steps: int = 300, realism: str = DEFAULT_REALISM) -> list[Figure]:
     """Hover env steps on one core as a real-time factor (one step = 1/15 s of flight), ground truth and
     with the estimator in the loop; and the vector env with N = 8 against 8 separate envs (all under
     `realism`, envs.realism)."""
@@ -453,7 +454,7 @@ def _first_flight_s(cache_dir: str) -> float:
     return float(out.stdout.strip().splitlines()[-1])
 
 
-def flight_core_cost(realism: str = "datasheet", rounds: int = 2, flight_s: float = 30.0, steps: int = 300
+def flight_core_cost(realism: str = DEFAULT_REALISM, rounds: int = 2, flight_s: float = 30.0, steps: int = 300
                      ) -> list[Figure]:
     """The compiled flight core (envs.flight_core) beside its oracle, the pybullet-integrated dynamics
     (Simulation(dynamics="pybullet")), in interleaved rounds on the same minutes (best round each): the simulator
@@ -602,7 +603,7 @@ def ppo_throughput(steps: int = 6144, n_envs: int = 8, workers: tuple[int, ...] 
     return figures
 
 
-def peer_realtime_factors(realism: str = "datasheet") -> list[Figure]:
+def peer_realtime_factors(realism: str = DEFAULT_REALISM) -> list[Figure]:
     """The envs' real-time factors beside PyFlyt's QuadX-Waypoints-v4 in the same run (tio_gym.peers)."""
     from tio_gym.peers import realtime_factors
 

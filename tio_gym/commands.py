@@ -177,14 +177,14 @@ def _backend_args(p: argparse.ArgumentParser) -> None:
 @command("collect", "record flights flown on ground truth into a dataset folder (HDF5 + manifest.json)",
          _collect_args)
 def collect_cmd(args: argparse.Namespace) -> dict[str, Any]:
-    from envs.realism import sim_config
+    from envs.realism import DEFAULT_REALISM, sim_config
     from tio_gym.collect import PRESETS, collect, plan_jobs
 
     if args.preset:
         if args.scene or args.trajectory:
             raise ValueError(f"--preset {args.preset} fixes the scenes and trajectories; drop --scene/--trajectory")
         jobs = PRESETS[args.preset](args.seed)
-        suffix = ("" if args.realism == "datasheet" else "-" + args.realism.replace(":", "x")) \
+        suffix = ("" if args.realism == DEFAULT_REALISM else "-" + args.realism.replace(":", "x")) \
             + ("-nonoise" if args.no_noise else "") + (f"-{args.split}" if args.split else "")
         out = args.out if args.out != "runs/collect" else f"data/{args.preset}{suffix}"
     else:

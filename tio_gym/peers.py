@@ -23,6 +23,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from envs.realism import DEFAULT_REALISM
 from estimator.constants import FRAME_DT_S
 from tio_gym.bench import Figure
 
@@ -107,7 +108,7 @@ def _pyflyt(flight_mode: int) -> Any:
 
 
 def realtime_factors(steps: int = 300, rounds: int = 3, scene: str = "office", workers: int = 2,
-                     realism: str = "datasheet") -> list[Figure]:
+                     realism: str = DEFAULT_REALISM) -> list[Figure]:
     """Real-time factors of the Waypoints env on ground truth and with the estimator (the default runtime), the
     vector env of 8 with the estimator in this process and over `workers` processes, each beside PyFlyt's
     QuadX-Waypoints-v4 timed in the same rounds (module docstring); `steps` steps per env and round (the vector

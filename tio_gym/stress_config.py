@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from envs.degradation import PIXEL_LOSS_MODES, VIEW_LOSS_MODES, parse_degradation
+from envs.realism import DEFAULT_REALISM
 from envs.scenes import SCENE_NAMES
 from envs.state_source import (DEFAULT_ESTIMATOR_ROTATION, DEFAULT_ESTIMATOR_RUNTIME, ESTIMATOR_ROTATIONS,
                                 ESTIMATOR_RUNTIMES)
@@ -87,7 +88,7 @@ class StressConfig:
     closed_runtime: str = DEFAULT_ESTIMATOR_RUNTIME
     closed_rotation: str = DEFAULT_ESTIMATOR_ROTATION
     attention_variant: str = "tio_former"
-    closed_realism: str = "datasheet"
+    closed_realism: str = DEFAULT_REALISM
     sensor_data: tuple[str, ...] = ()
     sensor_variants: tuple[str, ...] = ("tio_former",)
 
