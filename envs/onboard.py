@@ -35,8 +35,9 @@ Actions are four numbers in [-1, 1]:
   the controller as setpoint and feed-forward. Unshaped, a step in the command banks the drone at up to
   2 rad/s within a frame, far outside the flights the estimator learnt from (the collector's trajectories:
   acceleration under 1.5 m/s^2, body rates under 0.4 rad/s); shaped, a full-scale step banks at about
-  0.4 rad/s. It is off by default: the shipped PPO policies and the reactive explorer were tuned on the
-  unshaped loop and crash more often through its lag (`policies/pretrained/POLICY_CARD.md`).
+  0.4 rad/s. It is off by default: the shipped ground-truth PPO policy and the reactive explorer fly the
+  unshaped loop; `tio-gym fly` shapes the waypoint follower, and a policy trained shaped carries it in its
+  sidecar (`policies/pretrained/POLICY_CARD.md`).
 - ``position`` mode: (dx, dy, dz, dyaw), a setpoint offset from the estimated pose in its heading
   frame, scaled by pos_step_m and yaw_step_rad, fixed over the frame.
 """

@@ -49,11 +49,13 @@ from policies.waypoint import OBS_QUAT, OBS_TARGET, as_batch, flights_of
 FRONT, RIGHT, BACK, DOWN, LEFT, UP = (VIEW_NAMES.index(n) for n in ("front", "right", "back", "down", "left", "up"))
 
 
-# The onboard velocity filter the explorer flies an estimate with: the gains its settings were tuned on
-# (source_gain 0.15, drag_gain 0.5). Unshaped, it turns harder than the waypoint follower and leans on the drag
-# reading: on the datasheet preset, office and meeting room, seeds 100-104, it succeeds in 80 % and 80 % of the
-# episodes with these gains and in 40 % and 60 % with the loop's default drag_gain 0.2.
-VELOCITY_FILTER = VelocityFilterConfig(source_gain=0.15, drag_gain=0.5)
+# The onboard velocity filter the explorer flies an estimate with (source_gain 0.2, drag_gain 0.1): unshaped, it
+# turns harder than the waypoint follower, and on the flight preset the drag reading carries the per-flight drag
+# spread and the moving air. Chosen on the flight preset, office and meeting room, seeds 100-104, 60 s episodes,
+# the shipped TIO-Former: full episodes without a failure in 60 % and 60 % with these gains, against 20 % and 40 %
+# with the loop's default (0.15, 0.2), 20 % and 80 % with (0.3, 0.1), 0 % and 60 % with (0.5, 0.1), 20 % and 40 %
+# holding the estimate's velocity (`tio-gym fly --env tio_gym/Explore-v0 --policy explore --velocity-filter S,D`).
+VELOCITY_FILTER = VelocityFilterConfig(source_gain=0.2, drag_gain=0.1)
 
 
 @dataclass(frozen=True)
