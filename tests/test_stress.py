@@ -249,3 +249,10 @@ def test_sensors_experiment_scores_each_sensor_model_against_the_training_one(da
     assert rows[0]["ate_ratio"] == pytest.approx(1.0)
     assert all(r["segments"] >= 1 and np.isfinite(r["ate_p"]) for r in rows)
     assert "| datasheet, no noise |" in (tmp_path / "out" / "report.md").read_text()
+
+
+def test_a_missing_checkpoint_names_the_recipe_command_that_makes_it(tmp_path):
+    config = StressConfig(data=str(tmp_path / "data"), checkpoints=str(tmp_path / "empty"))
+    with pytest.raises(FileNotFoundError, match=r"(\w+)\.pt is missing; make it with `tio-gym train-estimator "
+                                                r"--recipe flight --variant \1 --data data/flight data/flight_s500 "):
+        plan(config)

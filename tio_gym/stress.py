@@ -66,9 +66,15 @@ def checkpoint_path(config: StressConfig, variant: str) -> Path:
         data, note = config.data, ""
         if _lacks_train_split(config.data):  # e.g. a folder of `tio-gym import-bag`: test flights only
             data, note = "DATASET", f" on a dataset with a train split ({config.data} has none)"
+        from tio_gym.recipes import RECIPES
+
+        recipe = RECIPES["flight"]
+        recipe_data = " ".join(line.rsplit(" --out ", 1)[1] for line in recipe.collection)
         raise FileNotFoundError(
-            f"checkpoint {path} is missing; make it with `tio-gym train-estimator --data {data} "
-            f"--variant {variant} --ship`{note} (or point --checkpoints at a folder holding it)")
+            f"checkpoint {path} is missing; make it with `tio-gym train-estimator --recipe {recipe.name} --variant "
+            f"{variant} --data {recipe_data} --ship` (the shipped models' recipe, on its collections) or "
+            f"`tio-gym train-estimator --data {data} --variant {variant} --ship`{note} (or point --checkpoints at a "
+            f"folder holding it)")
     return path
 
 
