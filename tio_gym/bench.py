@@ -629,7 +629,7 @@ BENCHES: dict[str, Callable[[], Figure | list[Figure]]] = {
 
 def run(names: list[str] | None = None, realism: str | None = None) -> list[Figure]:
     """Run the named benchmarks (all by default) and return their figures; realism (envs.realism) is passed
-    to the simulator and env benchmarks (default: theirs, the datasheet preset)."""
+    to the simulator and env benchmarks (default: theirs, envs.realism.DEFAULT_REALISM)."""
     import inspect
 
     names = names or list(BENCHES)

@@ -289,7 +289,8 @@ def _bench_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only", nargs="+", choices=list(BENCHES), default=None,
                    help="run only these benchmarks (default: all)")
     p.add_argument("--realism", type=_realism, default=None,
-                   help="sensing realism of the simulator and env benchmarks (default: the datasheet preset)")
+                   help="sensing realism of the simulator and env benchmarks (default: the envs' default, "
+                        "envs.realism.DEFAULT_REALISM)")
 
 
 @command("bench", "speed and memory figures, each beside its target", _bench_args)
