@@ -5,10 +5,10 @@ Two presets, each a complete `SimConfig`:
 - `datasheet`: the sensor models read straight off the datasheets. The ToF's +-5 % ranging accuracy
   (ST DS13754) is independent noise in every frame, the IMU has the BMI088's white noise and biases at
   rest, the rotor drag is exact and the air still. Kept for comparison; `SimConfig()`'s own fields.
-- `flight` (the default, DEFAULT_REALISM): the drone as it flies. The ToF error is split as ST defines ranging error, into accuracy (a
-  systematic part: offsets, range-proportional bias and warm-up drift, fixed over a flight) and
-  repeatability (a temporal part growing with range and falling with the return signal); returns near the
-  detection limit flicker; each sensor sits slightly misaligned and the six are polled in turn with a
+- `flight` (the default, DEFAULT_REALISM): the drone as it flies. The ToF error is split as ST defines
+  ranging error, into accuracy (a systematic part: offsets, range-proportional bias and warm-up drift, fixed
+  over a flight) and repeatability (a temporal part growing with range and falling with the return signal);
+  returns near the detection limit flicker; each sensor sits slightly misaligned and the six are polled in turn with a
   read-out latency. The IMU adds rotor vibration through the Crazyflie firmware's filters, scale-factor,
   cross-axis and temperature errors and a lever arm; rotor drag and thrust vary per flight, and the drone
   flies through moving air.

@@ -45,8 +45,8 @@ _ARGUMENTS = """
     - `scene_seed` (0), `scene_params`: the scene's layout seed and builder parameters.
     - `task_params`: the task's config fields (envs.tasks), `flight_config`: envs.flights.FlightConfig,
       `sim_config`: envs.simulation.SimConfig.
-    - `realism`: the sensing realism, `"flight"` (default, the drone as it flies) or `"datasheet"`, optionally with an error
-      scale (`"flight:0.5"`; envs.realism); not with `sim_config`, which is a whole configuration already.
+    - `realism`: the sensing realism, `"flight"` (default, the drone as it flies) or `"datasheet"`, optionally
+      with an error scale (`"flight:0.5"`; envs.realism); not with `sim_config`, a whole configuration already.
 
     Seed with `reset(seed=...)`: it seeds the start pose, the task, the sensor noise and the degradations.
 """
