@@ -256,3 +256,21 @@ def test_a_missing_checkpoint_names_the_recipe_command_that_makes_it(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"(\w+)\.pt is missing; make it with `tio-gym train-estimator "
                                                 r"--recipe flight --variant \1 --data data/flight data/flight_s500 "):
         plan(config)
+
+
+def test_a_compared_variant_without_its_checkpoint_is_left_out_and_named(dataset, checkpoints, tmp_path):
+    import shutil
+
+    folder = tmp_path / "ckpts"
+    shutil.copytree(checkpoints, folder)
+    (folder / "no_aug.pt").unlink()
+    cfg = _config(dataset, folder, view_counts=(), closed_degradations=(), attention_variant="", seeds=(0,))
+    s = stress(cfg, tmp_path / "s", progress=False)
+    assert set(s["pixels"]) == {"tio_former", "concat", "concat_no_aug"}
+    assert list(s["run"]["left_out"]) == ["no_aug"]
+    assert "--recipe flight --variant no_aug" in s["run"]["left_out"]["no_aug"]
+    assert "Left out of its comparison, `no_aug`: checkpoint" in (tmp_path / "s" / "report.md").read_text()
+    for name in ("tio_former", "concat", "concat_no_aug"):
+        (folder / f"{name}.pt").unlink()
+    with pytest.raises(FileNotFoundError, match="tio_former.pt is missing"):
+        stress(cfg, tmp_path / "t", progress=False)

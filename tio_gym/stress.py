@@ -78,6 +78,33 @@ def checkpoint_path(config: StressConfig, variant: str) -> Path:
     return path
 
 
+# The experiments that compare several checkpoints: a variant whose file is missing is left out of its
+# comparison (and named in the report) while at least one of the experiment's variants remains.
+_COMPARED = (("views", "view_variants"), ("pixels", "pixel_variants"), ("sensors", "sensor_variants"))
+
+
+def present_variants(config: StressConfig) -> tuple[StressConfig, dict[str, str]]:
+    """`config` without the compared variants whose checkpoints are missing, and the left-out variants with the
+    message naming how to make each; FileNotFoundError where an experiment would keep none."""
+    left_out: dict[str, str] = {}
+    fields = {}
+    for experiment, name in _COMPARED:
+        variants = getattr(config, name)
+        if experiment not in config.experiments or not variants:
+            continue
+        kept = []
+        for v in variants:
+            try:
+                checkpoint_path(config, v)
+                kept.append(v)
+            except FileNotFoundError as e:
+                left_out[v] = str(e)
+        if not kept:
+            checkpoint_path(config, variants[0])  # raises, naming the command that makes it
+        fields[name] = tuple(kept)
+    return dataclasses.replace(config, **fields), left_out
+
+
 def _lacks_train_split(folder: str) -> bool:
     """Whether a dataset folder's manifest reads and lists no train flight (False where it cannot be read)."""
     from tio_gym.dataset import read_manifest
@@ -294,6 +321,9 @@ def stress(config: StressConfig, out_dir: str | os.PathLike = "runs/stress", bac
     check_backend(backend, address)
     if not config.experiments:
         raise ValueError("stress config turns every experiment off; nothing to run")
+    config, left_out = present_variants(config)
+    for message in left_out.values():
+        print(f"stress: left out of its comparison: {message}", file=sys.stderr)
     cells = plan(config)
     # Fail early on a missing or empty dataset: every folder the open-loop cells read, as they name it.
     for folder in dict.fromkeys(dict(c.context).get("data", config.data) for c in cells
@@ -323,7 +353,7 @@ def stress(config: StressConfig, out_dir: str | os.PathLike = "runs/stress", bac
     summary = summarise(config, cells, done)
     summary["run"] = {"cells": len(cells), "resumed": len(cells) - len(todo), "backend": backend, "workers": workers,
                       "wall_s": time.perf_counter() - t0,
-                      "cell_s_total": float(sum(done[c.key]["wall_s"] for c in cells))}
+                      "cell_s_total": float(sum(done[c.key]["wall_s"] for c in cells)), "left_out": left_out}
     summary["figures"] = [str(p) for p in figures(summary, out)]
     _write_json(out / "results.json", {"config": dataclasses.asdict(config), **summary})
     report = report_markdown(config, summary)

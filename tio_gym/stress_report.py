@@ -282,6 +282,8 @@ def report_markdown(config: StressConfig, summary: dict[str, Any]) -> str:
         lines += [f"{run['cells']} cells ({run['resumed']} resumed from an earlier run) on the `{run['backend']}` "
                   f"backend with {run['workers']} worker(s): {run['wall_s']:.0f} s wall, "
                   f"{run['cell_s_total']:.0f} s of cell time.", ""]
+        for variant, message in run.get("left_out", {}).items():
+            lines += [f"Left out of its comparison, `{variant}`: {message}.", ""]
     return "\n".join(lines)
 
 
