@@ -220,9 +220,8 @@ def markdown(report: dict[str, Any]) -> str:
                   "| term off | " + " | ".join(f"{n} ATE_p (m)" for n in base) + " | "
                   + " | ".join(f"{n} x TIO-Former" for n in base if n != "tio_former") + " |",
                   "| --- |" + " --- |" * (2 * len(base) - 1)]
-        nominal = {r["variant"]: r for r in report["rows"]}
-        lines.append("| (none) | " + " | ".join(f"{nominal[n]['ate_p']:.3f}" for n in base) + " | "
-                     + " | ".join(f"{nominal[n]['ratio']:.2f}" for n in base if n != "tio_former") + " |")
+        lines.append("| (none) | " + " | ".join(f"{rows[n]['ate_p']:.3f}" for n in base) + " | "
+                     + " | ".join(f"{rows[n]['ratio']:.2f}" for n in base if n != "tio_former") + " |")
         for s in report["sensitivity"]:
             lines.append(f"| {s['term']} | " + " | ".join(f"{s['ate_p'][n]:.3f}" for n in base) + " | "
                          + " | ".join(f"{s['ratio'][n]:.2f}" for n in base if n != "tio_former") + " |")
@@ -231,7 +230,7 @@ def markdown(report: dict[str, Any]) -> str:
             untouched = [s["ate_p"][n] for s in report["sensitivity"] if s["term"] in TERMS
                          and not set(TERMS[s["term"]]) & BASELINE_INPUTS.get(n, set(TERMS[s["term"]]))]
             if untouched:
-                vals = [nominal[n]["ate_p"], *untouched]
+                vals = [rows[n]["ate_p"], *untouched]
                 spreads.append(f"{n} {min(vals):.3f}-{max(vals):.3f} m over {len(untouched)} such terms")
         if spreads:
             lines += ["", "A baseline's ATE over the terms that leave its inputs as they are (the ToF terms for "

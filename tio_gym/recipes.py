@@ -69,6 +69,11 @@ class Recipe:
         if not self.stages:
             raise ValueError(f"recipe {self.name!r} has no stage")
 
+    @property
+    def folders(self) -> tuple[str, ...]:
+        """The dataset folders its collection commands write (their --out), in order."""
+        return tuple(line.rsplit(" --out ", 1)[1] for line in self.collection)
+
 
 RECIPES: dict[str, Recipe] = {r.name: r for r in (
     Recipe("paper", (Stage(30),)),

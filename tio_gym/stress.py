@@ -69,10 +69,9 @@ def checkpoint_path(config: StressConfig, variant: str) -> Path:
         from tio_gym.recipes import RECIPES
 
         recipe = RECIPES["flight"]
-        recipe_data = " ".join(line.rsplit(" --out ", 1)[1] for line in recipe.collection)
         raise FileNotFoundError(
             f"checkpoint {path} is missing; make it with `tio-gym train-estimator --recipe {recipe.name} --variant "
-            f"{variant} --data {recipe_data} --ship` (the shipped models' recipe, on its collections) or "
+            f"{variant} --data {' '.join(recipe.folders)} --ship` (the shipped models' recipe, on its collections) or "
             f"`tio-gym train-estimator --data {data} --variant {variant} --ship`{note} (or point --checkpoints at a "
             f"folder holding it)")
     return path
@@ -100,7 +99,7 @@ def present_variants(config: StressConfig) -> tuple[StressConfig, dict[str, str]
             except FileNotFoundError as e:
                 left_out[v] = str(e)
         if not kept:
-            checkpoint_path(config, variants[0])  # raises, naming the command that makes it
+            raise FileNotFoundError(left_out[variants[0]])
         fields[name] = tuple(kept)
     return dataclasses.replace(config, **fields), left_out
 
