@@ -316,9 +316,8 @@ class ToFArray:
         length = self._length.reshape(-1)
         dist, uid, normal = self._cast(client_id, start, dirs_f, length, ignore_body, scene)
         cos_inc = np.abs((normal * dirs_f).sum(axis=1))
-        # Zone-centre rays with the hard threshold (every realism preset's but `flight`'s soft detection) are
-        # measured in compiled code.
-        measure = self._measure_compiled if self._k2 == 1 and cfg.detection_softness == 0 else self._measure
+        # Zone-centre rays (every realism preset's) are measured in compiled code.
+        measure = self._measure_compiled if self._k2 == 1 else self._measure
         return measure(dist, uid, cos_inc, scene, rng, t_s)
 
     def _measure(self, dist: np.ndarray, uid: np.ndarray, cos_inc: np.ndarray, scene: Scene,
@@ -377,8 +376,8 @@ class ToFArray:
 
     def _measure_compiled(self, dist: np.ndarray, uid: np.ndarray, cos_inc: np.ndarray, scene: Scene,
                           rng: np.random.Generator | None, t_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """`_measure` of the zone-centre rays (subrays = 1) with the hard threshold (detection_softness = 0) in
-        compiled code, envs.tof_kernel: the same numbers, the same draws from rng."""
+        """`_measure` of the zone-centre rays (subrays = 1) in compiled code, envs.tof_kernel: the same numbers, the
+        same draws from rng."""
         from envs.tof_kernel import measure_params, measure_zones  # numba is loaded by the flight core already
 
         cfg = self.config
@@ -393,13 +392,14 @@ class ToFArray:
             terms[1] = np.ravel(self.warmup_mm * math.exp(-t_s / cfg.warmup_tau_s))
         else:
             draws = cos_inc  # not read
+        uniforms = rng.random(shape).reshape(-1) if cfg.detection_softness > 0 else cos_inc  # read when soft
         n = dist.shape[0]
         ratio, valid = np.empty(n), np.empty(n, dtype=bool)
         range_mm, status = np.empty(n, dtype=np.uint16), np.empty(n, dtype=np.uint8)
         bias = self.bias_mm if np.shape(self.bias_mm) == shape else np.broadcast_to(self.bias_mm, shape)
         measure_zones(dist, uid, cos_inc, scene.reflectivity_by_body, scene.specular_by_body, self._cos_b_pair,
-                      self._measure_params, bias.reshape(-1), terms, draws, self._prev_valid.reshape(-1), ratio,
-                      range_mm, status, valid)
+                      self._measure_params, bias.reshape(-1), terms, draws, uniforms, self._prev_valid.reshape(-1),
+                      ratio, range_mm, status, valid)
         self.last_signal_ratio = ratio.reshape(shape)
         self._prev_valid = valid.reshape(shape)
         return range_mm.reshape(shape), status.reshape(shape)

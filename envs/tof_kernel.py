@@ -2,11 +2,12 @@
 384 zones of a frame in place of the ~40 numpy calls of envs.tof.ToFArray._measure on arrays of 384 values, whose
 per-call overhead costs more than the arithmetic.
 
-It covers the zone-centre case (ToFConfig.subrays = 1) with the hard detection threshold (detection_softness = 0);
-`ToFArray` keeps its numpy path for the others. Every value is formed by the same IEEE operations in the same order
-as that path (numba compiles without fast-math, so no product is fused into an FMA, and ``np.rint`` rounds half to
-even in both), so both give the same bits (tests/test_tof.py compares them); the random draws and the reductions
-stay in numpy, in the caller.
+It covers the zone-centre case (ToFConfig.subrays = 1), with the hard detection threshold or the soft one
+(detection_softness > 0); `ToFArray` keeps its numpy path for sub-rays. Every value is formed by the same IEEE
+operations in the same order as that path (numba compiles without fast-math, so no product is fused into an FMA,
+and ``np.rint`` rounds half to even in both), so both give the same bits (tests/test_tof.py compares them). The soft
+detection's probability comes from libm's log and tanh, within an ulp of numpy's, so a uniform draw decides a zone
+as numpy's does except at a tie within 1e-16. The random draws and the reductions stay in numpy, in the caller.
 """
 
 from __future__ import annotations
@@ -21,35 +22,38 @@ if TYPE_CHECKING:
 
 # measure_zones's `params`, in order.
 PARAMS = ("cos_cone", "threshold", "noise", "noise_floor_mm", "noise_rel", "ambient_gain", "reflectance_noise",
-          "noise_max_factor", "white", "min_mm", "max_mm", "low_ratio")
+          "noise_max_factor", "white", "min_mm", "max_mm", "low_ratio", "softness")
 
 
 def measure_params(config: ToFConfig, cos_cone: float, white: float) -> np.ndarray:
     """measure_zones's `params` (PARAMS) of a ToF configuration: cos of the specular cone, the white target's
-    reflectivity; ambient_gain is 1 + ambient, the flags 0 or 1."""
+    reflectivity; ambient_gain is 1 + ambient, the flags 0 or 1, softness detection_softness (0: the hard
+    threshold)."""
     values = {"cos_cone": cos_cone, "threshold": config.threshold, "noise": config.noise,
               "noise_floor_mm": config.noise_floor_mm, "noise_rel": config.noise_rel,
               "ambient_gain": 1.0 + config.ambient, "reflectance_noise": config.reflectance_noise,
               "noise_max_factor": config.noise_max_factor, "white": white, "min_mm": config.min_mm,
-              "max_mm": config.max_mm, "low_ratio": config.low_confidence_ratio}
+              "max_mm": config.max_mm, "low_ratio": config.low_confidence_ratio,
+              "softness": config.detection_softness}
     return np.array([float(values[k]) for k in PARAMS])
 
 
 @numba.njit(cache=True, nogil=True)
 def measure_zones(dist: np.ndarray, uid: np.ndarray, cos_inc: np.ndarray, refl_by_body: np.ndarray,
                   specular_by_body: np.ndarray, cos_b: np.ndarray, params: np.ndarray, bias_mm: np.ndarray,
-                  view_terms: np.ndarray, draws: np.ndarray, prev_valid: np.ndarray, ratio: np.ndarray,
+                  view_terms: np.ndarray, draws: np.ndarray, uniforms: np.ndarray, prev_valid: np.ndarray, ratio: np.ndarray,
                   range_mm: np.ndarray, status: np.ndarray, valid_out: np.ndarray) -> None:
     """One frame's zones (N = 384, view-major as the rays): from the cast's radial distance dist [m], hit uid
     (-1: none) and |cos(incidence)| cos_inc, write the signal / threshold ratio (float64), range_mm (uint16),
     status (uint8) and validity valid_out (bool) of each zone; prev_valid (bool): the previous frame's validity.
     cos_b (2, N): each zone's ray and centre ray cosine to the boresight; params: measure_params; bias_mm (N,)
     [mm]; view_terms (2, 6): each view's range scale and warm-up drift at this frame time [mm]; draws (N,): the
-    frame's standard normal draws, read only with noise. Statuses: 0 valid, 10 newly valid, 4 low confidence, 255
+    frame's standard normal draws, read only with noise; uniforms (N,): its uniform draws on [0, 1), read only with
+    the soft detection, P(detect) = 1 / (1 + ratio^(-1/softness)) (envs.tof). Statuses: 0 valid, 10 newly valid, 4 low confidence, 255
     none (envs.tof)."""
     cos_cone, threshold, noise, noise_floor_mm = params[0], params[1], params[2] != 0.0, params[3]
     noise_rel, ambient_gain, reflectance_noise, noise_max_factor = params[4], params[5], params[6] != 0.0, params[7]
-    white, min_mm, max_mm, low_ratio = params[8], params[9], params[10], params[11]
+    white, min_mm, max_mm, low_ratio, softness = params[8], params[9], params[10], params[11], params[12]
     n_known = refl_by_body.shape[0]
     per_view = dist.shape[0] // 6
     for i in range(dist.shape[0]):
@@ -75,7 +79,11 @@ def measure_zones(dist: np.ndarray, uid: np.ndarray, cos_inc: np.ndarray, refl_b
             depth_mm = depth_mm + systematic + sigma * draws[i]
         meas = np.rint(depth_mm)
         in_window = meas >= min_mm and meas <= max_mm
-        valid = in_window and r >= 1.0
+        if softness > 0.0:
+            detected = uniforms[i] < 0.5 * (1.0 + np.tanh(0.5 * (np.log(r) / softness)))
+        else:
+            detected = r >= 1.0
+        valid = in_window and detected
         if valid:
             status[i] = 0 if prev_valid[i] else 10
             range_mm[i] = np.uint16(meas)

@@ -340,11 +340,13 @@ def test_every_scene_gives_mostly_valid_returns_from_free_poses(pb_client):
     {"noise": False},
     {"reflectance_noise": True, "sensor_offset_std_mm": 3.0, "zone_offset_std_mm": 2.0, "range_scale_std": 0.01,
      "warmup_drift_mm": 8.0, "warmup_elapsed_max_s": 30.0, "misalignment_std_deg": 1.0, "ambient": 0.3},
+    {"detection_softness": 0.15},
+    {"noise": False, "detection_softness": 0.3},
 ])
 def test_compiled_measurement_gives_the_numpy_paths_bits(pb_client, errors):
     """envs.tof_kernel against ToFArray._measure on the same casts and draws, frame after frame (the status memory
-    included), in the office and the meeting room (glass: specular returns), with the datasheet errors, none, and
-    every per-flight and shot-noise term."""
+    included), in the office and the meeting room (glass: specular returns), with the datasheet errors, none, every
+    per-flight and shot-noise term, and the soft detection (`flight`'s)."""
     cfg = ToFConfig(**errors)
     for name in ("office", "meeting_room"):
         p.resetSimulation(physicsClientId=pb_client)
