@@ -39,19 +39,6 @@ def quat_to_tilt(q: np.ndarray) -> np.ndarray:
     return np.arccos(np.clip(zz, -1.0, 1.0))
 
 
-def quat_to_matrix_floats(q: tuple[float, float, float, float] | list[float]) -> np.ndarray:
-    """R_WB (3, 3) of one (x, y, z, w) quaternion given as Python floats: estimator.rotations.quat_to_matrix's
-    operations in its order on floats (the same bits, tests/test_tof.py), without its ~20 numpy calls."""
-    x, y, z, w = q
-    s = 2.0 / max(x * x + y * y + z * z + w * w, 1e-24)
-    xx, yy, zz = x * x, y * y, z * z
-    xy, xz, yz = x * y, x * z, y * z
-    wx, wy, wz = w * x, w * y, w * z
-    return np.array([[1 - s * (yy + zz), s * (xy - wz), s * (xz + wy)],
-                     [s * (xy + wz), 1 - s * (xx + zz), s * (yz - wx)],
-                     [s * (xz - wy), s * (yz + wx), 1 - s * (xx + yy)]])
-
-
 def rotate_to_body(q: tuple[float, float, float, float] | list[float],
                    v: tuple[float, float, float] | list[float]) -> tuple[float, float, float]:
     """R^T v for one quaternion (x, y, z, w) and one vector, given as Python floats (tuples or lists).

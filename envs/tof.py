@@ -71,7 +71,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pybullet as p
 
-from envs.rotations import quat_to_matrix_floats
 from envs.scene import Scene
 from estimator.constants import FRAME_DT_S
 from estimator.rotations import quat_to_matrix, rotvec_to_quat
@@ -229,6 +228,7 @@ class ToFArray:
         self._k2 = k * k
         self._nominal_dirs = _zone_rays(self.config.fov_deg, k)  # (6, 8, 8, K, 3)
         self._dirs = self._nominal_dirs
+        self._dirs_rows = np.ascontiguousarray(self._dirs.reshape(6, -1, 3))  # view_rays's (6, 64 K, 3)
         self._centre_dirs = _zone_rays(self.config.fov_deg, 1)[..., 0, :]  # (6, 8, 8, 3)
         self._cos_b = np.einsum("vijkc,vc->vijk", self._dirs, VIEW_BORESIGHT)  # cos(angle to boresight)
         self._cos_b_centre = np.einsum("vijc,vc->vij", self._centre_dirs, VIEW_BORESIGHT)
@@ -236,6 +236,7 @@ class ToFArray:
         self._measure_params: np.ndarray | None = None
         self._cos_b_pair: np.ndarray | None = None
         self._length = (self.config.max_mm * 1e-3 + self.config.ray_margin_m) / self._cos_b  # m
+        self._length_rows = np.ascontiguousarray(self._length.reshape(-1))
         self._origin_b = self.config.mount_offset_m * VIEW_BORESIGHT  # (6, 3)
         self._cos_cone = math.cos(math.radians(self.config.specular_cone_deg))
         self._prev_valid = np.zeros((6, GRID, GRID), dtype=bool)
@@ -284,6 +285,7 @@ class ToFArray:
             self.mount_rotation = quat_to_matrix(rotvec_to_quat(rv))
             # Rotate each sensor's rays about its own mounting point: R_v d for every zone of view v.
             self._dirs = np.einsum("vij,vabkj->vabki", self.mount_rotation, self._nominal_dirs)
+            self._dirs_rows = np.ascontiguousarray(self._dirs.reshape(6, -1, 3))
 
     def capture(self, client_id: int, scene: Scene, pos: np.ndarray, quat: np.ndarray,
                 rng: np.random.Generator | None = None, ignore_body: int | None = None, t_s: float = 0.0
@@ -304,18 +306,16 @@ class ToFArray:
         if pos.shape not in ((3,), (6, 3)) or quat.shape not in ((4,), (6, 4)):
             raise ValueError(f"ToFArray.capture: pos {pos.shape} must be (3,) or (6, 3) and quat "
                              f"{quat.shape} (4,) or (6, 4)")
-        rot = quat_to_matrix_floats(quat.tolist()) if quat.ndim == 1 else quat_to_matrix(quat)
-        if rot.ndim == 2:  # one pose for all views: plain matrix products (einsum costs more here)
-            origin = pos + self._origin_b @ rot.T  # (6, 3)
-            dirs = self._dirs @ rot.T  # (6, 8, 8, K, 3) world
-        else:
-            origin = pos + np.einsum("vij,vj->vi", rot, self._origin_b)
-            dirs = np.einsum("vij,vabkj->vabki", rot, self._dirs)
-        start = np.repeat(origin, dirs[0].size // 3, axis=0)  # each view's origin for each of its rays
-        dirs_f = dirs.reshape(-1, 3)
-        length = self._length.reshape(-1)
-        dist, uid, normal = self._cast(client_id, start, dirs_f, length, ignore_body, scene)
-        cos_inc = np.abs((normal * dirs_f).sum(axis=1))
+        from envs.tof_kernel import abs_cos, view_rays  # numba's import waits for the first capture
+
+        pos6, quat6 = np.empty((6, 3)), np.empty((6, 4))
+        pos6[:], quat6[:] = pos, quat  # one pose for all views, or one each
+        n = self._dirs_rows.shape[0] * self._dirs_rows.shape[1]
+        start, dirs_f = np.empty((n, 3)), np.empty((n, 3))
+        view_rays(pos6, quat6, self._origin_b, self._dirs_rows, start, dirs_f)
+        dist, uid, normal = self._cast(client_id, start, dirs_f, self._length_rows, ignore_body, scene)
+        cos_inc = np.empty(n)
+        abs_cos(normal, dirs_f, cos_inc)
         # Zone-centre rays (every realism preset's) are measured in compiled code.
         measure = self._measure_compiled if self._k2 == 1 else self._measure
         return measure(dist, uid, cos_inc, scene, rng, t_s)

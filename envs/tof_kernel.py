@@ -1,6 +1,7 @@
-"""The ToF arrays' per-zone measurement after the ray cast, compiled by numba (`cache=True`): one loop over the
-384 zones of a frame in place of the ~40 numpy calls of envs.tof.ToFArray._measure on arrays of 384 values, whose
-per-call overhead costs more than the arithmetic.
+"""The ToF arrays' per-frame arithmetic around the ray cast, compiled by numba (`cache=True`): the zones' world rays
+from the views' poses (`view_rays`), and the per-zone measurement after the cast (`measure_zones`), one loop over
+the 384 zones of a frame in place of the ~40 numpy calls of envs.tof.ToFArray._measure on arrays of 384 values,
+whose per-call overhead costs more than the arithmetic.
 
 It covers the zone-centre case (ToFConfig.subrays = 1), with the hard detection threshold or the soft one
 (detection_softness > 0); `ToFArray` keeps its numpy path for sub-rays. Every value is formed by the same IEEE
@@ -36,6 +37,43 @@ def measure_params(config: ToFConfig, cos_cone: float, white: float) -> np.ndarr
               "max_mm": config.max_mm, "low_ratio": config.low_confidence_ratio,
               "softness": config.detection_softness}
     return np.array([float(values[k]) for k in PARAMS])
+
+
+@numba.njit(cache=True, nogil=True)
+def view_rays(pos: np.ndarray, quat: np.ndarray, origin_b: np.ndarray, dirs_b: np.ndarray, start: np.ndarray,
+              dirs: np.ndarray) -> None:
+    """The world rays of every view v's zones from its body pose pos (6, 3) [m] and quat (6, 4) (x, y, z, w,
+    normalised here as estimator.rotations.quat_to_matrix normalises it, with its operations): the view's start
+    pos_v + R_v origin_b[v] and directions R_v dirs_b[v] (6, R, 3) body frame, written to start and dirs (6 R, 3),
+    view-major."""
+    n_rays = dirs_b.shape[1]
+    for v in range(dirs_b.shape[0]):
+        x, y, z, w = quat[v, 0], quat[v, 1], quat[v, 2], quat[v, 3]
+        s = 2.0 / max(x * x + y * y + z * z + w * w, 1e-24)
+        xx, yy, zz = x * x, y * y, z * z
+        xy, xz, yz = x * y, x * z, y * z
+        wx, wy, wz = w * x, w * y, w * z
+        r00, r01, r02 = 1 - s * (yy + zz), s * (xy - wz), s * (xz + wy)
+        r10, r11, r12 = s * (xy + wz), 1 - s * (xx + zz), s * (yz - wx)
+        r20, r21, r22 = s * (xz - wy), s * (yz + wx), 1 - s * (xx + yy)
+        b0, b1, b2 = origin_b[v, 0], origin_b[v, 1], origin_b[v, 2]
+        o0 = pos[v, 0] + (r00 * b0 + r01 * b1 + r02 * b2)
+        o1 = pos[v, 1] + (r10 * b0 + r11 * b1 + r12 * b2)
+        o2 = pos[v, 2] + (r20 * b0 + r21 * b1 + r22 * b2)
+        for k in range(n_rays):
+            row = v * n_rays + k
+            d0, d1, d2 = dirs_b[v, k, 0], dirs_b[v, k, 1], dirs_b[v, k, 2]
+            start[row, 0], start[row, 1], start[row, 2] = o0, o1, o2
+            dirs[row, 0] = r00 * d0 + r01 * d1 + r02 * d2
+            dirs[row, 1] = r10 * d0 + r11 * d1 + r12 * d2
+            dirs[row, 2] = r20 * d0 + r21 * d1 + r22 * d2
+
+
+@numba.njit(cache=True, nogil=True)
+def abs_cos(normal: np.ndarray, dirs: np.ndarray, out: np.ndarray) -> None:
+    """|normal . dir| of each ray (N,): the cosine of its incidence on the face it hit (0 on a miss)."""
+    for i in range(normal.shape[0]):
+        out[i] = abs(normal[i, 0] * dirs[i, 0] + normal[i, 1] * dirs[i, 1] + normal[i, 2] * dirs[i, 2])
 
 
 @numba.njit(cache=True, nogil=True)

@@ -370,10 +370,23 @@ def test_compiled_measurement_gives_the_numpy_paths_bits(pb_client, errors):
         assert np.isin(want[1], (STATUS_VALID, STATUS_NEW)).any()
 
 
-def test_one_pose_rotation_in_floats_gives_the_numpy_matrix_bits():
-    from envs.rotations import quat_to_matrix_floats
+def test_compiled_view_rays_are_the_rotated_zone_rays_of_each_views_pose():
+    """envs.tof_kernel.view_rays against quat_to_matrix and numpy products: one pose for every view and one each,
+    unit and unnormalised quaternions (the matrix normalises), within float64 rounding."""
+    from envs.tof_kernel import view_rays
 
-    q = np.random.default_rng(3).normal(size=(500, 4))
-    q[:250] /= np.linalg.norm(q[:250], axis=1, keepdims=True)  # unit, and as drawn (the matrix normalises)
-    for quat in q:
-        np.testing.assert_array_equal(quat_to_matrix_floats(quat.tolist()), quat_to_matrix(quat))
+    rng = np.random.default_rng(3)
+    dirs_b = rng.normal(size=(6, 64, 3))
+    origin_b = rng.normal(size=(6, 3)) * 0.02
+    for k in range(40):
+        quat = rng.normal(size=(6, 4)) if k % 2 else np.tile(rng.normal(size=4), (6, 1))
+        if k % 4 < 2:
+            quat /= np.linalg.norm(quat, axis=1, keepdims=True)
+        pos = rng.normal(size=(6, 3))
+        start, dirs = np.empty((384, 3)), np.empty((384, 3))
+        view_rays(pos, quat, origin_b, dirs_b, start, dirs)
+        rot = quat_to_matrix(quat)
+        want_start = np.repeat(pos + np.einsum("vij,vj->vi", rot, origin_b), 64, axis=0)
+        want_dirs = np.einsum("vij,vkj->vki", rot, dirs_b).reshape(-1, 3)
+        np.testing.assert_allclose(start, want_start, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(dirs, want_dirs, rtol=0, atol=1e-14)
