@@ -196,7 +196,7 @@ def check_actions(actions: Any, rows: np.ndarray, num_envs: int) -> np.ndarray:
         return out
     if isinstance(actions, np.ndarray) and actions.dtype.kind in "biuf" and actions.shape == (num_envs, ACTION_DIM):
         a = actions[rows].astype(np.float64)
-        if np.all(np.isfinite(a)) and not np.any(np.abs(a) > 1.0 + 1e-6):
+        if (np.abs(a) <= 1.0 + 1e-6).all():  # finite and in range (NaN compares False)
             out[rows] = np.clip(a, -1.0, 1.0)
             return out
     for i in rows:

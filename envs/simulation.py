@@ -180,6 +180,8 @@ class Simulation:
             raise
         self.imu = Imu(self.config.imu, num_envs=1)
         self.tof = ToFArray(self.config.tof)
+        # Each view's capture time relative to the last (up) view's [s], (6,): _draw_view_steps's constant.
+        self._view_offsets_s = self.tof.view_time_offsets_s - self.tof.view_time_offsets_s[-1]
         self.air = AirCurrent(self.config.air, self.config.imu.dt_s)
         cfg = self.config
         self.core = FlightCore(cfg.quad, cfg.imu, cfg.air, cfg.physics_hz) if dynamics == "core" else None
@@ -504,11 +506,11 @@ class Simulation:
         tof = self.config.tof
         if not tof.stagger and tof.latency_s == 0.0 and tof.latency_jitter_s == 0.0:
             return None
-        offsets = self.tof.view_time_offsets_s - self.tof.view_time_offsets_s[-1]
         latency = tof.latency_s
-        if tof.latency_jitter_s > 0.0:
-            latency = max(0.0, latency + tof.latency_jitter_s * float(np.clip(self.tof_rng.standard_normal(), -3, 3)))
-        steps = self.config.steps_per_frame + np.round((offsets - latency) * self.config.physics_hz).astype(int)
+        if tof.latency_jitter_s > 0.0:  # a normal draw clipped to +-3 sigma
+            latency = max(0.0, latency + tof.latency_jitter_s * min(max(self.tof_rng.standard_normal(), -3.0), 3.0))
+        steps = self.config.steps_per_frame + np.round((self._view_offsets_s - latency)
+                                                       * self.config.physics_hz).astype(int)
         return np.maximum(steps, 1)
 
     def _sample_imu(self, controller: Controller) -> None:

@@ -22,8 +22,10 @@ fifo_avg, kv{W}, none), with any range_input, imu_calibration, view_values, geom
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
+from collections.abc import Iterator
 
 import numba
 import numpy as np
@@ -332,6 +334,60 @@ def _im2col2d(inp: np.ndarray, n: int, h: int, w: int, stride: int) -> np.ndarra
     return out
 
 
+@_jit(fastmath=FASTMATH)
+def _conv3x3_taps(inp: np.ndarray, n: int, h: int, w: int, stride: int, wm: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A 3x3 convolution with zero padding 1 over n maps (h, w) as a sum over each output position's taps inside
+    the map: inp (n h w, c) rows (map, i, j) -> (n ho wo, out) + b, without the padding's zero columns of
+    _im2col2d (on a 4x4 map at stride 2, 11 of its 36 taps) and reading each weight row once per output position
+    and tap for all n maps. wm: (9 c, out) rows (tap i, tap j, channel), as _conv packs them. Below BLAS_MIN_ROWS
+    output rows it takes 0.75x the time of _im2col2d and _rows_dot (f_D's last layer at batch 1: 24 rows); from
+    there sgemm on the columns is faster."""
+    c, m = inp.shape[1], wm.shape[1]
+    ho, wo = (h - 1) // stride + 1, (w - 1) // stride + 1
+    y = np.empty((n * ho * wo, m), np.float32)
+    for r in range(y.shape[0]):
+        y[r] = b
+    for oi in range(ho):
+        for oj in range(wo):
+            for ki in range(3):
+                ii = oi * stride + ki - 1
+                if ii < 0 or ii >= h:
+                    continue
+                for kj in range(3):
+                    jj = oj * stride + kj - 1
+                    if jj < 0 or jj >= w:
+                        continue
+                    base = (ki * 3 + kj) * c
+                    ch = 0
+                    while ch + 4 <= c:
+                        w0, w1, w2, w3 = wm[base + ch], wm[base + ch + 1], wm[base + ch + 2], wm[base + ch + 3]
+                        for g in range(0, n - 1, 2):  # two maps at a time: each weight row loaded once for both
+                            s, t = inp[(g * h + ii) * w + jj], inp[((g + 1) * h + ii) * w + jj]
+                            a0, a1, a2, a3 = s[ch], s[ch + 1], s[ch + 2], s[ch + 3]
+                            b0, b1, b2, b3 = t[ch], t[ch + 1], t[ch + 2], t[ch + 3]
+                            o, q = y[(g * ho + oi) * wo + oj], y[((g + 1) * ho + oi) * wo + oj]
+                            for j in range(m):
+                                p0, p1, p2, p3 = w0[j], w1[j], w2[j], w3[j]
+                                o[j] += a0 * p0 + a1 * p1 + a2 * p2 + a3 * p3
+                                q[j] += b0 * p0 + b1 * p1 + b2 * p2 + b3 * p3
+                        if n % 2:
+                            g = n - 1
+                            s = inp[(g * h + ii) * w + jj]
+                            a0, a1, a2, a3 = s[ch], s[ch + 1], s[ch + 2], s[ch + 3]
+                            o = y[(g * ho + oi) * wo + oj]
+                            for j in range(m):
+                                o[j] += a0 * w0[j] + a1 * w1[j] + a2 * w2[j] + a3 * w3[j]
+                        ch += 4
+                    for ch in range(ch, c):
+                        wk = wm[base + ch]
+                        for g in range(n):
+                            a = inp[(g * h + ii) * w + jj, ch]
+                            o = y[(g * ho + oi) * wo + oj]
+                            for j in range(m):
+                                o[j] += a * wk[j]
+    return y
+
+
 @_jit
 def _im2col1d(inp: np.ndarray, n: int, length: int, stride: int) -> np.ndarray:
     """Columns of a width-3 1-D convolution with zero padding 1 over n sequences: inp (n length, channels)
@@ -396,7 +452,11 @@ def _view_tokens(buf, tab, cfg, views, chans, x):
     n = nb * v
     h1 = _conv_gelu(_im2col2d(inp, n, GRID, GRID, 1), buf, tab, CONV1_W)  # 8x8
     h2 = _conv_gelu(_im2col2d(h1, n, GRID, GRID, 2), buf, tab, CONV2_W)  # 4x4
-    h3 = _conv_gelu(_im2col2d(h2, n, GRID // 2, GRID // 2, 2), buf, tab, CONV3_W)  # 2x2
+    if n * (GRID // 4) ** 2 < BLAS_MIN_ROWS:  # 2x2: a few rows, summed over the taps inside the map
+        h3 = _conv3x3_taps(h2, n, GRID // 2, GRID // 2, 2, _mat(buf, tab, CONV3_W), _vec(buf, tab, CONV3_B))
+        _gelu(h3)
+    else:
+        h3 = _conv_gelu(_im2col2d(h2, n, GRID // 2, GRID // 2, 2), buf, tab, CONV3_W)
     c3 = h3.shape[1]
     pooled = np.zeros((n, c3), np.float32)
     for g in range(n):
@@ -689,16 +749,23 @@ class NetworkKernel:
     def __init__(self, model: TIOFormer):
         w = NetworkWeights(model)
         self.weights = w
-        self._args = (w.buffer, w.table, w.config, w.views, w.range_channels)
+        self.weights_args = (w.buffer, w.table, w.config, w.views, w.range_channels)
+        """network_step_kernel's leading arguments (the packed weights), as a tuple."""
         self._set_threads = _blas_thread_setter()
+
+    @contextlib.contextmanager
+    def one_blas_thread(self) -> Iterator[None]:
+        """OpenBLAS on one thread on this thread while the block runs (restored after): the kernel's products."""
+        prev = 1 if self._set_threads is None else self._set_threads(1)
+        try:
+            yield
+        finally:
+            if prev != 1:
+                self._set_threads(prev)
 
     def __call__(self, x, imu, imu_offset, has_prev, features, kv_in, n_local, n_fifo, delta_p, delta_phi, kv_out,
                  n_local_out, n_fifo_out) -> None:
         """network_step_kernel's arguments after the weights (its docstring); writes the outputs in place."""
-        prev = 1 if self._set_threads is None else self._set_threads(1)
-        try:
-            network_step_kernel(*self._args, x, imu, imu_offset, has_prev, features, kv_in, n_local, n_fifo, delta_p,
-                                delta_phi, kv_out, n_local_out, n_fifo_out)
-        finally:
-            if prev != 1:
-                self._set_threads(prev)
+        with self.one_blas_thread():
+            network_step_kernel(*self.weights_args, x, imu, imu_offset, has_prev, features, kv_in, n_local, n_fifo,
+                                delta_p, delta_phi, kv_out, n_local_out, n_fifo_out)

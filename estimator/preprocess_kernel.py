@@ -262,14 +262,15 @@ def frame_inputs(range_mm: np.ndarray, status: np.ndarray, prev_filled: np.ndarr
 class HostFrame:
     """The host-side work of one frame for `batch_size` envs of `model` (a TIOFormer) in preallocated float32
     arrays that a traced runtime binds as its graph's inputs: ``x``, ``view_valid``, ``features`` (the range-flow
-    features, (B, 0) without a geometry token) and the next state ``filled``, ``a``."""
+    features, (B, 0) without a geometry token) and the next state ``filled``, ``a``; ``consts``: frame_inputs's
+    constants of the model, in its argument order."""
 
     def __init__(self, model, batch_size: int):
         cfg = model.config
         self.geometry = model.geometry_encoder is not None
         used = np.zeros(NUM_VIEWS)
         used[list(cfg.views)] = 1.0
-        self._consts = (used, self.geometry,
+        self.consts = (used, self.geometry,
                         np.stack([BORESIGHT, IMAGE_RIGHT, IMAGE_UP, MOUNT_OFFSET_M * BORESIGHT], axis=1),
                         _ZONE_A.copy(), _ZONE_E.copy(), _PRIOR_DIAG.copy(), _PAIR_P, _PAIR_Q, float(cfg.delta_p_scale_m),
                         float(cfg.delta_phi_scale_rad))
@@ -283,5 +284,5 @@ class HostFrame:
     def __call__(self, range_mm: np.ndarray, status: np.ndarray, prev_filled: np.ndarray, prev_a: np.ndarray,
                  has_prev: np.ndarray) -> None:
         """Fill the arrays from one frame (range_mm, status float32 (B, 6, 8, 8)) and the previous state."""
-        frame_inputs(range_mm, status, prev_filled, prev_a, has_prev, *self._consts, self.x, self.filled, self.a,
+        frame_inputs(range_mm, status, prev_filled, prev_a, has_prev, *self.consts, self.x, self.filled, self.a,
                      self.view_valid, self.features)

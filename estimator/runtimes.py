@@ -226,22 +226,54 @@ class NumbaStep(_TracedStep):
         self.kernel = NetworkKernel(model.eval())
         self._kv_names = tuple(n for n in self.names if n.startswith("kv_"))
 
+    def _state(self, imu: torch.Tensor, imu_offset: torch.Tensor, impute: preprocess.ImputeState,
+               memory: MemoryState) -> tuple:
+        """The kernel's state arguments from the step's (contiguous numpy views) and new output arrays for the next
+        state: a step replaces the state, never mutates it (StreamingOdometry holds the previous one for its
+        inactive envs). Returns (inputs, outputs, dp, dphi)."""
+        b, c = self.batch_size, np.ascontiguousarray
+        kv_in = tuple(c(memory[n].numpy()) for n in self._kv_names)
+        kv_out = tuple(np.empty_like(a) for a in kv_in)
+        inputs = (c(imu.numpy()), c(imu_offset.numpy()), c(impute.has_prev.numpy()), kv_in,
+                  c(memory["n_local"].numpy()), c(memory["n_fifo"].numpy()))
+        outputs = (kv_out, np.empty(b, np.int64), np.empty(b, np.int64))
+        return inputs, outputs, np.empty((b, 3), np.float32), np.empty((b, 3), np.float32)
+
+    def _memory_output(self, outputs: tuple) -> list[torch.Tensor]:
+        kv_out, n_local, n_fifo = outputs
+        out = dict(zip(self._kv_names, kv_out), n_local=n_local, n_fifo=n_fifo)
+        return [torch.from_numpy(out[n]) for n in self.names]
+
     def __call__(self, range_mm: torch.Tensor, status: torch.Tensor, imu: torch.Tensor, imu_offset: torch.Tensor,
                  impute: preprocess.ImputeState, memory: MemoryState) -> StepOutput:
         self._preprocess(range_mm, status, impute)
+        h = self.host
+        (imu_a, offset, has_prev, kv_in, n_local, n_fifo), outputs, dp, dphi = self._state(imu, imu_offset, impute,
+                                                                                          memory)
+        self.kernel(h.x, imu_a, offset, has_prev, h.features, kv_in, n_local, n_fifo, dp, dphi, *outputs)
+        return self._output(torch.from_numpy(dp), torch.from_numpy(dphi), self._memory_output(outputs))
+
+    def advance(self, range_mm: torch.Tensor, status: torch.Tensor, imu: torch.Tensor, imu_offset: torch.Tensor,
+                impute: preprocess.ImputeState, memory: MemoryState, pos: np.ndarray, quat: np.ndarray,
+                offset64: np.ndarray, gyro: bool, frame_dt: float
+                ) -> tuple[StepOutput, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """This step and StreamingOdometry's pose update of Eq. 1 (estimator.pose_kernel.advance_poses: pos (B, 3),
+        quat (B, 4), offset64 (B, 6) float64, gyro, frame_dt [s]) in one compiled call (estimator.frame_kernel).
+        Returns (the StepOutput, the next pos and quat, the model's delta_p and the attitude increment used, float64
+        (B, 3))."""
+        from .frame_kernel import odometry_frame
+
         h, b = self.host, self.batch_size
-        kv_in = tuple(np.ascontiguousarray(memory[n].numpy()) for n in self._kv_names)
-        # New arrays for the next state: a step replaces the state, never mutates it (StreamingOdometry holds the
-        # previous one for its inactive envs).
-        out = {n: np.empty_like(a) for n, a in zip(self._kv_names, kv_in)}
-        out["n_local"], out["n_fifo"] = np.empty(b, np.int64), np.empty(b, np.int64)
-        dp, dphi = np.empty((b, 3), np.float32), np.empty((b, 3), np.float32)
-        c = np.ascontiguousarray
-        self.kernel(h.x, c(imu.numpy()), c(imu_offset.numpy()), c(impute.has_prev.numpy()), h.features, kv_in,
-                    c(memory["n_local"].numpy()), c(memory["n_fifo"].numpy()), dp, dphi,
-                    tuple(out[n] for n in self._kv_names), out["n_local"], out["n_fifo"])
-        return self._output(torch.from_numpy(dp), torch.from_numpy(dphi),
-                            [torch.from_numpy(out[n]) for n in self.names])
+        (imu_a, offset, has_prev, kv_in, n_local, n_fifo), outputs, dp, dphi = self._state(imu, imu_offset, impute,
+                                                                                          memory)
+        dp64, pos_out, quat_out, dphi_out = np.empty((b, 3)), np.empty((b, 3)), np.empty((b, 4)), np.empty((b, 3))
+        impute_in = (range_mm.numpy(), status.numpy(), impute.prev_filled.numpy(), impute.prev_A.numpy(), has_prev)
+        with self.kernel.one_blas_thread():
+            odometry_frame(h.consts, self.kernel.weights_args, h.x, h.filled, h.a, h.view_valid, h.features,
+                           *impute_in, imu_a, offset, kv_in, n_local, n_fifo, pos, quat, offset64, gyro, frame_dt, dp,
+                           dphi, *outputs, dp64, pos_out, quat_out, dphi_out)
+        out = self._output(torch.from_numpy(dp), torch.from_numpy(dphi), self._memory_output(outputs))
+        return out, pos_out, quat_out, dp64, dphi_out
 
 
 def model_step(model: TIOFormer, batch_size: int = 1, runtime: str = "torch") -> ModelStep:

@@ -308,12 +308,19 @@ class StreamingOdometry:
             self._sync_offsets()
 
         pre = self._pre
-        dp_t, dphi_t, alpha, self._mem, self._pre = self.model_step(r, s, imu_t, self._imu_offset, pre, self._mem)
-        dp, dphi = _float64(dp_t), np.empty((b, 3))
-        pos, quat = np.empty((b, 3)), np.empty((b, 4))
-        # The gyro's increment (zero on the first frame after a reset) or the model's, then Eq. 1, compiled.
-        advance_poses(self._pos, self._quat, dp, _float64(dphi_t), _host(imu_t), self._offset64,
-                      pre.has_prev.cpu().numpy(), self.rotation == "gyro", FRAME_DT_S, pos, quat, dphi)
+        gyro = self.rotation == "gyro"
+        fused = getattr(self.model_step, "advance", None)
+        if fused is not None:  # the numba runtime: the step and Eq. 1 in one compiled call
+            out, pos, quat, dp, dphi = fused(r, s, imu_t, self._imu_offset, pre, self._mem, self._pos, self._quat,
+                                             self._offset64, gyro, FRAME_DT_S)
+            alpha, self._mem, self._pre = out.view_attn, out.memory, out.impute
+        else:
+            dp_t, dphi_t, alpha, self._mem, self._pre = self.model_step(r, s, imu_t, self._imu_offset, pre, self._mem)
+            dp, dphi = _float64(dp_t), np.empty((b, 3))
+            pos, quat = np.empty((b, 3)), np.empty((b, 4))
+            # The gyro's increment (zero on the first frame after a reset) or the model's, then Eq. 1, compiled.
+            advance_poses(self._pos, self._quat, dp, _float64(dphi_t), _host(imu_t), self._offset64,
+                          pre.has_prev.cpu().numpy(), gyro, FRAME_DT_S, pos, quat, dphi)
         self._pos, self._quat = pos, quat
         if keep is not None:
             dp, dphi = np.where(keep[:, None], dp, 0.0), np.where(keep[:, None], dphi, 0.0)

@@ -51,11 +51,12 @@ def stream_both(model: TIOFormer, t: int, b: int = 3, seed: int = 1):
         yield est, [odo._mem for odo in odos]
 
 
+@pytest.mark.parametrize("b", [1, 3])  # f_D's last layer summed over its taps at batch 1, im2col and sgemm at 3
 @pytest.mark.parametrize("cfg", [SHIPPED, GATED], ids=["shipped", "gated"])
-def test_the_numba_runtime_streams_the_eager_increments_and_memory(cfg):
+def test_the_numba_runtime_streams_the_eager_increments_and_memory(cfg, b):
     model = perturbed_model(**cfg)
     fifo_filled = moved = 0.0
-    for (eager, fused), (mem_e, mem_f) in stream_both(model, t=240):
+    for (eager, fused), (mem_e, mem_f) in stream_both(model, t=240, b=b):
         np.testing.assert_allclose(fused.delta_p, eager.delta_p, rtol=0, atol=1e-5)  # m
         np.testing.assert_allclose(fused.delta_phi, eager.delta_phi, rtol=0, atol=1e-5)  # rad
         for name in mem_e.names():

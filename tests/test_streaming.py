@@ -239,6 +239,34 @@ def test_compiled_runtimes_track_the_torch_runtime_through_resets(fusion, runtim
     np.testing.assert_allclose(runs[runtime], runs["torch"], rtol=0, atol=1e-5)
 
 
+@pytest.mark.parametrize("rotation", ["model", "gyro"])
+def test_the_numba_runtimes_fused_frame_gives_the_numbers_of_its_parts(rotation):
+    """estimator.frame_kernel (the step and Eq. 1 in one call) against the numba step and the pose update called one
+    by one, to float32 rounding, through a reset, an inactive env and a lost reading, with the gated range-flow token
+    and the IMU calibration."""
+    model = small_model(imu_calibration="at_rest", view_values="per_view", geometry="range_flow_gated")
+    r, s, imu = frames(2, 30, seed=4)
+    imu[:2] = IMU_AT_REST
+    imu[9, 0, 3, 4] = np.nan
+    runs = {}
+    for fused in (True, False):
+        odo = StreamingOdometry(model, num_envs=2, runtime="numba", rotation=rotation)
+        if not fused:
+            odo.model_step.advance = None  # StreamingOdometry then calls the step and advance_poses apart
+        odo.reset(np.zeros((2, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (2, 1)))
+        out = []
+        for k in range(30):
+            if k == 18:
+                odo.reset(np.ones((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]), env_ids=[1], imu_offset=np.zeros((1, 6)))
+            est = odo.step(r[k], s[k], imu[k], active=np.array([True, k != 12]))
+            out.append(np.concatenate([est.pos, est.quat, est.delta_p, est.delta_phi], axis=1))
+        runs[fused] = (np.array(out), {n: odo._mem[n].numpy().copy() for n in odo._mem.names()})
+    assert np.abs(runs[True][0][:, :, :3]).max() > 1e-3  # the stream moves
+    np.testing.assert_allclose(runs[True][0], runs[False][0], rtol=0, atol=1e-6)
+    for name, value in runs[True][1].items():
+        np.testing.assert_allclose(value, runs[False][1][name], rtol=0, atol=1e-5)
+
+
 def test_the_envs_name_the_runtimes_the_estimator_has():
     from envs.state_source import ESTIMATOR_RUNTIMES
     from estimator.streaming import RUNTIMES
