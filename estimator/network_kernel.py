@@ -22,10 +22,8 @@ fifo_avg, kv{W}, none), with any range_input, imu_calibration, view_values, geom
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import math
-from collections.abc import Iterator
 
 import numba
 import numpy as np
@@ -737,6 +735,22 @@ def _blas_thread_setter():
     return setter
 
 
+class _OneBlasThread:
+    """NetworkKernel.one_blas_thread's context (a class: a frame's few microseconds are felt, a generator costs more)."""
+
+    __slots__ = ("_set", "_prev")
+
+    def __init__(self, setter) -> None:
+        self._set, self._prev = setter, 1
+
+    def __enter__(self) -> None:
+        self._prev = 1 if self._set is None else self._set(1)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._prev != 1:
+            self._set(self._prev)
+
+
 class NetworkKernel:
     """`network_step_kernel` over the packed weights of `model` (NetworkWeights), called with the step's arrays.
 
@@ -753,15 +767,10 @@ class NetworkKernel:
         """network_step_kernel's leading arguments (the packed weights), as a tuple."""
         self._set_threads = _blas_thread_setter()
 
-    @contextlib.contextmanager
-    def one_blas_thread(self) -> Iterator[None]:
-        """OpenBLAS on one thread on this thread while the block runs (restored after): the kernel's products."""
-        prev = 1 if self._set_threads is None else self._set_threads(1)
-        try:
-            yield
-        finally:
-            if prev != 1:
-                self._set_threads(prev)
+    def one_blas_thread(self) -> "_OneBlasThread":
+        """A context: OpenBLAS on one thread on this thread while the block runs (restored after), for the kernel's
+        products."""
+        return _OneBlasThread(self._set_threads)
 
     def __call__(self, x, imu, imu_offset, has_prev, features, kv_in, n_local, n_fifo, delta_p, delta_phi, kv_out,
                  n_local_out, n_fifo_out) -> None:

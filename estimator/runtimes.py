@@ -267,12 +267,17 @@ class NumbaStep(_TracedStep):
         (imu_a, offset, has_prev, kv_in, n_local, n_fifo), outputs, dp, dphi = self._state(imu, imu_offset, impute,
                                                                                           memory)
         dp64, pos_out, quat_out, dphi_out = np.empty((b, 3)), np.empty((b, 3)), np.empty((b, 4)), np.empty((b, 3))
+        # The next preprocessing state in arrays of its own (the host's are the other runtimes' scratch).
+        filled, a = np.empty_like(h.filled), np.empty_like(h.a)
         impute_in = (range_mm.numpy(), status.numpy(), impute.prev_filled.numpy(), impute.prev_A.numpy(), has_prev)
         with self.kernel.one_blas_thread():
-            odometry_frame(h.consts, self.kernel.weights_args, h.x, h.filled, h.a, h.view_valid, h.features,
-                           *impute_in, imu_a, offset, kv_in, n_local, n_fifo, pos, quat, offset64, gyro, frame_dt, dp,
-                           dphi, *outputs, dp64, pos_out, quat_out, dphi_out)
-        out = self._output(torch.from_numpy(dp), torch.from_numpy(dphi), self._memory_output(outputs))
+            odometry_frame(h.consts, self.kernel.weights_args, h.x, filled, a, h.view_valid, h.features, *impute_in,
+                           imu_a, offset, kv_in, n_local, n_fifo, pos, quat, offset64, gyro, frame_dt, dp, dphi,
+                           *outputs, dp64, pos_out, quat_out, dphi_out)
+        impute_out = preprocess.ImputeState(torch.from_numpy(filled), torch.from_numpy(a),
+                                            torch.ones(b, dtype=torch.bool))
+        out = StepOutput(torch.from_numpy(dp), torch.from_numpy(dphi), None,
+                         MemoryState(dict(zip(self.names, self._memory_output(outputs)))), impute_out)
         return out, pos_out, quat_out, dp64, dphi_out
 
 
