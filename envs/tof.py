@@ -235,8 +235,9 @@ class ToFArray:
         # The compiled measurement's constants (subrays = 1), built on its first call.
         self._measure_params: np.ndarray | None = None
         self._cos_b_pair: np.ndarray | None = None
-        self._length = (self.config.max_mm * 1e-3 + self.config.ray_margin_m) / self._cos_b  # m
-        self._length_rows = np.ascontiguousarray(self._length.reshape(-1))
+        # Each ray's cast length [m], flat in the rays' order: the window's far end along the boresight, plus margin.
+        self._length_rows = np.ascontiguousarray(
+            ((self.config.max_mm * 1e-3 + self.config.ray_margin_m) / self._cos_b).reshape(-1))
         self._origin_b = self.config.mount_offset_m * VIEW_BORESIGHT  # (6, 3)
         self._cos_cone = math.cos(math.radians(self.config.specular_cone_deg))
         self._prev_valid = np.zeros((6, GRID, GRID), dtype=bool)
