@@ -338,7 +338,7 @@ def _conv3x3_taps(inp: np.ndarray, n: int, h: int, w: int, stride: int, wm: np.n
     the map: inp (n h w, c) rows (map, i, j) -> (n ho wo, out) + b, without the padding's zero columns of
     _im2col2d (on a 4x4 map at stride 2, 11 of its 36 taps) and reading each weight row once per output position
     and tap for all n maps. wm: (9 c, out) rows (tap i, tap j, channel), as _conv packs them. Below BLAS_MIN_ROWS
-    output rows it takes 0.75x the time of _im2col2d and _rows_dot (f_D's last layer at batch 1: 24 rows); from
+    output rows it takes about 0.8x the time of _im2col2d and _rows_dot (f_D's last layer at batch 1: 24 rows); from
     there sgemm on the columns is faster."""
     c, m = inp.shape[1], wm.shape[1]
     ho, wo = (h - 1) // stride + 1, (w - 1) // stride + 1
@@ -359,19 +359,9 @@ def _conv3x3_taps(inp: np.ndarray, n: int, h: int, w: int, stride: int, wm: np.n
                     ch = 0
                     while ch + 4 <= c:
                         w0, w1, w2, w3 = wm[base + ch], wm[base + ch + 1], wm[base + ch + 2], wm[base + ch + 3]
-                        for g in range(0, n - 1, 2):  # two maps at a time: each weight row loaded once for both
-                            s, t = inp[(g * h + ii) * w + jj], inp[((g + 1) * h + ii) * w + jj]
-                            a0, a1, a2, a3 = s[ch], s[ch + 1], s[ch + 2], s[ch + 3]
-                            b0, b1, b2, b3 = t[ch], t[ch + 1], t[ch + 2], t[ch + 3]
-                            o, q = y[(g * ho + oi) * wo + oj], y[((g + 1) * ho + oi) * wo + oj]
-                            for j in range(m):
-                                p0, p1, p2, p3 = w0[j], w1[j], w2[j], w3[j]
-                                o[j] += a0 * p0 + a1 * p1 + a2 * p2 + a3 * p3
-                                q[j] += b0 * p0 + b1 * p1 + b2 * p2 + b3 * p3
-                        if n % 2:
-                            g = n - 1
-                            s = inp[(g * h + ii) * w + jj]
-                            a0, a1, a2, a3 = s[ch], s[ch + 1], s[ch + 2], s[ch + 3]
+                        for g in range(n):
+                            src = inp[(g * h + ii) * w + jj]
+                            a0, a1, a2, a3 = src[ch], src[ch + 1], src[ch + 2], src[ch + 3]
                             o = y[(g * ho + oi) * wo + oj]
                             for j in range(m):
                                 o[j] += a0 * w0[j] + a1 * w1[j] + a2 * w2[j] + a3 * w3[j]
