@@ -79,16 +79,16 @@ def abs_cos(normal: np.ndarray, dirs: np.ndarray, out: np.ndarray) -> None:
 @numba.njit(cache=True, nogil=True)
 def measure_zones(dist: np.ndarray, uid: np.ndarray, cos_inc: np.ndarray, refl_by_body: np.ndarray,
                   specular_by_body: np.ndarray, cos_b: np.ndarray, params: np.ndarray, bias_mm: np.ndarray,
-                  view_terms: np.ndarray, draws: np.ndarray, uniforms: np.ndarray, prev_valid: np.ndarray, ratio: np.ndarray,
-                  range_mm: np.ndarray, status: np.ndarray, valid_out: np.ndarray) -> None:
+                  view_terms: np.ndarray, draws: np.ndarray, uniforms: np.ndarray, prev_valid: np.ndarray,
+                  ratio: np.ndarray, range_mm: np.ndarray, status: np.ndarray, valid_out: np.ndarray) -> None:
     """One frame's zones (N = 384, view-major as the rays): from the cast's radial distance dist [m], hit uid
     (-1: none) and |cos(incidence)| cos_inc, write the signal / threshold ratio (float64), range_mm (uint16),
     status (uint8) and validity valid_out (bool) of each zone; prev_valid (bool): the previous frame's validity.
     cos_b (2, N): each zone's ray and centre ray cosine to the boresight; params: measure_params; bias_mm (N,)
     [mm]; view_terms (2, 6): each view's range scale and warm-up drift at this frame time [mm]; draws (N,): the
     frame's standard normal draws, read only with noise; uniforms (N,): its uniform draws on [0, 1), read only with
-    the soft detection, P(detect) = 1 / (1 + ratio^(-1/softness)) (envs.tof). Statuses: 0 valid, 10 newly valid, 4 low confidence, 255
-    none (envs.tof)."""
+    the soft detection, P(detect) = 1 / (1 + ratio^(-1/softness)) (envs.tof). Statuses: 0 valid, 10 newly valid,
+    4 low confidence, 255 none (envs.tof)."""
     cos_cone, threshold, noise, noise_floor_mm = params[0], params[1], params[2] != 0.0, params[3]
     noise_rel, ambient_gain, reflectance_noise, noise_max_factor = params[4], params[5], params[6] != 0.0, params[7]
     white, min_mm, max_mm, low_ratio, softness = params[8], params[9], params[10], params[11], params[12]
