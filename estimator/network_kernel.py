@@ -308,71 +308,73 @@ def _layer_norm(x: np.ndarray, g: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 @_jit
+def _taps3x3(h: int, w: int, stride: int) -> np.ndarray:
+    """The taps of a 3x3 convolution with zero padding 1 over a map (h, w) that fall inside it: rows (output
+    position oi wo + oj, tap ki 3 + kj, input position ii w + jj), by output position, then tap."""
+    ho, wo = (h - 1) // stride + 1, (w - 1) // stride + 1
+    taps = np.empty((ho * wo * 9, 3), np.int64)
+    k = 0
+    for oi in range(ho):
+        for oj in range(wo):
+            for ki in range(3):
+                ii = oi * stride + ki - 1
+                for kj in range(3):
+                    jj = oj * stride + kj - 1
+                    if 0 <= ii < h and 0 <= jj < w:
+                        taps[k, 0], taps[k, 1], taps[k, 2] = oi * wo + oj, ki * 3 + kj, ii * w + jj
+                        k += 1
+    return taps[:k]
+
+
+@_jit
 def _im2col2d(inp: np.ndarray, n: int, h: int, w: int, stride: int) -> np.ndarray:
     """Columns of a 3x3 convolution with zero padding 1 over n maps (h, w): inp (n h w, channels) rows (map, i, j)
     -> (n ho wo, 9 channels), columns (tap i, tap j, channel)."""
     c = inp.shape[1]
-    ho, wo = (h - 1) // stride + 1, (w - 1) // stride + 1
-    out = np.zeros((n * ho * wo, 9 * c), np.float32)
+    n_out = ((h - 1) // stride + 1) * ((w - 1) // stride + 1)
+    out = np.zeros((n * n_out, 9 * c), np.float32)
+    taps = _taps3x3(h, w, stride)
     for g in range(n):
-        for oi in range(ho):
-            for oj in range(wo):
-                r = (g * ho + oi) * wo + oj
-                for ki in range(3):
-                    ii = oi * stride + ki - 1
-                    if ii < 0 or ii >= h:
-                        continue
-                    for kj in range(3):
-                        jj = oj * stride + kj - 1
-                        if jj < 0 or jj >= w:
-                            continue
-                        src, base = (g * h + ii) * w + jj, (ki * 3 + kj) * c
-                        for ch in range(c):
-                            out[r, base + ch] = inp[src, ch]
+        for k in range(taps.shape[0]):
+            r, base, src = g * n_out + taps[k, 0], taps[k, 1] * c, g * h * w + taps[k, 2]
+            for ch in range(c):
+                out[r, base + ch] = inp[src, ch]
     return out
 
 
 @_jit(fastmath=FASTMATH)
 def _conv3x3_taps(inp: np.ndarray, n: int, h: int, w: int, stride: int, wm: np.ndarray, b: np.ndarray) -> np.ndarray:
     """A 3x3 convolution with zero padding 1 over n maps (h, w) as a sum over each output position's taps inside
-    the map: inp (n h w, c) rows (map, i, j) -> (n ho wo, out) + b, without the padding's zero columns of
-    _im2col2d (on a 4x4 map at stride 2, 11 of its 36 taps) and reading each weight row once per output position
+    the map (_taps3x3): inp (n h w, c) rows (map, i, j) -> (n ho wo, out) + b, without the padding's zero columns
+    of _im2col2d (on a 4x4 map at stride 2, 11 of its 36 taps) and reading each weight row once per output position
     and tap for all n maps. wm: (9 c, out) rows (tap i, tap j, channel), as _conv packs them. Below BLAS_MIN_ROWS
     output rows it takes about 0.8x the time of _im2col2d and _rows_dot (f_D's last layer at batch 1: 24 rows); from
     there sgemm on the columns is faster."""
     c, m = inp.shape[1], wm.shape[1]
-    ho, wo = (h - 1) // stride + 1, (w - 1) // stride + 1
-    y = np.empty((n * ho * wo, m), np.float32)
+    n_out = ((h - 1) // stride + 1) * ((w - 1) // stride + 1)
+    y = np.empty((n * n_out, m), np.float32)
     for r in range(y.shape[0]):
         y[r] = b
-    for oi in range(ho):
-        for oj in range(wo):
-            for ki in range(3):
-                ii = oi * stride + ki - 1
-                if ii < 0 or ii >= h:
-                    continue
-                for kj in range(3):
-                    jj = oj * stride + kj - 1
-                    if jj < 0 or jj >= w:
-                        continue
-                    base = (ki * 3 + kj) * c
-                    ch = 0
-                    while ch + 4 <= c:
-                        w0, w1, w2, w3 = wm[base + ch], wm[base + ch + 1], wm[base + ch + 2], wm[base + ch + 3]
-                        for g in range(n):
-                            src = inp[(g * h + ii) * w + jj]
-                            a0, a1, a2, a3 = src[ch], src[ch + 1], src[ch + 2], src[ch + 3]
-                            o = y[(g * ho + oi) * wo + oj]
-                            for j in range(m):
-                                o[j] += a0 * w0[j] + a1 * w1[j] + a2 * w2[j] + a3 * w3[j]
-                        ch += 4
-                    for ch in range(ch, c):
-                        wk = wm[base + ch]
-                        for g in range(n):
-                            a = inp[(g * h + ii) * w + jj, ch]
-                            o = y[(g * ho + oi) * wo + oj]
-                            for j in range(m):
-                                o[j] += a * wk[j]
+    taps = _taps3x3(h, w, stride)
+    for k in range(taps.shape[0]):
+        pos, base, q = taps[k, 0], taps[k, 1] * c, taps[k, 2]
+        ch = 0
+        while ch + 4 <= c:
+            w0, w1, w2, w3 = wm[base + ch], wm[base + ch + 1], wm[base + ch + 2], wm[base + ch + 3]
+            for g in range(n):
+                src = inp[g * h * w + q]
+                a0, a1, a2, a3 = src[ch], src[ch + 1], src[ch + 2], src[ch + 3]
+                o = y[g * n_out + pos]
+                for j in range(m):
+                    o[j] += a0 * w0[j] + a1 * w1[j] + a2 * w2[j] + a3 * w3[j]
+            ch += 4
+        for ch in range(ch, c):
+            wk = wm[base + ch]
+            for g in range(n):
+                a = inp[g * h * w + q, ch]
+                o = y[g * n_out + pos]
+                for j in range(m):
+                    o[j] += a * wk[j]
     return y
 
 

@@ -111,9 +111,13 @@ class _TracedStep:
         self.host(range_mm.numpy(), status.numpy(), impute.prev_filled.numpy(), impute.prev_A.numpy(),
                   impute.has_prev.numpy())
 
-    def _output(self, dp: torch.Tensor, dphi: torch.Tensor, memory) -> StepOutput:
+    def _output(self, dp: torch.Tensor, dphi: torch.Tensor, memory, filled: np.ndarray | None = None,
+                a: np.ndarray | None = None) -> StepOutput:
+        """The StepOutput of the outputs; the next preprocessing state is filled and a (B, 6, 8, 8), arrays of the
+        step's own, by default copies of the host's."""
         h = self.host
-        impute = preprocess.ImputeState(torch.from_numpy(h.filled.copy()), torch.from_numpy(h.a.copy()),
+        filled, a = (h.filled.copy(), h.a.copy()) if filled is None else (filled, a)
+        impute = preprocess.ImputeState(torch.from_numpy(filled), torch.from_numpy(a),
                                         torch.ones(self.batch_size, dtype=torch.bool))
         return StepOutput(dp, dphi, None, MemoryState(dict(zip(self.names, memory))), impute)
 
@@ -274,10 +278,7 @@ class NumbaStep(_TracedStep):
             odometry_frame(h.consts, self.kernel.weights_args, h.x, filled, a, h.view_valid, h.features, *impute_in,
                            imu_a, offset, kv_in, n_local, n_fifo, pos, quat, offset64, gyro, frame_dt, dp, dphi,
                            *outputs, dp64, pos_out, quat_out, dphi_out)
-        impute_out = preprocess.ImputeState(torch.from_numpy(filled), torch.from_numpy(a),
-                                            torch.ones(b, dtype=torch.bool))
-        out = StepOutput(torch.from_numpy(dp), torch.from_numpy(dphi), None,
-                         MemoryState(dict(zip(self.names, self._memory_output(outputs)))), impute_out)
+        out = self._output(torch.from_numpy(dp), torch.from_numpy(dphi), self._memory_output(outputs), filled, a)
         return out, pos_out, quat_out, dp64, dphi_out
 
 
