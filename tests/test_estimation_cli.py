@@ -223,6 +223,10 @@ def test_a_recipe_runs_its_stages_in_order_each_from_the_last_best(small_dataset
     first = tmp_path / "stage1" / "tof_only" / "best.pt"
     assert s["recipe"] == {"name": "tiny", "stage": 2, "stages": 2}
     assert recipe_command("tof_only", s) == f"tio-gym train-estimator --recipe tiny --variant tof_only --data {s['data']} --ship"
+    narrow = train_recipe("tiny", "tof_only", small_dataset, tmp_path / "narrow", max_steps_per_epoch=1,
+                          progress=False, threads=1, cnn_channels=(8, 16, 32))
+    assert tuple(narrow["model_config"]["cnn_channels"]) == (8, 16, 32)
+    assert recipe_command("tof_only", narrow).endswith(" --cnn-channels 8 16 32 --ship")
     first_summary = json.loads(first.with_suffix(".train.json").read_text())
     assert first_summary["recipe"]["stage"] == 1 and recipe_command("tof_only", first_summary) is None
     assert s["init"] == str(first) and s["init_from"]["epochs_run"] == 1  # the lineage the model card lists

@@ -342,6 +342,9 @@ def _train_est_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--memory", type=_memory_name, default=None, metavar="MEMORY",
                    help="temporal memory (estimator.memory: kv{C}_fifo{S}, kv{W}, gru, none; the paper's kv8_fifo4 "
                         "spans 24 frames); default: the variant's own")
+    p.add_argument("--cnn-channels", type=_positive_int, nargs=3, default=None, metavar="C",
+                   help="the three convolution widths of the view encoder f_D (default: the variant's own, "
+                        "32 64 128); with --recipe, for every stage")
     p.add_argument("--ship", action="store_true",
                    help="copy the best checkpoint to estimator/checkpoints/<variant>.pt of the source checkout "
                         "tio-gym runs from (an installed tio-gym needs --ship-to)")
@@ -373,14 +376,14 @@ def train_estimator_cmd(args: argparse.Namespace) -> dict[str, Any]:
             raise ValueError(f"--recipe {args.recipe} sets the stages' training; drop {', '.join(given)}")
         s = train_recipe(args.recipe, args.variant, args.data, out, seed=args.seed, resume=args.resume,
                          ship=args.ship, ship_to=args.ship_to, max_steps_per_epoch=args.max_steps_per_epoch,
-                         threads=args.threads)
+                         threads=args.threads, cnn_channels=args.cnn_channels)
     else:
         s = train_variant(args.variant, args.data, out, args.epochs, seed=args.seed, resume=args.resume,
                           ship=args.ship, ship_to=args.ship_to, max_steps_per_epoch=args.max_steps_per_epoch, threads=args.threads,
                           aux_start=args.aux_start, aux_full=args.aux_full, init=args.init, lr=args.lr,
                           imu_calibration=args.imu_calibration, warm_start=args.warm_start, window=args.window,
                           geometry=args.geometry, horizons_p=args.horizons_p, w_mh_p=args.w_mh_p,
-                          memory=args.memory)
+                          memory=args.memory, cnn_channels=args.cnn_channels)
     best = s.get("best_val", {})
     print(f"{args.variant}: best epoch {s.get('best_epoch')} val loss {best.get('loss', float('nan')):.4f} "
           f"val ATE {best.get('ate_p', float('nan')):.3f} m; {s.get('train_frames_per_s', 0):.0f} frames/s; "

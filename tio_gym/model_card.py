@@ -75,14 +75,23 @@ def recipe_command(name: str, summary: dict[str, Any]) -> str | None:
     rec = summary.get("recipe")
     if not rec or rec.get("stage") != rec.get("stages"):
         return None
-    return f"tio-gym train-estimator --recipe {rec['name']} --variant {name} --data {summary['data']} --ship"
+    return (f"tio-gym train-estimator --recipe {rec['name']} --variant {name} --data {summary['data']}"
+            + _width_option(name, summary.get("model_config", {})) + " --ship")
 
 
 def _model_options(name: str, model_config: dict[str, Any]) -> str:
-    """The `--geometry` / `--memory` options of a run whose model differs from variant `name`'s there."""
+    """The `--geometry` / `--memory` / `--cnn-channels` options of a run whose model differs from variant
+    `name`'s there."""
     own = VARIANTS[name].model
     return "".join(f" --{field} {model_config[field]}" for field in ("geometry", "memory")
-                   if model_config.get(field, getattr(own, field)) != getattr(own, field))
+                   if model_config.get(field, getattr(own, field)) != getattr(own, field)) \
+        + _width_option(name, model_config)
+
+
+def _width_option(name: str, model_config: dict[str, Any]) -> str:
+    """`--cnn-channels` of a run whose view encoder's widths differ from variant `name`'s."""
+    widths = tuple(model_config.get("cnn_channels", VARIANTS[name].model.cnn_channels))
+    return "" if widths == VARIANTS[name].model.cnn_channels else " --cnn-channels " + " ".join(map(str, widths))
 
 
 def _loss_options(loss: dict[str, Any]) -> str:

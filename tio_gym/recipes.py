@@ -98,9 +98,11 @@ def _complete(stage_dir: Path, variant: str, epochs: int) -> bool:
 def train_recipe(recipe: str, variant: str, data: str | os.PathLike | list[str | os.PathLike],
                  out_dir: str | os.PathLike, seed: int = 0, resume: bool = False, ship: bool = False,
                  ship_to: str | os.PathLike | None = None, progress: bool = True,
-                 max_steps_per_epoch: int | None = None, threads: int = 2) -> dict[str, Any]:
+                 max_steps_per_epoch: int | None = None, threads: int = 2,
+                 cnn_channels: tuple[int, int, int] | None = None) -> dict[str, Any]:
     """Run the stages of `recipe` for `variant` (module docstring); returns the last stage's summary (its
-    ``recipe``: name, stage and stage count). ship / ship_to: the last stage's best checkpoint (train_variant)."""
+    ``recipe``: name, stage and stage count). ship / ship_to: the last stage's best checkpoint (train_variant).
+    cnn_channels: f_D's convolution widths for every stage (train_variant; default: the variant's own)."""
     if recipe not in RECIPES:
         raise ValueError(f"unknown recipe {recipe!r}; expected one of {', '.join(RECIPES)}")
     if variant not in VARIANTS:
@@ -118,7 +120,7 @@ def train_recipe(recipe: str, variant: str, data: str | os.PathLike | list[str |
             ship=ship and last, ship_to=ship_to if last else None, progress=progress,
             max_steps_per_epoch=max_steps_per_epoch, threads=threads, aux_start=stage.aux_start,
             aux_full=stage.aux_full, init=init, lr=stage.lr, window=stage.window, geometry=geometry,
-            horizons_p=stage.horizons_p, w_mh_p=stage.w_mh_p,
+            horizons_p=stage.horizons_p, w_mh_p=stage.w_mh_p, cnn_channels=cnn_channels,
             recipe={"name": recipe, "stage": k, "stages": len(r.stages)})
         best = Path(summary["best_path"])
         # The next stage's train_variant reads the lineage of its init checkpoint from <best>.train.json.

@@ -119,6 +119,7 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
                   imu_calibration: str | None = None, warm_start: str | os.PathLike | None = None,
                   window: int = 64, geometry: str | None = None, horizons_p: Sequence[int] | None = None,
                   w_mh_p: float | None = None, memory: str | None = None,
+                  cnn_channels: Sequence[int] | None = None,
                   recipe: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train one named variant on a dataset's train split (validating on val); optionally ship the best
     checkpoint as <variant>.pt with the training summary <variant>.train.json beside it.
@@ -139,6 +140,8 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
     geometry: TIOFormerConfig.geometry for this run (default: the variant's own).
     horizons_p, w_mh_p: horizons [frames] and weight of L_mh^p (estimator.losses.LossConfig; None: the paper's).
     memory: TIOFormerConfig.memory for this run (default: the variant's own).
+    cnn_channels: TIOFormerConfig.cnn_channels, f_D's three convolution widths, for this run (default: the
+    variant's own).
     recipe: the run's place in a recipe (tio_gym.recipes: name, stage, stages), recorded in the summary."""
     from estimator.train import TrainConfig, train
 
@@ -169,6 +172,8 @@ def train_variant(variant: str, data: str | os.PathLike | list[str | os.PathLike
         model_config = dataclasses.replace(model_config, geometry=geometry)
     if memory is not None:
         model_config = dataclasses.replace(model_config, memory=memory)
+    if cnn_channels is not None:
+        model_config = dataclasses.replace(model_config, cnn_channels=tuple(int(c) for c in cnn_channels))
     t0 = time.perf_counter()
     warm_sha = None if warm_start is None else hashlib.sha256(Path(warm_start).read_bytes()).hexdigest()[:12]
     summary = train(model_config, train_seqs, val_seqs, out, cfg, progress=progress, resume=resume, init_checkpoint=init,
