@@ -38,6 +38,7 @@ from envs.state_source import (DEFAULT_ESTIMATOR_ROTATION, DEFAULT_ESTIMATOR_RUN
                                 ESTIMATOR_RUNTIMES, FrameBatch, make_state_source, StateEstimate,
                                 STATE_SOURCES)
 from envs.tasks import FLIGHT_BAND_M, check_band, make_task
+from envs.observation_kernel import observation_rows
 from envs.tof import STATUS_NEW, STATUS_VALID
 
 # The onboard velocity filter each state source flies with unless FlightConfig.velocity_filter names one.
@@ -50,8 +51,9 @@ SOURCE_VELOCITY_FILTERS = {
     "estimator": VelocityFilterConfig(),
 }
 
-STATE_DIM = 13  # est pos (3), est vel (3), est quat (4), target relative to the estimated pose (3)
 TOF_DIM = 6 * 8 * 8
+# The status codes of a range the ToF observation keeps (a verified and a newly acquired return; others read 0).
+_VALID_CODES = np.array([STATUS_VALID, STATUS_NEW], dtype=np.int64)
 
 
 @dataclass(frozen=True)
@@ -263,72 +265,64 @@ class FlightBatch:
 
     def _outcome(self, batch: FrameBatch, est: StateEstimate, act: np.ndarray, fresh: np.ndarray) -> StepBatch:
         """The active slots' observations, rewards, terminations and infos from their frames (batch) and estimates
-        (est): the slots' arithmetic in whole-batch numpy operations, elementwise as each slot's alone; the tasks'
-        and onboard loops' own state per slot. A fresh slot (frame 0) gets its observation and the common infos."""
+        (est). Each slot's scalars are Python floats (IEEE doubles: a slot's bits alone and in any batch), as a
+        few slots' numpy calls would cost more than their arithmetic; the observations are one compiled call
+        (envs.observation_kernel). A fresh slot (frame 0) gets its observation and the common infos."""
         n = self.num_envs
-        ids = np.flatnonzero(act)
-        stepped = ids[~fresh[ids]]
+        act_list, fresh_list = act.tolist(), fresh.tolist()
+        ids = [i for i in range(n) if act_list[i]]
         pos, vel, quat = est.pos, est.vel, est.quat
         truth_pos = batch.truth_pos
         true_rows, est_rows = truth_pos.copy(), pos.copy()
-        for i in ids.tolist():
+        for i in ids:
             self.loops[i].set_state(pos[i], vel[i], quat[i], self.frames[i].t)
             self.true_path[i].append(true_rows[i])
             self.est_path[i].append(est_rows[i])
         d = pos - truth_pos
         # np.linalg.norm of one 3-vector is sqrt(x.dot(x)): the same per row
-        err = [math.sqrt(d[i].dot(d[i])) if act[i] else 0.0 for i in range(n)]
+        err = [math.sqrt(d[i].dot(d[i])) if act_list[i] else 0.0 for i in range(n)]
         crashed = [bool(sim.crashed) for sim in self.sims]
-        results = {i: self.tasks[i].step(truth_pos[i], pos[i]) for i in stepped.tolist()}
-
-        reward = np.zeros(n)
-        terminated = np.zeros(n, dtype=bool)
-        truncated = np.zeros(n, dtype=bool)
-        out = ((truth_pos < self._bounds_lo) | (truth_pos > self._bounds_hi)).any(axis=1)
-        diverged = np.array(err) > self.config.diverge_m
-        if len(stepped):
-            r = np.array([results[i][0] for i in stepped.tolist()], dtype=np.float64)
-            done = np.array([bool(results[i][1]) for i in stepped.tolist()])
-            failed = np.array(crashed)[stepped] | out[stepped] | diverged[stepped]
-            reward[stepped] = r - np.where(failed, self.config.failure_penalty, 0.0)
-            terminated[stepped] = failed | done
-            truncated[stepped] = ~terminated[stepped] & (self.steps[stepped] >= self.max_episode_steps)
-
-        gt_pos, gt_quat, gt_vel = truth_pos, batch.truth_quat, batch.truth_vel
-        out_list, diverged_list = out.tolist(), diverged.tolist()
+        lo, hi = self._bounds_lo.tolist(), self._bounds_hi.tolist()
+        steps, c = self.steps.tolist(), self.config
+        reward, terminated, truncated = [0.0] * n, [False] * n, [False] * n
         infos: list[dict[str, Any]] = [{} for _ in range(n)]
-        for i in ids.tolist():
-            info: dict[str, Any] = {"gt_pos": gt_pos[i], "gt_quat": gt_quat[i], "gt_vel": gt_vel[i],
+        for i in ids:
+            info: dict[str, Any] = {"gt_pos": truth_pos[i], "gt_quat": batch.truth_quat[i], "gt_vel": batch.truth_vel[i],
                                     "est_pos": pos[i], "est_quat": quat[i], "est_vel": vel[i],
                                     "est_error_m": err[i], "crashed": crashed[i]}
-            if i in results:
-                info.update(results[i][2], out_of_bounds=out_list[i], diverged=diverged_list[i])
+            if not fresh_list[i]:
+                r, done, task_info = self.tasks[i].step(truth_pos[i], pos[i])
+                p = truth_pos[i].tolist()
+                out = any(p[k] < lo[i][k] or p[k] > hi[i][k] for k in range(3))
+                diverged = err[i] > c.diverge_m
+                failed = crashed[i] or out or diverged
+                reward[i] = float(r) - (c.failure_penalty if failed else 0.0)
+                terminated[i] = failed or bool(done)
+                truncated[i] = not terminated[i] and steps[i] >= self.max_episode_steps
+                info.update(task_info, out_of_bounds=out, diverged=diverged)
             infos[i] = info
-        obs = np.zeros((n, self.observation_space.shape[0]), dtype=np.float32)
-        obs[ids] = self._observe(ids, batch, pos, vel, quat)
-        return StepBatch(obs, reward, terminated, truncated, infos)
+        if len(ids) == n:
+            obs = self._observe(None, batch, pos, vel, quat)
+        else:
+            obs = np.zeros((n, self._lo.shape[1]), dtype=np.float32)
+            if ids:
+                obs[ids] = self._observe(np.array(ids), batch, pos, vel, quat)
+        return StepBatch(obs, np.array(reward), np.array(terminated), np.array(truncated), infos)
 
-    def _observe(self, ids: np.ndarray, batch: FrameBatch, pos: np.ndarray, vel: np.ndarray, quat: np.ndarray
-                 ) -> np.ndarray:
-        """The observations (len(ids), obs_dim) of slots ids from the estimates pos, vel, quat (B, ...) and the
-        degraded frames of batch, each clipped to its slot's bounds."""
-        p, v, q = pos[ids], vel[ids], quat[ids]
-        target = np.array([self.tasks[i].target(pos[i]) for i in ids.tolist()], dtype=np.float64).reshape(-1, 3)
-        x, y, z, w = q.T
-        # envs.rotations.quat_to_yaw_floats's arithmetic, elementwise; math's cos and sin per slot, as one slot's
-        yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)).tolist()
-        c = np.array([math.cos(a) for a in yaw])
-        s = np.array([math.sin(a) for a in yaw])
-        dx, dy, dz = (target - p).T
-        rel = np.stack([c * dx + s * dy, -s * dx + c * dy, dz], axis=1)  # R_z(yaw)^T d: the heading frame
-        parts = [p, v, q * np.where(q[:, 3:] >= 0.0, 1.0, -1.0), rel]
-        if self.tof_obs:
-            status = batch.status[ids]
-            valid = (status == STATUS_VALID) | (status == STATUS_NEW)
-            tof = np.where(valid, batch.range_mm[ids] / float(self.sim_config.tof.max_mm), 0.0)
-            parts.append(tof.reshape(len(ids), -1))
-        obs = np.concatenate(parts, axis=1).astype(np.float32)
-        return np.clip(obs, self._lo[ids], self._hi[ids])
+    def _observe(self, ids: np.ndarray | None, batch: FrameBatch, pos: np.ndarray, vel: np.ndarray,
+                 quat: np.ndarray) -> np.ndarray:
+        """The observations (len(ids), obs_dim) of slots ids (None: every slot) from the estimates pos, vel, quat
+        (B, ...) and the degraded frames of batch, each clipped to its slot's bounds (envs.observation_kernel)."""
+        rows = range(self.num_envs) if ids is None else ids.tolist()
+        arrays = (pos, vel, quat, self._lo, self._hi, batch.range_mm, batch.status)
+        if ids is not None:
+            arrays = tuple(a[ids] for a in arrays)
+        target = np.array([self.tasks[i].target(pos[i]) for i in rows], dtype=np.float64).reshape(-1, 3)
+        p, v, q, lo, hi, range_mm, status = arrays
+        obs = np.empty((len(rows), lo.shape[1]), dtype=np.float32)
+        observation_rows(p, v, q, target, lo, hi, range_mm, status, _VALID_CODES, float(self.sim_config.tof.max_mm),
+                         obs)
+        return obs
 
     def close(self) -> None:
         for sim in getattr(self, "sims", []):

@@ -106,7 +106,12 @@ class GroundTruthSource(StateSource):
     name = "ground_truth"
 
     def update(self, frames: FrameBatch, fresh: np.ndarray, active: np.ndarray | None = None) -> StateEstimate:
-        m = np.ones(self.num_envs, dtype=bool) if active is None else np.asarray(active, dtype=bool)
+        e = self.estimate
+        if active is None:  # every env: whole-array copies, without the masks
+            e.pos, e.vel, e.quat = (np.array(a, dtype=np.float64) for a in
+                                    (frames.truth_pos, frames.truth_vel, frames.truth_quat))
+            return self._copy()
+        m = np.asarray(active, dtype=bool)
         self.estimate.pos[m] = frames.truth_pos[m]
         self.estimate.vel[m] = frames.truth_vel[m]
         self.estimate.quat[m] = frames.truth_quat[m]

@@ -40,7 +40,8 @@ from typing import Any
 
 import numpy as np
 
-from envs.flights import STATE_DIM, TOF_DIM
+from envs.flights import TOF_DIM
+from envs.observation_kernel import STATE_DIM
 from envs.onboard import ACTION_DIM, ActionConfig, VelocityFilterConfig
 from envs.rotations import quat_to_yaw
 from envs.tof import VIEW_NAMES

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from envs.flights import STATE_DIM
+from envs.observation_kernel import STATE_DIM
 from envs.onboard import ACTION_DIM, ACTION_MODES, ActionConfig
 
 # Observation layout (envs.flights.FlightBatch._observe)
