@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from envs.free_space import points_free, segment_hits_a_box
 from envs.materials import get_material
 
 
@@ -88,12 +89,10 @@ class Scene:
         """True where a point (..., 3) [m] lies inside the interior shrunk by `margin` [m] and outside
         every box inflated by `margin`. Returns bool (...)."""
         pts = np.asarray(points, dtype=np.float64)
-        flat = pts.reshape(-1, 3)
-        inside = np.all((flat > self.bounds_lo + margin) & (flat < self.bounds_hi - margin), axis=1)
-        lo = self._box_lo - margin
-        hi = self._box_hi + margin
-        in_box = np.all((flat[:, None, :] > lo[None]) & (flat[:, None, :] < hi[None]), axis=2)
-        return (inside & ~in_box.any(axis=1)).reshape(pts.shape[:-1])
+        flat = np.ascontiguousarray(pts.reshape(-1, 3))
+        out = np.empty(len(flat), dtype=bool)
+        points_free(flat, self.bounds_lo, self.bounds_hi, self._box_lo, self._box_hi, float(margin), out)
+        return out.reshape(pts.shape[:-1])
 
     def segment_free(self, a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> bool:
         """True if the whole segment a -> b (3,) [m] is free with `margin` [m] (exact slab test
@@ -102,23 +101,7 @@ class Scene:
         b = np.asarray(b, dtype=np.float64).reshape(3)
         if not self.is_free(np.stack([a, b]), margin).all():
             return False
-        d = b - a
-        lo = self._box_lo - margin
-        hi = self._box_hi + margin
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / d
-            t0 = (lo - a) * inv
-            t1 = (hi - a) * inv
-        tmin = np.minimum(t0, t1)
-        tmax = np.maximum(t0, t1)
-        # Axis with d == 0: inside the slab -> (-inf, inf); outside -> empty.
-        par = d == 0.0
-        in_slab = (a > lo) & (a < hi)
-        tmin = np.where(par, np.where(in_slab, -np.inf, np.inf), tmin)
-        tmax = np.where(par, np.where(in_slab, np.inf, -np.inf), tmax)
-        enter = np.maximum(tmin.max(axis=1), 0.0)
-        leave = np.minimum(tmax.min(axis=1), 1.0)
-        return not bool(np.any(enter < leave))
+        return not segment_hits_a_box(a, b, self._box_lo, self._box_hi, float(margin))
 
     def sample_free(self, rng: np.random.Generator, margin: float = 0.0, n: int = 1,
                     z_range: tuple[float, float] | None = None) -> np.ndarray:
