@@ -364,7 +364,7 @@ class OnboardLoop:
         were samples (n, 6): those of its start-up calibration join the still samples."""
         r = compiled.state[0].tolist()
         kept = int(r[fc.OB_REST_N]) - len(self._rest_imu)
-        self._rest_imu.extend(np.array(samples[i], dtype=np.float64) for i in range(kept))
+        self._rest_imu.extend(np.array(samples[:max(kept, 0)], dtype=np.float64))  # its rows, one copy
         self.filter._calib_left[0], self.filter._calib_n[0] = r[fc.OB_CALIB_LEFT], r[fc.OB_CALIB_N]
         if r[fc.OB_HAS_ACC_OFF] and self._acc_off is None:
             self._acc_off = r[fc.OB_ACC_OFF:fc.OB_ACC_OFF + 3]
