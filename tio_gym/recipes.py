@@ -13,9 +13,10 @@ trains in OUT/stage<k>/<variant>/; a stage whose run there records all of its ep
   is carried by residuals slower than 1 s (on the 64-window model, increments with their residual's 1 s moving
   average removed integrate to 0.016 m of its 0.443 m ATE on every third test flight of the paper preset's
   flight collection); the paper's horizons (4-32 frames) at weight 0.02 leave them to L_step, which scores
-  frames one by one. The epochs are sized for the recipe's training data (Recipe.collection: four paper preset
-  collections, 22,960 s of training flights, at error scales 1, 1, 0.7 and 1.4 of the flight preset's, so that
-  the model meets sensor errors on both sides of the ones it is evaluated at).
+  frames one by one. The epochs are sized for the recipe's training data (Recipe.collection: five paper preset
+  collections, 28,700 s of training flights, at error scales 1, 1, 0.7, 1.4 and 2 of the flight preset's, so that
+  the model meets sensor errors on both sides of the ones it is evaluated at; with the collection at 2, the
+  TIO-Former's ATE on flights at twice the errors is 1.43x its nominal, 1.55x without it).
 """
 
 from __future__ import annotations
@@ -83,7 +84,8 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
                "--realism flight --out data/flight",
                "--realism flight --seed 500 --out data/flight_s500",
                "--realism flight:0.7 --seed 2000 --out data/flight_x0.7",
-               "--realism flight:1.4 --seed 2500 --out data/flight_x1.4"))),
+               "--realism flight:1.4 --seed 2500 --out data/flight_x1.4",
+               "--realism flight:2 --seed 250 --out data/flight_x2"))),
 )}
 
 
