@@ -244,6 +244,20 @@ def test_an_imu_only_variant_keeps_its_own_geometry(small_dataset, tmp_path, tin
     assert s["model_config"]["geometry"] == "none"
 
 
+def test_the_cli_trains_the_view_encoder_widths_it_is_given_and_refuses_a_zero_width(small_dataset, tmp_path,
+                                                                                   capsys):
+    assert main(["train-estimator", "--data", str(small_dataset), "--variant", "tof_only", "--epochs", "1",
+                 "--max-steps-per-epoch", "1", "--threads", "1", "--cnn-channels", "8", "16", "24",
+                 "--out", str(tmp_path / "ok")]) == 0
+    s = json.loads((tmp_path / "ok" / "tof_only" / "train_summary.json").read_text())
+    assert tuple(s["model_config"]["cnn_channels"]) == (8, 16, 24)
+    capsys.readouterr()
+    assert main(["train-estimator", "--data", str(small_dataset), "--cnn-channels", "8", "0", "24",
+                 "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err
+    assert "--cnn-channels" in err and "Traceback" not in err
+
+
 def test_a_recipe_with_an_option_it_sets_is_refused(small_dataset, tmp_path, capsys):
     assert main(["train-estimator", "--data", str(small_dataset), "--recipe", "flight", "--window", "96",
                  "--out", str(tmp_path)]) == 2
