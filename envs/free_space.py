@@ -3,8 +3,8 @@ interior and its axis-aligned boxes, each inflated by a margin (envs.scene.Scene
 
 A task's start samples a few thousand candidate points and tests a few dozen legs against every box of the scene;
 in whole-array numpy form that is dozens of array calls and (points x boxes x 3) temporaries per test, which made a
-flight's start cost about as much as 25 frames. These loops make the same float64 comparisons and slab arithmetic
-and slab arithmetic, and stop at the first box that decides."""
+flight's start cost about as much as 25 frames. These loops make the same float64 comparisons and slab arithmetic,
+and stop at the first box that decides."""
 
 from __future__ import annotations
 
