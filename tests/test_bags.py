@@ -204,7 +204,7 @@ def _untrained_checkpoints(folder: Path) -> Path:
 # The open-loop part of the sweep, small: one seed, one view count, one pixel ratio, no closed-loop cells.
 OPEN_LOOP_SWEEP = dict(seeds=[0], view_counts=[2], view_modes=["persistent"], view_variants=["tio_former"],
                        pixel_ratios=[0.5], pixel_variants=["tio_former"], max_segments=2, closed_degradations=[],
-                       attention_variant="")
+                       attention_variant="", sensor_data=[])
 
 
 def test_stress_runs_its_open_loop_part_on_an_imported_folder(source, rec, tmp_path, capsys):

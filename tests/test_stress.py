@@ -47,7 +47,8 @@ def checkpoints(tmp_path_factory) -> Path:
 def _config(dataset: Path, checkpoints: Path, **kw) -> StressConfig:
     base = dict(data=str(dataset), checkpoints=str(checkpoints), seeds=(0, 1), view_counts=(2, 6),
                 view_modes=("persistent", "random"), pixel_ratios=(0.5,), max_segments=3, scenes=("empty_room",),
-                closed_degradations=("", "view_loss=2:persistent"), closed_episodes=1, closed_max_steps=20)
+                closed_degradations=("", "view_loss=2:persistent"), closed_episodes=1, closed_max_steps=20,
+                sensor_data=())
     return StressConfig(**(base | kw))
 
 
@@ -203,6 +204,21 @@ def test_stress_cli_errors_are_one_line(extra, message, tmp_path, dataset, check
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and message in err
+
+
+def test_a_missing_sensor_model_folder_names_the_collect_command_and_none_turns_it_off(
+        tmp_path, dataset, checkpoints, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the default sensor folders (data/paper-...-test) are relative: none here
+    argv = ["stress", "--preset", "open_loop", "--data", str(dataset), "--checkpoints", str(checkpoints),
+            "--out", str(tmp_path / "o")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].endswith("data/paper-flightx0-test: no dataset there (the sensors experiment's test paths); "
+                            "record it with `tio-gym collect --preset paper --realism flight:0 --split test`, or "
+                            "leave the experiment out with --sensor-data none")
+    (tmp_path / "empty").mkdir()
+    assert main([*argv, "--sensor-data", "none", "--checkpoints", str(tmp_path / "empty")]) == 2
+    assert "train-estimator --data" in capsys.readouterr().err  # past the sensors check, to the checkpoints'
 
 
 def test_paper_verdicts_say_when_the_simulation_agrees_disagrees_or_cannot_tell():

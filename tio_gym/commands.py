@@ -676,10 +676,11 @@ def train_policy_cmd(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _stress_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", choices=["paper", "quick", "closed_loop"], default="paper",
+    p.add_argument("--preset", choices=["paper", "quick", "closed_loop", "open_loop"], default="paper",
                    help="paper: the full sweep (default); quick: one seed, fewer levels, a few minutes; "
                         "closed_loop: the waypoint follower, 2 seeds x 10 episodes per scene, on the estimator, ground "
-                        "truth and IMU dead reckoning")
+                        "truth and IMU dead reckoning; open_loop: the paper sweep's open-loop experiments on 20 test "
+                        "segments")
     p.add_argument("--config", default=None, help="YAML sweep file of StressConfig fields, over the preset")
     p.add_argument("--data", default=None, help="dataset folder with a test split (default: the preset's)")
     p.add_argument("--checkpoints", default=None, help="folder of <variant>.pt files (default: the shipped ones)")
@@ -690,9 +691,10 @@ def _stress_args(p: argparse.ArgumentParser) -> None:
                    help="closed-loop degradation string (repeat for several; '' for the clean run)")
     p.add_argument("--max-segments", type=_positive_int, default=None, help="open-loop test segments at most")
     p.add_argument("--sensor-data", nargs="+", default=None,
-                   help="dataset folders holding the test paths under other sensor models (the sensors experiment)")
+                   help="dataset folders holding the test paths under other sensor models (the sensors experiment; "
+                        "default: the preset's, stress_config.SENSOR_COLLECTIONS; 'none' turns it off)")
     p.add_argument("--realism", type=_realism, default=None,
-                   help="the closed-loop envs' sensing realism (default: the preset's, datasheet)")
+                   help="the closed-loop envs' sensing realism (default: the preset's, flight)")
     p.add_argument("--episodes", type=_positive_int, default=None,
                    help="closed-loop episodes per scene, degradation and seed")
     p.add_argument("--workers", type=_positive_int, default=1, help="worker processes (default 1)")
@@ -715,6 +717,8 @@ def stress_cmd(args: argparse.Namespace) -> dict[str, Any]:
                                    ("max_segments", args.max_segments), ("closed_episodes", args.episodes),
                                    ("sensor_data", args.sensor_data), ("closed_realism", args.realism))
                  if v is not None}
+    if overrides.get("sensor_data") == ["none"]:
+        overrides["sensor_data"] = ()
     config = dataclasses.replace(config, **overrides)
     summary = stress(config, args.out, backend=args.backend, workers=args.workers, address=args.address)
     for v, h in summary.get("views_headline", {}).items():

@@ -47,8 +47,9 @@ from envs.degradation import DegradationApplier, parse_degradation
 from estimator.constants import FRAME_DT_S
 from estimator.data import FlightSequence
 from tio_gym.backend import check_backend, run_items
+from tio_gym.dataset import MANIFEST
 from tio_gym.stress_config import (
-    ATTENTION_MIN_SPEED_M_S, CLOSED_ENV_ID, IMU_REFERENCE, REFERENCE_SOURCES, Cell, StressConfig,
+    ATTENTION_MIN_SPEED_M_S, CLOSED_ENV_ID, IMU_REFERENCE, REFERENCE_SOURCES, SENSOR_COLLECTIONS, Cell, StressConfig,
 )
 
 # Dominant body-frame motion axis -> the view looking that way (docs/design.md section 4 boresights).
@@ -191,6 +192,16 @@ def degrade_sequence(seq: FlightSequence, degradation: str, rng: np.random.Gener
 
 
 @functools.lru_cache(maxsize=2)
+def _check_folder(folder: str) -> None:
+    """FileNotFoundError naming the command that records a sensors-experiment folder that is not there."""
+    if (Path(folder) / MANIFEST).is_file():
+        return
+    for name, command in SENSOR_COLLECTIONS.items():
+        if Path(name).resolve() == Path(folder).resolve():
+            raise FileNotFoundError(f"{name}: no dataset there (the sensors experiment's test paths); record it "
+                                    f"with `{command}`, or leave the experiment out with --sensor-data none")
+
+
 def _segments(data: str, max_segments: int | None) -> tuple[FlightSequence, ...]:
     from estimator.data import segment_sequences
     from tio_gym.training import load_split
@@ -327,6 +338,7 @@ def stress(config: StressConfig, out_dir: str | os.PathLike = "runs/stress", bac
     # Fail early on a missing or empty dataset: every folder the open-loop cells read, as they name it.
     for folder in dict.fromkeys(dict(c.context).get("data", config.data) for c in cells
                                 if c.experiment in ("views", "pixels", "attention", "sensors")):
+        _check_folder(folder)
         _segments(folder, config.max_segments)
     out = Path(out_dir)
     cells_dir = out / "cells"

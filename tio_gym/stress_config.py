@@ -27,6 +27,15 @@ REFERENCE_SOURCES = ("ground_truth", "imu_only")  # closed-loop state sources th
 # The open-loop references beside zero motion: the learned IMU-only model, the level a fused model falls back
 # towards when it loses its ToF (run when the checkpoint folder holds it).
 IMU_REFERENCE = "imu_only"
+# The sensors experiment's folders: the test paths of the default collection (`collect --preset paper`, seed 0,
+# the test split of data/flight) recorded under sensor models the flight recipe does not train on, each with
+# the command that records it: the flight preset's errors scaled 0x, 0.5x and 2x, its flights with every noise
+# source off, and the datasheet preset (issue card: within 1.5x of the nominal ATE on each).
+SENSOR_COLLECTIONS: dict[str, str] = {
+    f"data/paper-{suffix}-test": f"tio-gym collect --preset paper {options} --split test"
+    for suffix, options in (("flightx0", "--realism flight:0"), ("flightx0.5", "--realism flight:0.5"),
+                            ("flightx2", "--realism flight:2"), ("nonoise", "--no-noise"),
+                            ("datasheet", "--realism datasheet"))}
 
 
 def _tuple(value: Any, name: str) -> tuple:
@@ -66,7 +75,7 @@ class StressConfig:
         sensor_variants: checkpoints evaluated on them.
     """
 
-    data: str = "data/paper"
+    data: str = "data/flight"
     checkpoints: str = str(CHECKPOINT_DIR)
     seeds: tuple[int, ...] = (0, 1, 2)
     view_counts: tuple[int, ...] = (1, 2, 3, 4, 5)
@@ -89,7 +98,7 @@ class StressConfig:
     closed_rotation: str = DEFAULT_ESTIMATOR_ROTATION
     attention_variant: str = "tio_former"
     closed_realism: str = DEFAULT_REALISM
-    sensor_data: tuple[str, ...] = ()
+    sensor_data: tuple[str, ...] = tuple(SENSOR_COLLECTIONS)
     sensor_variants: tuple[str, ...] = ("tio_former",)
 
     def __post_init__(self) -> None:
@@ -168,11 +177,14 @@ PRESETS: dict[str, StressConfig] = {
     # Minutes on a laptop: the shape of every figure, not its precision.
     "quick": StressConfig(seeds=(0,), view_counts=(1, 3, 5), view_modes=("persistent",), pixel_ratios=(0.3, 0.7),
                           max_segments=24, scenes=("office",), closed_degradations=("", "view_loss=3:persistent"),
-                          closed_episodes=1),
+                          closed_episodes=1, sensor_data=()),
     # The closed-loop figure of the env issue: the waypoint follower, 2 x 10 episodes per named scene, on the
     # estimator beside ground truth (the ceiling) and IMU dead reckoning (the floor).
     "closed_loop": StressConfig(seeds=(0, 1), view_counts=(), pixel_ratios=(), attention_variant="",
-                                closed_degradations=("",), closed_episodes=10),
+                                closed_degradations=("",), closed_episodes=10, sensor_data=()),
+    # The open-loop experiments (lost views, missing pixels, view attention, sensor models) on 20 evenly spaced
+    # test segments: docs/RESULTS.md's sweep, about a quarter of an hour on one core.
+    "open_loop": StressConfig(max_segments=20, closed_degradations=()),
 }
 
 
