@@ -272,3 +272,39 @@ def test_an_unknown_recipe_is_refused(small_dataset, tmp_path):
     with pytest.raises(ValueError, match="has no stage"):
         Recipe("empty", ())
     assert json.dumps([r.name for r in recipes.RECIPES.values()]) == '["paper", "flight"]'
+
+
+def test_other_seeds_of_a_variant_give_its_mean_and_spread_in_the_table_and_the_card(small_dataset, tmp_path,
+                                                                                   tiny_recipe, capsys):
+    ckpt = tmp_path / "ckpts"
+    for seed in (0, 1):
+        train_recipe("tiny", "naive", small_dataset, tmp_path / f"seed{seed}", seed=seed, max_steps_per_epoch=1,
+                     progress=False, threads=1, ship_to=ckpt if seed == 0 else None)
+    other = tmp_path / "seed1" / "stage2" / "naive" / "best.pt"
+    out = tmp_path / "eval"
+    base = ["eval-estimator", "--data", str(small_dataset), "--checkpoints", str(ckpt), "--out", str(out)]
+    assert main([*base, "--model-card", "--seed-checkpoints", f"naive={other}"]) == 0
+    spread = json.loads((out / "results.json").read_text())["seeds"]["naive"]
+    rows = spread["rows"]
+    assert [r["seed"] for r in rows] == [0, 1] and spread["n"] == 2
+    shipped = next(r for r in json.loads((out / "results.json").read_text())["rows"]
+                   if r["method"] == VARIANTS["naive"].label)
+    assert rows[0]["ate_p"] == shipped["ate_p"] and rows[0]["ate_p"] != rows[1]["ate_p"]
+    ates = np.array([r["ate_p"] for r in rows])
+    assert spread["mean"]["ate_p"] == pytest.approx(ates.mean()) and spread["std"]["ate_p"] == pytest.approx(ates.std(ddof=1))
+    assert "naive over 2 seeds: ATE_p" in capsys.readouterr().out
+    card = (ckpt / "MODEL_CARD.md").read_text()
+    assert "| **naive, mean +- std (2 seeds)** |" in card
+    assert f"--recipe tiny --variant naive --data {small_dataset} --seed 1 --out {tmp_path / 'seed1'}" in card
+    assert f"tio-gym eval-estimator --data {small_dataset} --model-card --seed-checkpoints naive={other}" in card
+    # The shipped seed again, another architecture, a malformed option: one clear line each.
+    wide = tmp_path / "wide"
+    train_recipe("tiny", "naive", small_dataset, wide, seed=2, max_steps_per_epoch=1, progress=False, threads=1,
+                 cnn_channels=(8, 16, 32))
+    for item, message in ((f"naive={tmp_path / 'seed0' / 'stage2' / 'naive' / 'best.pt'}", "seed 0 is already"),
+                          (f"naive={wide / 'stage2' / 'naive' / 'best.pt'}", "not naive's architecture"),
+                          (str(other), "expected VARIANT=PATH"), (f"concat={other}", "not among the evaluated")):
+        capsys.readouterr()
+        assert main([*base, "--seed-checkpoints", item]) == 2
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err

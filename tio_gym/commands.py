@@ -400,6 +400,9 @@ def _eval_est_args(p: argparse.ArgumentParser) -> None:
                    help="rewrite MODEL_CARD.md from this evaluation: in --checkpoints if given, else in the source "
                         "checkout's estimator/checkpoints (an installed tio-gym needs --ship-to)")
     p.add_argument("--ship-to", default=None, metavar="DIR", help="write --model-card's MODEL_CARD.md into DIR")
+    p.add_argument("--seed-checkpoints", action="append", default=None, metavar="VARIANT=PATH",
+                   help="a checkpoint of VARIANT's architecture trained with another seed (repeat for several): the "
+                        "variant's figures per seed with their mean and spread, in the table and the model card")
     p.add_argument("--save-trajectories", action="store_true",
                    help="also write each test segment's truth and each method's estimate as TUM files (t x y z qx qy "
                         "qz qw), OUT/trajectories/<flight>_seg<k>_<method>_true.tum and ..._estimate.tum")
@@ -417,13 +420,24 @@ def eval_estimator_cmd(args: argparse.Namespace) -> dict[str, Any]:
         card_dir = ship_dir(ESTIMATOR_SHIP_DIR, args.ship_to or args.checkpoints)
     elif args.ship_to is not None:
         raise ValueError("--ship-to names where --model-card writes; give --model-card too")
+    seeds: dict[str, list[str]] = {}
+    for item in args.seed_checkpoints or []:
+        variant, sep, path = item.partition("=")
+        if not sep or variant not in VARIANT_NAMES or not path:
+            raise ValueError(f"--seed-checkpoints {item!r}: expected VARIANT=PATH with VARIANT one of "
+                             f"{', '.join(VARIANT_NAMES)}")
+        seeds.setdefault(variant, []).append(path)
     report = evaluate_all(args.data, args.out, args.variants, args.checkpoints or CHECKPOINT_DIR,
-                          save_trajectories=args.save_trajectories)
+                          save_trajectories=args.save_trajectories, seed_checkpoints=seeds)
     if card_dir is not None:
         from tio_gym.model_card import write_model_card
 
         print(f"model card: {write_model_card(report, checkpoint_dir=args.checkpoints or CHECKPOINT_DIR, out_dir=card_dir)}")
     print((Path(args.out) / "table.md").read_text(), end="")
+    for variant, spread in report["seeds"].items():
+        m, sd = spread["mean"], spread["std"]
+        print(f"{variant} over {spread['n']} seeds: ATE_p {m['ate_p']:.3f} +- {sd['ate_p']:.3f} m, aligned "
+              f"{m['ate_p_aligned']:.3f} +- {sd['ate_p_aligned']:.3f} m, EDR {m['edr_pct']:.2f} +- {sd['edr_pct']:.2f} %")
     print(f"test flights: {report['test_flights']}; table, results.json and plots in {args.out}"
           + (f"; {2 * len(report['trajectories'])} TUM files in {Path(args.out) / 'trajectories'}"
              if args.save_trajectories else ""))

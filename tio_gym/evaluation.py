@@ -4,6 +4,7 @@ trajectory plots, and the ONNX export's parity with PyTorch."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -64,9 +65,63 @@ def dataset_realism(folder: str | os.PathLike, split: str = "test") -> str:
     return ", ".join(sorted(names))
 
 
+SEED_METRICS = ("ate_p", "ate_p_aligned", "edr_pct")  # the figures given as mean and spread over seeds
+
+
+def training_seed(checkpoint: str | os.PathLike) -> int:
+    """The training seed of a checkpoint: from its training summary, `<name>.train.json` beside a shipped file or
+    `train_summary.json` in a run folder; ValueError naming the file where neither records one."""
+    path = Path(checkpoint)
+    for summary in (path.with_suffix(".train.json"), path.parent / "train_summary.json"):
+        if summary.is_file():
+            try:
+                seed = json.loads(summary.read_text())["train_config"]["seed"]
+            except (json.JSONDecodeError, KeyError, TypeError):
+                raise ValueError(f"{summary}: no training seed recorded (train_config.seed)") from None
+            if isinstance(seed, bool) or not isinstance(seed, int):
+                raise ValueError(f"{summary}: training seed {seed!r} is not an integer")
+            return seed
+    raise ValueError(f"{path}: no training summary beside it (train_summary.json or {path.stem}.train.json) to read "
+                     "its seed from")
+
+
+def _sha256(path: Path) -> str:
+    """The first 12 hex digits of a file's SHA-256 (the model card's form)."""
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+
+
+def _seed_spread(variant: str, shipped: Path, row: dict[str, Any], extra: list[str], test: list[FlightSequence]
+                 ) -> dict[str, Any]:
+    """The variant's figures per training seed (the shipped file's `row`, then each of `extra`, checkpoints of the
+    same architecture trained with other seeds) with their mean and sample standard deviation."""
+    from estimator.checkpoint import load_checkpoint
+    from estimator.evaluate import evaluate
+
+    reference = load_checkpoint(shipped)[0].config
+    rows = [{"seed": training_seed(shipped), "checkpoint": str(shipped), "sha256": _sha256(shipped)}
+            | {k: row[k] for k in SEED_METRICS}]
+    for path in map(Path, extra):
+        if not path.is_file():
+            raise FileNotFoundError(f"--seed-checkpoints {variant}={path}: no such checkpoint")
+        model = load_checkpoint(path)[0]
+        if model.config != reference:
+            diff = sorted(k for k, v in model.config.to_dict().items() if reference.to_dict().get(k) != v)
+            raise ValueError(f"--seed-checkpoints {variant}={path}: not {variant}'s architecture (differs in {diff})")
+        seed = training_seed(path)
+        if seed in [r["seed"] for r in rows]:
+            raise ValueError(f"--seed-checkpoints {variant}={path}: seed {seed} is already evaluated")
+        res = evaluate(model, test, name=f"{VARIANTS[variant].label}, seed {seed}", keep_trajectories=False)["row"]
+        rows.append({"seed": seed, "checkpoint": str(path), "sha256": _sha256(path)}
+                    | {k: res[k] for k in SEED_METRICS})
+    values = {k: np.array([r[k] for r in rows], dtype=float) for k in SEED_METRICS}
+    return {"rows": rows, "n": len(rows), "mean": {k: float(v.mean()) for k, v in values.items()},
+            "std": {k: float(v.std(ddof=1)) if v.size > 1 else 0.0 for k, v in values.items()}}
+
+
 def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: list[str] | None = None,
                  checkpoint_dir: str | os.PathLike = CHECKPOINT_DIR, plots: int = 6,
-                 save_trajectories: bool = False) -> dict[str, Any]:
+                 save_trajectories: bool = False, seed_checkpoints: dict[str, list[str]] | None = None
+                 ) -> dict[str, Any]:
     """Evaluate IMU dead reckoning and every available checkpoint on the test split's 4-7 m segments, and
     the fused checkpoint (tio_former, else the first with both inputs) with each input ablation
     (``input_ablation`` of the report, None without such a checkpoint); write table.md, results.json and
@@ -76,7 +131,11 @@ def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: 
     zero_motion, each variant, ``<variant>_gyro``), the truth and the open-loop estimate at the frame times as
     TUM files ``out_dir/trajectories/<flight>_seg<k>_<method>_true.tum`` and ``..._estimate.tum``
     (tio_gym.tum; the estimate is the one whose ATE_p the table averages), listed in the report's
-    ``trajectories``."""
+    ``trajectories``.
+
+    seed_checkpoints: variant -> checkpoints of its architecture trained with other seeds; the report's ``seeds``
+    gives each evaluated variant's figures per seed (its file in checkpoint_dir first) with their mean and spread,
+    as the paper reports learned models."""
     from estimator.checkpoint import load_checkpoint
     from estimator.evaluate import AGREEMENT_HORIZONS, INPUT_ABLATIONS, evaluate
 
@@ -109,6 +168,11 @@ def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: 
         ablation = {"variant": probe, "rows": [r["row"] for _, r in runs],
                     "slope_1s": {name: r["agreement"][max(AGREEMENT_HORIZONS)]["slope"] for name, r in runs},
                     "corr_1s": {name: r["agreement"][max(AGREEMENT_HORIZONS)]["corr"] for name, r in runs}}
+    seeds = {}
+    for n, extra in (seed_checkpoints or {}).items():
+        if n not in models:
+            raise ValueError(f"--seed-checkpoints {n}=...: {n} is not among the evaluated variants")
+        seeds[n] = _seed_spread(n, Path(checkpoint_dir) / f"{n}.pt", results[n]["row"], list(extra), test)
     rows = [r["row"] for r in results.values()]
     table = markdown_table(rows)
     by_scene = {k: {s: g["ate_p"] for s, g in r["by_scene"].items()} for k, r in results.items()}
@@ -120,7 +184,7 @@ def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: 
               "envelope": flight_envelope(test), "rows": rows,
               "ate_by_scene": by_scene,
               "ate_by_trajectory": by_traj, "agreement": agreement, "agreement_by_condition": by_condition,
-              "agreement_by_trajectory": by_kind, "input_ablation": ablation}
+              "agreement_by_trajectory": by_kind, "input_ablation": ablation, "seeds": seeds}
     (out / "table.md").write_text(table + "\n")
     (out / "results.json").write_text(json.dumps(plain(report), indent=1))
     report["plots"] = [str(p) for p in _plot_trajectories(results, out, plots)]

@@ -19,7 +19,7 @@ from tio_gym.evaluation import markdown_table
 from tio_gym.training import VARIANTS
 
 TEMPLATE = CHECKPOINT_DIR / "MODEL_CARD.template.md"
-FIELDS = ("data", "files", "training_data", "training", "recipes", "test_flights", "realism", "main_table",
+FIELDS = ("data", "files", "training_data", "training", "recipes", "test_flights", "realism", "main_table", "seeds",
           "gyro_note", "by_scene", "by_trajectory", "agreement", "ablation", "envelope")
 
 
@@ -193,9 +193,48 @@ def _recipes(trained: list[tuple[str, dict[str, Any]]], report: dict[str, Any]) 
                 lines += ["", f"The `{name}` run on `{run['data']}` was warm-started from `{w['path']}` (SHA-256 "
                               f"`{w['sha256']}...`): the {n} of its {n + len(ws['kept'])} tensors that model shares in "
                               "name and shape, the others freshly initialised."]
+    summaries = dict(trained)
+    for name, spread in report.get("seeds", {}).items():
+        line = recipe_command(name, summaries[name]) if name in summaries else None
+        if line is not None and len(spread["rows"]) > 1:
+            lines += ["", f"`{name}`'s other seeds (not shipped: the seeds table under Evaluation), each the recipe's "
+                          "command with its seed and run folder:", "", "```bash"]
+            lines += [line.removesuffix(" --ship") + f" --seed {r['seed']} --out {_run_root(r['checkpoint'])}"
+                      for r in spread["rows"][1:]] + ["```"]
     lines += ["", "The evaluation and this card:", "", "```bash",
-              f"tio-gym eval-estimator --data {report['data']} --model-card", "```"]
+              f"tio-gym eval-estimator --data {report['data']} --model-card{seed_options(report)}", "```"]
     return "\n".join(lines)
+
+
+def _run_root(checkpoint: str) -> str:
+    """The --out of the recipe run whose last stage wrote `checkpoint` (OUT/stageN/VARIANT/best.pt)."""
+    parts = Path(checkpoint).parts
+    return str(Path(*parts[:-3])) if len(parts) > 3 and parts[-3].startswith("stage") else str(Path(checkpoint).parent)
+
+
+def seed_options(report: dict[str, Any]) -> str:
+    """eval-estimator's --seed-checkpoints options that give the report's seeds."""
+    return "".join(f" --seed-checkpoints {n}={r['checkpoint']}" for n, spread in report.get("seeds", {}).items()
+                   for r in spread["rows"][1:])
+
+
+def _seeds(report: dict[str, Any]) -> str:
+    """The seeds table: each variant trained with several seeds, its figures per seed, mean and spread."""
+    seeds = report.get("seeds") or {}
+    if not seeds:
+        return ""
+    rows = []
+    for name, spread in seeds.items():
+        for r in spread["rows"]:
+            rows.append([name, str(r["seed"]), f"`{r['sha256']}`", f"{r['ate_p']:.3f}", f"{r['ate_p_aligned']:.3f}",
+                         f"{r['edr_pct']:.2f}"])
+        m, sd = spread["mean"], spread["std"]
+        rows.append([f"**{name}, mean +- std ({spread['n']} seeds)**", "", "", f"{m['ate_p']:.3f} +- {sd['ate_p']:.3f}",
+                     f"{m['ate_p_aligned']:.3f} +- {sd['ate_p_aligned']:.3f}",
+                     f"{m['edr_pct']:.2f} +- {sd['edr_pct']:.2f}"])
+    return ("The same recipe trained with other seeds (the first row of each variant is the shipped file; the "
+            "spread is the sample standard deviation, as the paper reports its learned models over three seeds):\n\n"
+            + _table(["variant", "seed", "SHA-256", "ATE_p (m)", "ATE_p aligned (m)", "EDR (%)"], rows) + "\n\n")
 
 
 def _by(report: dict[str, Any], key: str) -> str:
@@ -268,7 +307,7 @@ def card_fields(report: dict[str, Any], checkpoint_dir: str | os.PathLike = CHEC
         "data": str(report["data"]), "files": _files(trained, report), "training_data": _training_data(trained),
         "training": _training(trained), "recipes": _recipes(trained, report),
         "test_flights": str(report["test_flights"]), "realism": str(report.get("realism", "datasheet")),
-        "main_table": markdown_table(report["rows"]),
+        "main_table": markdown_table(report["rows"]), "seeds": _seeds(report),
         "gyro_note": ("A row '..., gyro attitude' is the same checkpoint with its delta_phi replaced by the attitude "
                       "increments of the IMU windows less the flight's at-rest offsets (`StreamingOdometry(rotation="
                       "\"gyro\")`, `tio-gym fly --estimator-rotation gyro`, the envs' default): the model's translation "
