@@ -74,7 +74,10 @@ class TIOFormerConfig:
     views: tuple[int, ...] = (0, 1, 2, 3, 4, 5)  # view indices used (docs/design.md section 4 order), for ablations
     view_transformer: bool = True  # the cross-view Transformer layer of Eq. 4
     d_model: int = 128  # token width d_f
-    cnn_channels: tuple[int, int, int] = (32, 64, 128)  # f_D conv widths (8x8 -> 8x8 -> 4x4 -> 2x2)
+    # f_D conv widths (8x8 -> 8x8 -> 4x4 -> 2x2); the paper gives none. (16, 32, 64) scores as (32, 64, 128) does on
+    # held-out flight data (MODEL_CARD.md) with a quarter of the encoder's weights, which every step reads from
+    # memory (the estimator env's cost, `tio-gym bench`).
+    cnn_channels: tuple[int, int, int] = (16, 32, 64)
     imu_channels: tuple[int, int, int] = (64, 128, 128)  # f_I conv widths (8 -> 8 -> 4 -> 2 samples)
     view_heads: int = 4
     view_ff: int = 256
