@@ -28,10 +28,10 @@ def policy(tmp_path) -> Path:
 def test_every_shipped_policy_carries_its_flight_settings():
     zips = sorted(PRETRAINED.glob("*.zip"))
     assert zips and all(flight_sidecar(z).is_file() for z in zips)
-    # The estimator policy is trained at 0.6 m/s per axis through the shaper (policies/pretrained/POLICY_CARD.md),
+    # The estimator policy is trained at 0.35 m/s per axis through the shaper (policies/pretrained/POLICY_CARD.md),
     # with the velocity filter's gains of its training.
     assert read_policy_flight(PRETRAINED / "ppo_waypoints_estimator.zip") == PolicyFlight(
-        action_max_speed=0.6, reference_shaping=True, estimator_rotation="gyro", velocity_filter="0.15,0.2")
+        action_max_speed=0.35, reference_shaping=True, estimator_rotation="gyro", velocity_filter="0.15,0.2")
     assert read_policy_flight(PRETRAINED / "ppo_waypoints_ground_truth.zip") == PolicyFlight(velocity_filter="hold")
 
 
