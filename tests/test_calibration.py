@@ -44,6 +44,7 @@ def test_report_gives_ratios_beside_the_paper_and_a_sensitivity_row_per_term(fli
     assert 4.0 <= report["mean_segment_m"] <= 7.0
     (row,) = report["sensitivity"]
     assert row["term"] == "air" and row["ratio"]["tio_former"] == pytest.approx(1.0)
+    assert report["command"].endswith(" --realism flight --terms air")  # the subset, so the command re-makes the page
     air_off = split_folder(root / "paper-flight", "flight-air")
     config = read_attrs(next(air_off.glob("*.h5")))["config"]
     assert config["realism"] == "flight-air" and config["air"]["speed_std_mps"] == 0.0

@@ -141,7 +141,8 @@ def calibrate(checkpoints: str | os.PathLike, data: str | os.PathLike, realism: 
                             "ate_p": {n: res[n]["ate_p"] for n in base},
                             "ratio": {n: res[n]["ate_p"] / res["tio_former"]["ate_p"] for n in base}})
     report = {"date": time.strftime("%Y-%m-%d %H:%M"), "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
-              "command": f"tio-gym calibrate-realism --checkpoints {ckpt} --data {data} --realism {realism}",
+              "command": f"tio-gym calibrate-realism --checkpoints {ckpt} --data {data} --realism {realism}"
+                         + ("" if set(terms) == set(TERMS) else " --terms" + "".join(f" {t}" for t in terms)),
               "checkpoints": str(ckpt), "data": str(data), "realism": realism, "mean_segment_m": segment_m, "rows": rows,
               "sensitivity": sensitivity, "wall_s": time.time() - t0}
     out = Path(out_dir)
