@@ -44,6 +44,10 @@ def runs(tmp_path):
         "closed": [{"state_source": "estimator", "variant": "tio_former", "degradation": "view_loss=2:random",
                     "success_pct": {"mean": 90.0, "std": 0.0, "n": 2}, "crash_pct": {"mean": 5.0, "std": 5.0, "n": 2},
                     "final_error_m": {"mean": 0.2, "std": 0.01, "n": 2}, "episodes": 20}],
+        "sensors": {"tio_former": {"rows": [
+            {"data": "/d/flight", "sensor": "flight", "ate_p": 0.2, "failure_pct": 5.0, "segments": 12, "ate_ratio": 1.0},
+            {"data": "/d/paper-nonoise-test", "sensor": "flight, no noise", "ate_p": 0.25, "failure_pct": 0.0,
+             "segments": 12, "ate_ratio": 1.25}]}},
         "reference": {"ate_p": 0.9, "failure_pct": 80.0, "segments": 12}})
     return {"bench": bench, "eval": ev, "fly": fly, "stress": stress}
 
@@ -63,6 +67,7 @@ def test_report_puts_each_figure_beside_the_command_date_and_machine_of_its_run(
     assert "| tio_former | cross_attention | 3.5 % | 0.035 | 0.0 % |" in text
     assert "| tio_former | 0.5 | 1.80 ± 0.10 | 12.5 ± 1.5 |" in text
     assert "| estimator | tio_former | view_loss=2:random | 90 ± 0 | 5 ± 5 | 0.200 ± 0.010 | 20 |" in text
+    assert "| tio_former | flight, no noise | `paper-nonoise-test` | 0.250 | 1.25 | 0.0 | 12 |" in text
     sources = text[text.index("## Sources"):]
     assert f"2. `tio-gym bench --only sim`; 2030-01-02 03:04; x86_64 (Test CPU), 2 CPUs, load 0.5, tio-gym 9.9; " \
            f"`{runs['bench'] / 'bench.json'}`" in sources

@@ -178,6 +178,13 @@ def _stress(runs: list[tuple[int, Run]]) -> list[str]:
             lines += [f"| {v} | {h['ratio']:g} | {_pm(h['ate_ratio'], 2)} | {_pm(h['failure_pct'])} |"
                       for v, h in d["pixels_headline"].items()]
             lines.append("")
+        if d.get("sensors"):
+            lines += ["| sensor model: variant | sensor model | data | ATE_p (m) | x nominal | failure (%) | segments |",
+                      "| --- | --- | --- | --- | --- | --- | --- |"]
+            lines += [f"| {v} | {r['sensor']} | `{Path(r['data']).name}` | {r['ate_p']:.3f} | {r['ate_ratio']:.2f} | "
+                      f"{r['failure_pct']:.1f} | {r['segments']} |"
+                      for v, e in d["sensors"].items() for r in e["rows"]]
+            lines.append("")
         if d.get("closed"):
             lines += ["| closed loop: state source | variant | degradation | success (%) | crash (%) | "
                       "final error (m, median) | episodes |", "| --- | --- | --- | --- | --- | --- | --- |"]
