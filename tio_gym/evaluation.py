@@ -90,14 +90,14 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
 
 
-def _seed_spread(variant: str, shipped: Path, row: dict[str, Any], extra: list[str], test: list[FlightSequence]
-                 ) -> dict[str, Any]:
-    """The variant's figures per training seed (the shipped file's `row`, then each of `extra`, checkpoints of the
-    same architecture trained with other seeds) with their mean and sample standard deviation."""
+def _seed_spread(variant: str, shipped: Path, reference: Any, row: dict[str, Any], extra: list[str],
+                 test: list[FlightSequence]) -> dict[str, Any]:
+    """The variant's figures per training seed (the shipped file's `row`, its model's config `reference`, then each
+    of `extra`, checkpoints of that architecture trained with other seeds) with their mean and sample standard
+    deviation."""
     from estimator.checkpoint import load_checkpoint
     from estimator.evaluate import evaluate
 
-    reference = load_checkpoint(shipped)[0].config
     rows = [{"seed": training_seed(shipped), "checkpoint": str(shipped), "sha256": _sha256(shipped)}
             | {k: row[k] for k in SEED_METRICS}]
     for path in map(Path, extra):
@@ -172,7 +172,8 @@ def evaluate_all(data: str | os.PathLike, out_dir: str | os.PathLike, variants: 
     for n, extra in (seed_checkpoints or {}).items():
         if n not in models:
             raise ValueError(f"--seed-checkpoints {n}=...: {n} is not among the evaluated variants")
-        seeds[n] = _seed_spread(n, Path(checkpoint_dir) / f"{n}.pt", results[n]["row"], list(extra), test)
+        seeds[n] = _seed_spread(n, Path(checkpoint_dir) / f"{n}.pt", models[n].config, results[n]["row"], list(extra),
+                                test)
     rows = [r["row"] for r in results.values()]
     table = markdown_table(rows)
     by_scene = {k: {s: g["ate_p"] for s, g in r["by_scene"].items()} for k, r in results.items()}

@@ -15,8 +15,8 @@ trains in OUT/stage<k>/<variant>/; a stage whose run there records all of its ep
   flight collection); the paper's horizons (4-32 frames) at weight 0.02 leave them to L_step, which scores
   frames one by one. The epochs are sized for the recipe's training data (Recipe.collection: five paper preset
   collections, 28,700 s of training flights, at error scales 1, 1, 0.7, 1.4 and 2 of the flight preset's, so that
-  the model meets sensor errors on both sides of the ones it is evaluated at; with the collection at 2, the
-  TIO-Former's ATE on flights at twice the errors is 1.43x its nominal, 1.55x without it).
+  the model meets sensor errors on both sides of the ones it is evaluated at: docs/RESULTS.md's sensor-model rows
+  give the TIO-Former's ATE under each).
 """
 
 from __future__ import annotations
