@@ -251,10 +251,11 @@ class FlightBatch:
             self.frames[i] = frame
         self.steps[moving] += 1
         frames = self.frames
-        batch = FrameBatch(range_mm=np.stack([f.range_mm for f in frames]), status=np.stack([f.status for f in frames]),
-                           imu=np.stack([f.imu for f in frames]), truth_pos=np.stack([f.truth.pos for f in frames]),
-                           truth_quat=np.stack([f.truth.quat for f in frames]),
-                           truth_vel=np.stack([f.truth.vel for f in frames]))
+        # np.array of a list of same-shape arrays stacks them (their dtype) at a third of np.stack's call cost.
+        batch = FrameBatch(range_mm=np.array([f.range_mm for f in frames]), status=np.array([f.status for f in frames]),
+                           imu=np.array([f.imu for f in frames]), truth_pos=np.array([f.truth.pos for f in frames]),
+                           truth_quat=np.array([f.truth.quat for f in frames]),
+                           truth_vel=np.array([f.truth.vel for f in frames]))
         fresh = reset & act
         if fresh.any():
             ids = np.flatnonzero(fresh)

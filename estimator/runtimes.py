@@ -27,6 +27,8 @@ fastest is measured by `tio-gym bench --only latency`.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import torch
 
@@ -223,11 +225,13 @@ class NumbaStep(_TracedStep):
     runtime = "numba"
 
     def __init__(self, model: TIOFormer, batch_size: int):
+        from .frame_kernel import odometry_frame
         from .network_kernel import NetworkKernel
 
         _on_cpu(model, self.runtime)
         self._host(model, batch_size)
         self.kernel = NetworkKernel(model.eval())
+        self._frame = odometry_frame
         self._kv_names = tuple(n for n in self.names if n.startswith("kv_"))
 
     def _state(self, imu: torch.Tensor, imu_offset: torch.Tensor, impute: preprocess.ImputeState,
@@ -257,29 +261,71 @@ class NumbaStep(_TracedStep):
         self.kernel(h.x, imu_a, offset, has_prev, h.features, kv_in, n_local, n_fifo, dp, dphi, *outputs)
         return self._output(torch.from_numpy(dp), torch.from_numpy(dphi), self._memory_output(outputs))
 
-    def advance(self, range_mm: torch.Tensor, status: torch.Tensor, imu: torch.Tensor, imu_offset: torch.Tensor,
-                impute: preprocess.ImputeState, memory: MemoryState, pos: np.ndarray, quat: np.ndarray,
-                offset64: np.ndarray, gyro: bool, frame_dt: float
-                ) -> tuple[StepOutput, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """This step and StreamingOdometry's pose update of Eq. 1 (estimator.pose_kernel.advance_poses: pos (B, 3),
-        quat (B, 4), offset64 (B, 6) float64, gyro, frame_dt [s]) in one compiled call (estimator.frame_kernel).
-        Returns (the StepOutput, the next pos and quat, the model's delta_p and the attitude increment used, float64
-        (B, 3))."""
-        from .frame_kernel import odometry_frame
+    def arrays(self, impute: preprocess.ImputeState, memory: MemoryState) -> ArrayState:
+        """The ArrayState of a torch state (views of its CPU tensors' memory, no copy)."""
+        return ArrayState.of(impute, memory, self.names, self._kv_names)
 
+    def advance(self, range_mm: np.ndarray, status: np.ndarray, imu: np.ndarray, imu_offset: np.ndarray,
+                state: ArrayState, pos: np.ndarray, quat: np.ndarray, offset64: np.ndarray, gyro: bool,
+                frame_dt: float) -> tuple[ArrayState, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """This step and StreamingOdometry's pose update of Eq. 1 (estimator.pose_kernel.advance_poses) in one
+        compiled call (estimator.frame_kernel), on numpy arrays throughout: range_mm, status (B, 6, 8, 8), imu (B, 8,
+        6) finite and imu_offset (B, 6), float32 C-contiguous; state the streaming state; pos (B, 3), quat (B, 4),
+        offset64 (B, 6) float64, gyro, frame_dt [s]. Returns (the next state, in arrays of its own: a step replaces
+        the state, never mutates it; the next pos and quat, the model's delta_p and the attitude increment used,
+        float64 (B, 3))."""
         h, b = self.host, self.batch_size
-        (imu_a, offset, has_prev, kv_in, n_local, n_fifo), outputs, dp, dphi = self._state(imu, imu_offset, impute,
-                                                                                          memory)
+        kv_out = tuple(np.empty_like(a) for a in state.kv)
+        n_local, n_fifo = np.empty(b, np.int64), np.empty(b, np.int64)
+        dp, dphi = np.empty((b, 3), np.float32), np.empty((b, 3), np.float32)
         dp64, pos_out, quat_out, dphi_out = np.empty((b, 3)), np.empty((b, 3)), np.empty((b, 4)), np.empty((b, 3))
         # The next preprocessing state in arrays of its own (the host's are the other runtimes' scratch).
         filled, a = np.empty_like(h.filled), np.empty_like(h.a)
-        impute_in = (range_mm.numpy(), status.numpy(), impute.prev_filled.numpy(), impute.prev_A.numpy(), has_prev)
         with self.kernel.one_blas_thread():
-            odometry_frame(h.consts, self.kernel.weights_args, h.x, filled, a, h.view_valid, h.features, *impute_in,
-                           imu_a, offset, kv_in, n_local, n_fifo, pos, quat, offset64, gyro, frame_dt, dp, dphi,
-                           *outputs, dp64, pos_out, quat_out, dphi_out)
-        out = self._output(torch.from_numpy(dp), torch.from_numpy(dphi), self._memory_output(outputs), filled, a)
-        return out, pos_out, quat_out, dp64, dphi_out
+            self._frame(h.consts, self.kernel.weights_args, h.x, filled, a, h.view_valid, h.features, range_mm,
+                           status, state.prev_filled, state.prev_a, state.has_prev, imu, imu_offset, state.kv,
+                           state.n_local, state.n_fifo, pos, quat, offset64, gyro, frame_dt, dp, dphi, kv_out,
+                           n_local, n_fifo, dp64, pos_out, quat_out, dphi_out)
+        nxt = ArrayState(filled, a, np.ones(b, dtype=bool), kv_out, n_local, n_fifo, state.names, state.kv_names)
+        return nxt, pos_out, quat_out, dp64, dphi_out
+
+
+class ArrayState(NamedTuple):
+    """The numba runtime's streaming state in numpy arrays, as StreamingOdometry holds it for that runtime: the
+    preprocessing state (prev_filled, prev_a (B, 6, 8, 8) float32, has_prev (B,) bool) and the memory (kv the
+    ``kv_<i>`` caches in kv_names order, n_local, n_fifo (B,) int64; names the MemoryState's order). The torch
+    states it converts to and from share its memory (CPU tensors, no copy). A NamedTuple: one is made every frame.
+    """
+
+    prev_filled: np.ndarray
+    prev_a: np.ndarray
+    has_prev: np.ndarray
+    kv: tuple[np.ndarray, ...]
+    n_local: np.ndarray
+    n_fifo: np.ndarray
+    names: tuple[str, ...]
+    kv_names: tuple[str, ...]
+
+    @classmethod
+    def of(cls, impute: preprocess.ImputeState, memory: MemoryState, names: tuple[str, ...],
+           kv_names: tuple[str, ...]) -> ArrayState:
+        c = np.ascontiguousarray
+        pre = tuple(c(t.numpy()) for t in (impute.prev_filled, impute.prev_A, impute.has_prev))
+        return cls(*pre, tuple(c(memory[n].numpy()) for n in kv_names), c(memory["n_local"].numpy()),
+                   c(memory["n_fifo"].numpy()), names, kv_names)
+
+    def impute(self) -> preprocess.ImputeState:
+        return preprocess.ImputeState(*(torch.from_numpy(a) for a in (self.prev_filled, self.prev_a, self.has_prev)))
+
+    def memory(self) -> MemoryState:
+        arrays = dict(zip(self.kv_names, self.kv), n_local=self.n_local, n_fifo=self.n_fifo)
+        return MemoryState({n: torch.from_numpy(arrays[n]) for n in self.names})
+
+    def with_impute(self, impute: preprocess.ImputeState) -> ArrayState:
+        return ArrayState.of(impute, self.memory(), self.names, self.kv_names)
+
+    def with_memory(self, memory: MemoryState) -> ArrayState:
+        return ArrayState.of(self.impute(), memory, self.names, self.kv_names)
 
 
 def model_step(model: TIOFormer, batch_size: int = 1, runtime: str = "torch") -> ModelStep:

@@ -59,7 +59,7 @@ from .imu_calibration import IMU_AT_REST, IMU_CHANNEL_NAMES, REST_SIGMAS, imu_re
 from .model import TIOFormer
 from .pose_kernel import advance_poses
 from .rotations import quat_left, quat_to_rotvec, rotvec_to_quat
-from .runtimes import RUNTIMES, model_step
+from .runtimes import RUNTIMES, ArrayState, NumbaStep, model_step
 from .step import ModelStep
 from .constants import FRAME_DT_S
 
@@ -159,6 +159,14 @@ def _model_input(name: str, a, shape: tuple[int, ...], dtype: torch.dtype, devic
     return torch.from_numpy(np.ascontiguousarray(_checked_array(name, a, shape), dtype=host))
 
 
+def _host_input(name: str, a, shape: tuple[int, ...]) -> np.ndarray:
+    """a (numpy or torch; `shape`, real numeric) as a C-contiguous float32 numpy array (the numba runtime's input),
+    ValueError naming `name` otherwise; a float32 numpy input of that layout is used as it is."""
+    if isinstance(a, torch.Tensor):
+        a = _as_tensor(name, a, shape).numpy()
+    return np.ascontiguousarray(_checked_array(name, a, shape), dtype=np.float32)
+
+
 # Where the attitude increment comes from: the model's delta_phi (the paper's Eq. 1) or the gyro window alone,
 # less the at-rest offsets (module docstring).
 ROTATIONS = ("model", "gyro")
@@ -183,8 +191,15 @@ class StreamingOdometry:
         self._quat = np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (b, 1))
         p = next(model.parameters())
         self._dtype, self._device = p.dtype, p.device
-        self._pre = preprocess.init_state(b, dtype=self._dtype, device=self._device)
-        self._mem: MemoryState = model.init_state(b)
+        self.model_step: ModelStep = model_step(self.model, b, runtime)
+        # The numba runtime's state is numpy arrays (ArrayState) that its fused frame reads and writes without a
+        # tensor conversion; _pre and _mem are then torch views of them (the _pre and _mem properties).
+        self._arrays: ArrayState | None = None
+        pre, mem = preprocess.init_state(b, dtype=self._dtype, device=self._device), model.init_state(b)
+        if isinstance(self.model_step, NumbaStep):
+            self._arrays = self.model_step.arrays(pre, mem)
+        else:
+            self._torch_pre, self._torch_mem = pre, mem
         self._last_imu = torch.tensor(IMU_AT_REST, dtype=self._dtype, device=self._device).repeat(b, 1)
         self._imu_offset = torch.zeros(b, IMU_AT_REST.size, dtype=self._dtype, device=self._device)
         self._calibrated = torch.zeros(b, dtype=torch.bool, device=self._device)
@@ -192,7 +207,30 @@ class StreamingOdometry:
         # is calibrated (no window to calibrate on); both follow _imu_offset and _calibrated (_sync_offsets).
         self._offset64 = np.zeros((b, IMU_AT_REST.size))
         self._all_calibrated = False
-        self.model_step: ModelStep = model_step(self.model, b, runtime)
+
+    @property
+    def _pre(self) -> preprocess.ImputeState:
+        """The preprocessing state (torch; views of the numba runtime's arrays)."""
+        return self._torch_pre if self._arrays is None else self._arrays.impute()
+
+    @_pre.setter
+    def _pre(self, value: preprocess.ImputeState) -> None:
+        if self._arrays is None:
+            self._torch_pre = value
+        else:
+            self._arrays = self._arrays.with_impute(value)
+
+    @property
+    def _mem(self) -> MemoryState:
+        """The model's memory (torch; views of the numba runtime's arrays)."""
+        return self._torch_mem if self._arrays is None else self._arrays.memory()
+
+    @_mem.setter
+    def _mem(self, value: MemoryState) -> None:
+        if self._arrays is None:
+            self._torch_mem = value
+        else:
+            self._arrays = self._arrays.with_memory(value)
 
     @property
     def runtime(self) -> str:
@@ -289,9 +327,14 @@ class StreamingOdometry:
                 keep = None
         held = None if keep is None else (self._pos, self._quat, self._pre, self._mem, self._last_imu,
                                           self._imu_offset, self._calibrated)
-        r = _model_input("range_mm", range_mm, (b, 6, 8, 8), self._dtype, self._device)
-        s = _model_input("status", status, (b, 6, 8, 8), self._dtype, self._device)
-        imu_t = _model_input("imu", imu, (b, 8, 6), self._dtype, self._device)
+        fused = getattr(self.model_step, "advance", None) if self._arrays is not None else None
+        if fused is not None:  # the numba runtime reads numpy arrays: no tensor of the inputs
+            r, s = (_host_input(n, a, (b, 6, 8, 8)) for n, a in (("range_mm", range_mm), ("status", status)))
+            imu_t = torch.from_numpy(_host_input("imu", imu, (b, 8, 6)))
+        else:
+            r = _model_input("range_mm", range_mm, (b, 6, 8, 8), self._dtype, self._device)
+            s = _model_input("status", status, (b, 6, 8, 8), self._dtype, self._device)
+            imu_t = _model_input("imu", imu, (b, 8, 6), self._dtype, self._device)
         last_imu = self._last_imu
         imu_t = self._clean_imu(imu_t)
         if not self._all_calibrated:  # the first window after a reset, at rest: the env's IMU offsets
@@ -307,14 +350,13 @@ class StreamingOdometry:
             self._calibrated = torch.ones_like(self._calibrated)
             self._sync_offsets()
 
-        pre = self._pre
         gyro = self.rotation == "gyro"
-        fused = getattr(self.model_step, "advance", None)
-        if fused is not None:  # the numba runtime: the step and Eq. 1 in one compiled call
-            out, pos, quat, dp, dphi = fused(r, s, imu_t, self._imu_offset, pre, self._mem, self._pos, self._quat,
-                                             self._offset64, gyro, FRAME_DT_S)
-            alpha, self._mem, self._pre = out.view_attn, out.memory, out.impute
+        if fused is not None:  # the step and Eq. 1 in one compiled call on the arrays
+            self._arrays, pos, quat, dp, dphi = fused(r, s, imu_t.numpy(), self._imu_offset.numpy(), self._arrays,
+                                                      self._pos, self._quat, self._offset64, gyro, FRAME_DT_S)
+            alpha = None
         else:
+            pre = self._pre
             dp_t, dphi_t, alpha, self._mem, self._pre = self.model_step(r, s, imu_t, self._imu_offset, pre, self._mem)
             dp, dphi = _float64(dp_t), np.empty((b, 3))
             pos, quat = np.empty((b, 3)), np.empty((b, 4))
