@@ -62,14 +62,19 @@ def batch_infos(infos: list[dict[str, Any]]) -> dict[str, Any] | None:
     assignment could differ: a dict value, a `final_obs` key, or a key whose values differ in type, or as
     ndarrays in dtype or shape, an object ndarray or an ndarray subclass."""
     n = len(infos)
-    columns: dict[str, tuple[list[int], list[Any]]] = {}
-    for i, info in enumerate(infos):
-        for key, value in info.items():
-            column = columns.get(key)
-            if column is None:
-                columns[key] = column = ([], [])
-            column[0].append(i)
-            column[1].append(value)
+    columns: dict[str, tuple[list[int], Sequence[Any]]] = {}
+    order = list(infos[0]) if n else []
+    if all(list(info) == order for info in infos):  # the usual case: every env's keys, in one order
+        every = list(range(n))
+        columns = dict(zip(order, ((every, values) for values in zip(*(info.values() for info in infos)))))
+    else:
+        for i, info in enumerate(infos):
+            for key, value in info.items():
+                column = columns.get(key)
+                if column is None:
+                    columns[key] = column = ([], [])
+                column[0].append(i)
+                column[1].append(value)
     vector: dict[str, Any] = {}
     for key, (envs, values) in columns.items():
         first = values[0]

@@ -233,14 +233,13 @@ class WorkerFlightBatch:
         """FlightBatch.advance over the workers: every action is checked here before any worker moves; a worker
         none of whose slots is active is not asked."""
         from envs.flights import StepBatch
-        from envs.onboard import check_action
+        from envs.onboard import check_actions
 
         self._check_open()
         n = self.num_envs
         reset = np.asarray(reset, dtype=bool).reshape(n)
         act = np.ones(n, dtype=bool) if active is None else np.asarray(active, dtype=bool).reshape(n)
-        for i in np.flatnonzero(act & ~reset):
-            check_action(actions[i])
+        check_actions(actions, np.flatnonzero(act & ~reset), n)
         asked = []
         for w, sl in enumerate(self.slices):
             if not act[sl].any():

@@ -181,12 +181,16 @@ def test_batch_infos_is_gymnasiums_add_info_of_flat_infos():
              {},
              {"p": a + 1, "x": -0.0, "ok": False, "late": 7, "tag": "t"},
              {"x": 2.0, "f32": np.float32(-1.0), "flag": np.bool_(True)}]
-    fast = batch_infos(infos)
-    ref = _gymnasium_infos(infos, len(infos))
-    assert list(fast) == list(ref)
-    for key in ref:
-        assert fast[key].dtype == ref[key].dtype and fast[key].shape == ref[key].shape, key
-        assert fast[key].tolist() == ref[key].tolist(), key
+    # every env's keys in one order (the envs' own infos), and the same keys in another order
+    same = [{"x": 1.5, "p": a, "ok": True, "tag": "s"}, {"x": -2.0, "p": a + 1, "ok": False, "tag": "t"}]
+    swapped = [{"x": 1.0, "y": 2.0}, {"y": 3.0, "x": 4.0}]
+    for case in (infos, same, swapped):
+        fast = batch_infos(case)
+        ref = _gymnasium_infos(case, len(case))
+        assert list(fast) == list(ref)
+        for key in ref:
+            assert fast[key].dtype == ref[key].dtype and fast[key].shape == ref[key].shape, key
+            assert fast[key].tolist() == ref[key].tolist(), key
     # where an element-by-element assignment could cast differently, Gymnasium's own loop is used
     assert batch_infos([{"x": 1}, {"x": 2.5}]) is None
     assert batch_infos([{"p": np.zeros(3)}, {"p": np.zeros(2)}]) is None
