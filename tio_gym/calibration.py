@@ -17,13 +17,14 @@ Procedure (`tio-gym calibrate-realism`):
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import platform
 import time
 from pathlib import Path
 from typing import Any
+
+from tio_gym.dataset import file_sha256
 
 # ATE_p [m] and EDR [%] on the paper's real flights (mean over three seeds): Table I (TIO-Former, Naive),
 # Table III (sensor modality, coverage, range representation, fusion) and Table IV (memory).
@@ -59,10 +60,6 @@ def _evaluate(models: dict[str, Any], folder: str | os.PathLike) -> dict[str, di
 
 
 CACHE_FILE = "evaluations.json"  # OUT/evaluations.json: each evaluation of the run, kept across restarts
-
-
-def _file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _cached_evaluate(models: dict[str, Any], digests: dict[str, str], folder: str | os.PathLike,
@@ -107,7 +104,7 @@ def calibrate(checkpoints: str | os.PathLike, data: str | os.PathLike, realism: 
     if "tio_former" not in names:
         raise FileNotFoundError(f"{ckpt}: no tio_former.pt; the ratios are to the TIO-Former's ATE")
     models = {n: load_checkpoint(ckpt / f"{n}.pt")[0] for n in names}
-    digests = {n: _file_sha256(ckpt / f"{n}.pt") for n in names}  # read once: the cache keys of every evaluation
+    digests = {n: file_sha256(ckpt / f"{n}.pt") for n in names}  # read once: the cache keys of every evaluation
     cache = Path(out_dir) / CACHE_FILE
     t0 = time.time()
     nominal = _cached_evaluate(models, digests, data, cache)

@@ -5,7 +5,6 @@ in parallel and resumably."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -23,8 +22,8 @@ from policies.trajectories import TRAJECTORY_KINDS, make_trajectory
 from tio_gym import __version__
 from tio_gym.backend import check_backend, run_items
 from tio_gym.dataset import (
-    MANIFEST, SPLITS, DatasetError, FlightRecord, assign_splits, manifest_entry, read_attrs, read_manifest,
-    write_manifest, write_sequence,
+    MANIFEST, SPLITS, DatasetError, FlightRecord, assign_splits, file_sha256, manifest_entry, read_attrs,
+    read_manifest, write_manifest, write_sequence,
 )
 
 MAX_ATTEMPTS = 4  # new trajectory draws per flight before a crash is reported as a failure
@@ -82,11 +81,6 @@ def policy_trajectory(spec: str) -> tuple[str, dict[str, Any]]:
     read_policy_flight(path)
     policy_env_id(path)
     return POLICY_PREFIX + path.stem, {"policy_path": str(path), "policy_sha256": file_sha256(path)}
-
-
-def file_sha256(path: str | os.PathLike) -> str:
-    """The SHA-256 of a file's bytes, hex."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 @dataclass(frozen=True)

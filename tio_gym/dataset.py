@@ -7,6 +7,7 @@ interrupted collection leaves only whole files. Readers validate the schema and 
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass, field
@@ -17,6 +18,12 @@ import h5py
 import numpy as np
 
 from estimator.constants import FRAME_DT_S
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """The SHA-256 of a file's bytes, hex."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
 
 SCHEMA = "tio-gym/sequence"
 VERSION = 1

@@ -4,7 +4,6 @@ trajectory plots, and the ONNX export's parity with PyTorch."""
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from pathlib import Path
@@ -14,7 +13,7 @@ import numpy as np
 
 from estimator.checkpoint import CHECKPOINT_DIR
 from estimator.data import FlightSequence
-from tio_gym.dataset import DatasetError, read_attrs, split_files
+from tio_gym.dataset import DatasetError, file_sha256, read_attrs, split_files
 from tio_gym.training import VARIANTS, load_split, plain
 
 # Table labels of the input ablations (estimator.evaluate.INPUT_ABLATIONS).
@@ -87,7 +86,7 @@ def training_seed(checkpoint: str | os.PathLike) -> int:
 
 def _sha256(path: Path) -> str:
     """The first 12 hex digits of a file's SHA-256 (the model card's form)."""
-    return hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+    return file_sha256(path)[:12]
 
 
 def _seed_spread(variant: str, shipped: Path, reference: Any, row: dict[str, Any], extra: list[str],
