@@ -26,8 +26,13 @@ def runs(tmp_path):
          "how": "120 s flight in 2.9 s"}]})
     row = {"method": "TIO-Former", "ate_p": 0.0771, "ate_p_aligned": 0.0412, "rpe_p": 0.0123, "rpe_r_deg": 0.456, "edr_pct": 1.5,
            "failure_rate_pct": 0.0, "num_sequences": 12}
+    seed_rows = [{"seed": k, "checkpoint": f"c{k}.pt", "sha256": f"{k:012d}", "ate_p": 0.07 + 0.01 * k,
+                  "ate_p_aligned": 0.04, "edr_pct": 1.5} for k in range(2)]
+    seeds = {"tio_former": {"rows": seed_rows, "n": 2, "mean": {"ate_p": 0.075, "ate_p_aligned": 0.04, "edr_pct": 1.5},
+                            "std": {"ate_p": 0.00707, "ate_p_aligned": 0.0, "edr_pct": 0.0}}}
     ev = _write(tmp_path / "eval" / "eval_estimator.json", {**META, "command": "tio-gym eval-estimator --data d",
-                                                           "data": "data/paper", "test_flights": 7, "rows": [row]})
+                                                           "data": "data/paper", "test_flights": 7, "rows": [row],
+                                                           "seeds": seeds})
     summary = {"episodes": 4, "success_rate": 0.75, "crash_rate": 0.25, "final_error_m_median": 0.212,
                "ate_m_mean": 0.133, "env_steps_per_s": 42.0, "waypoints_reached_mean": 3.5}
     fly_doc = {"env_id": "tio_gym/Waypoints-v0", "policy": "waypoint", "state_source": "estimator",
@@ -62,6 +67,9 @@ def test_report_puts_each_figure_beside_the_command_date_and_machine_of_its_run(
     assert order == sorted(order)
     assert "| simulator real-time factor | 41.2 x | >= 30x | yes | 120 s flight in 2.9 s | [2] |" in text
     assert "| TIO-Former | 0.077 | 0.041 | 0.0123 | 0.456 | 1.50 | 0.0 | 12 |" in text
+    # eval-estimator's seeds: each seed's row, then the mean and sample standard deviation
+    assert "| tio_former | 1 | `000000000001` | 0.080 | 0.040 | 1.50 |" in text
+    assert "| **tio_former, mean +- std (2 seeds)** |  |  | 0.075 +- 0.007 | 0.040 +- 0.000 | 1.50 +- 0.00 |" in text
     assert "| `tio_gym/Waypoints-v0` | waypoint | estimator | office | none | default | 4 | 75 % | 25 % | 0.212 | " \
            "0.133 | 3.50 waypoints reached | 42.0 | [1] |" in text
     assert "| tio_former | cross_attention | 3.5 % | 0.035 | 0.0 % |" in text

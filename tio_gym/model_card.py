@@ -218,7 +218,7 @@ def seed_options(report: dict[str, Any]) -> str:
                    for r in spread["rows"][1:])
 
 
-def _seeds(report: dict[str, Any]) -> str:
+def seeds_table(report: dict[str, Any]) -> str:
     """The seeds table: each variant trained with several seeds, its figures per seed, mean and spread."""
     seeds = report.get("seeds") or {}
     if not seeds:
@@ -307,7 +307,7 @@ def card_fields(report: dict[str, Any], checkpoint_dir: str | os.PathLike = CHEC
         "data": str(report["data"]), "files": _files(trained, report), "training_data": _training_data(trained),
         "training": _training(trained), "recipes": _recipes(trained, report),
         "test_flights": str(report["test_flights"]), "realism": str(report.get("realism", "datasheet")),
-        "main_table": markdown_table(report["rows"]), "seeds": _seeds(report),
+        "main_table": markdown_table(report["rows"]), "seeds": seeds_table(report),
         "gyro_note": ("A row '..., gyro attitude' is the same checkpoint with its delta_phi replaced by the attitude "
                       "increments of the IMU windows less the flight's at-rest offsets (`StreamingOdometry(rotation="
                       "\"gyro\")`, `tio-gym fly --estimator-rotation gyro`, the envs' default): the model's translation "

@@ -120,12 +120,16 @@ def _bench(runs: list[tuple[int, Run]]) -> list[str]:
 
 def _eval(runs: list[tuple[int, Run]]) -> list[str]:
     from tio_gym.evaluation import markdown_table
+    from tio_gym.model_card import seeds_table
 
     lines: list[str] = []
     for n, r in runs:
         d = r.doc
         lines += [f"Test split of `{d.get('data', '?')}`, {d.get('test_flights', '?')} flights, 4-7 m segments "
                   f"(docs/design.md section 10) [{n}]:", "", markdown_table(d["rows"]), ""]
+        seeds = seeds_table(d)
+        if seeds:  # eval-estimator --seed-checkpoints: the variants' figures per training seed
+            lines += [seeds.rstrip("\n").replace("):\n\n", f") [{n}]:\n\n", 1), ""]
     return lines[:-1]
 
 
