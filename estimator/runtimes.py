@@ -309,10 +309,8 @@ class ArrayState(NamedTuple):
     @classmethod
     def of(cls, impute: preprocess.ImputeState, memory: MemoryState, names: tuple[str, ...],
            kv_names: tuple[str, ...]) -> ArrayState:
-        c = np.ascontiguousarray
-        pre = tuple(c(t.numpy()) for t in (impute.prev_filled, impute.prev_A, impute.has_prev))
-        return cls(*pre, tuple(c(memory[n].numpy()) for n in kv_names), c(memory["n_local"].numpy()),
-                   c(memory["n_fifo"].numpy()), names, kv_names)
+        empty = np.empty(0)
+        return cls(empty, empty, empty, (), empty, empty, names, kv_names).with_impute(impute).with_memory(memory)
 
     def impute(self) -> preprocess.ImputeState:
         return preprocess.ImputeState(*(torch.from_numpy(a) for a in (self.prev_filled, self.prev_a, self.has_prev)))
@@ -322,10 +320,14 @@ class ArrayState(NamedTuple):
         return MemoryState({n: torch.from_numpy(arrays[n]) for n in self.names})
 
     def with_impute(self, impute: preprocess.ImputeState) -> ArrayState:
-        return ArrayState.of(impute, self.memory(), self.names, self.kv_names)
+        c = np.ascontiguousarray
+        return self._replace(prev_filled=c(impute.prev_filled.numpy()), prev_a=c(impute.prev_A.numpy()),
+                             has_prev=c(impute.has_prev.numpy()))
 
     def with_memory(self, memory: MemoryState) -> ArrayState:
-        return ArrayState.of(self.impute(), memory, self.names, self.kv_names)
+        c = np.ascontiguousarray
+        return self._replace(kv=tuple(c(memory[n].numpy()) for n in self.kv_names),
+                             n_local=c(memory["n_local"].numpy()), n_fifo=c(memory["n_fifo"].numpy()))
 
 
 def model_step(model: TIOFormer, batch_size: int = 1, runtime: str = "torch") -> ModelStep:

@@ -156,15 +156,15 @@ def _model_input(name: str, a, shape: tuple[int, ...], dtype: torch.dtype, devic
     host = _NUMPY_FLOATS.get(dtype) if device.type == "cpu" else None
     if host is None or isinstance(a, torch.Tensor):
         return _to_model(_as_tensor(name, a, shape), dtype, device)
-    return torch.from_numpy(np.ascontiguousarray(_checked_array(name, a, shape), dtype=host))
+    return torch.from_numpy(_host_input(name, a, shape, host))
 
 
-def _host_input(name: str, a, shape: tuple[int, ...]) -> np.ndarray:
-    """a (numpy or torch; `shape`, real numeric) as a C-contiguous float32 numpy array (the numba runtime's input),
-    ValueError naming `name` otherwise; a float32 numpy input of that layout is used as it is."""
+def _host_input(name: str, a, shape: tuple[int, ...], dtype=np.float32) -> np.ndarray:
+    """a (numpy or torch; `shape`, real numeric) as a C-contiguous numpy array of `dtype` (float32: the numba
+    runtime's input), ValueError naming `name` otherwise; an input of that dtype and layout is used as it is."""
     if isinstance(a, torch.Tensor):
         a = _as_tensor(name, a, shape).numpy()
-    return np.ascontiguousarray(_checked_array(name, a, shape), dtype=np.float32)
+    return np.ascontiguousarray(_checked_array(name, a, shape), dtype=dtype)
 
 
 # Where the attitude increment comes from: the model's delta_phi (the paper's Eq. 1) or the gyro window alone,

@@ -218,8 +218,9 @@ def seed_options(report: dict[str, Any]) -> str:
                    for r in spread["rows"][1:])
 
 
-def seeds_table(report: dict[str, Any]) -> str:
-    """The seeds table: each variant trained with several seeds, its figures per seed, mean and spread."""
+def seeds_table(report: dict[str, Any], cite: str = "") -> str:
+    """The seeds table: each variant trained with several seeds, its figures per seed, mean and spread; cite goes
+    before the colon of its lead-in (docs/RESULTS.md's source number)."""
     seeds = report.get("seeds") or {}
     if not seeds:
         return ""
@@ -233,7 +234,7 @@ def seeds_table(report: dict[str, Any]) -> str:
                      f"{m['ate_p_aligned']:.3f} +- {sd['ate_p_aligned']:.3f}",
                      f"{m['edr_pct']:.2f} +- {sd['edr_pct']:.2f}"])
     return ("The same recipe trained with other seeds (the first row of each variant is the shipped file; the "
-            "spread is the sample standard deviation, as the paper reports its learned models over three seeds):\n\n"
+            f"spread is the sample standard deviation, as the paper reports its learned models over three seeds){cite}:\n\n"
             + _table(["variant", "seed", "SHA-256", "ATE_p (m)", "ATE_p aligned (m)", "EDR (%)"], rows) + "\n\n")
 
 

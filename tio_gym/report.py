@@ -127,9 +127,9 @@ def _eval(runs: list[tuple[int, Run]]) -> list[str]:
         d = r.doc
         lines += [f"Test split of `{d.get('data', '?')}`, {d.get('test_flights', '?')} flights, 4-7 m segments "
                   f"(docs/design.md section 10) [{n}]:", "", markdown_table(d["rows"]), ""]
-        seeds = seeds_table(d)
+        seeds = seeds_table(d, cite=f" [{n}]")
         if seeds:  # eval-estimator --seed-checkpoints: the variants' figures per training seed
-            lines += [seeds.rstrip("\n").replace("):\n\n", f") [{n}]:\n\n", 1), ""]
+            lines += [seeds.rstrip("\n"), ""]
     return lines[:-1]
 
 
